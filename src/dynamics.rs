@@ -1,0 +1,354 @@
+//! Rigid-body dynamics of a modified-D-H arm, named as robotics engineers know the algorithms:
+//! [`rnea`] (inverse dynamics), [`crba`] (mass matrix), [`bias`] (c(q, q̇) = C(q, q̇)·q̇),
+//! [`gravity`] (g(q)), [`nonlinear_effects`] (c + g), [`forward_dynamics`] (CRBA + Cholesky) and
+//! [`friction_torque`] (eq. 2).
+//!
+//! The equation of motion is eq. (1) of the paper: `M(q)·q̈ + c(q, q̇) + g(q) + f(q̇) = τ`.
+//! Every function takes a [`Workspace`] that holds all intermediate values, so no call allocates;
+//! slices are joint-space vectors of length `model.dof()` (a mismatch is a programming error and
+//! panics: validate at the boundary).
+//!
+//! ```
+//! use torqued::{dynamics::{self, Workspace}, model::ArmModel};
+//! let arm = ArmModel::paper_arm();
+//! let mut ws = Workspace::new(&arm);
+//! let mut g = [0.0; 4];
+//! dynamics::gravity(&arm, &mut ws, &[0.0; 4], &mut g);
+//! let mut tau = [0.0; 4];
+//! dynamics::rnea(&arm, &mut ws, &[0.0; 4], &[0.0; 4], &[0.0; 4], &mut tau);
+//! assert_eq!(g, tau);
+//! ```
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::linalg::{JointArray, JointMatrix, NotPositiveDefinite};
+use crate::model::{ArmModel, DhRow, MAX_JOINTS};
+
+/// Scratch space for one computation at a time (Pinocchio's `Data`). Create one per model and
+/// reuse it: every algorithm here overwrites what it needs.
+#[derive(Debug, Clone)]
+pub struct Workspace {
+    pub(crate) n: usize,
+    /// ^{i−1}R_i for the current q.
+    pub(crate) rot: [Matrix3<f64>; MAX_JOINTS],
+    /// ^{i−1}p_i: origin of frame i in frame i−1 (depends only on the D-H row).
+    pub(crate) pos: [Vector3<f64>; MAX_JOINTS],
+    /// Tool frame relative to the last joint frame.
+    pub(crate) tool_rot: Matrix3<f64>,
+    pub(crate) tool_pos: Vector3<f64>,
+    // RNEA scratch, each in its own link frame.
+    omega: [Vector3<f64>; MAX_JOINTS],
+    omega_dot: [Vector3<f64>; MAX_JOINTS],
+    acc: [Vector3<f64>; MAX_JOINTS],
+    force: [Vector3<f64>; MAX_JOINTS],
+    moment: [Vector3<f64>; MAX_JOINTS],
+    /// World (base-frame) rotation and origin of frames 1..n, then the tool frame at index n.
+    pub(crate) world_rot: [Matrix3<f64>; MAX_JOINTS + 1],
+    pub(crate) world_pos: [Vector3<f64>; MAX_JOINTS + 1],
+    // CRBA composites of bodies i..n, in the world frame.
+    comp_mass: [f64; MAX_JOINTS],
+    comp_com: [Vector3<f64>; MAX_JOINTS],
+    comp_inertia: [Matrix3<f64>; MAX_JOINTS],
+    /// The mass matrix left by the last [`crba`] or [`forward_dynamics`] call.
+    pub mass: JointMatrix,
+    chol: JointMatrix,
+    tmp: JointArray,
+}
+
+impl Workspace {
+    pub fn new(model: &ArmModel) -> Self {
+        let n = model.dof();
+        let mut pos = [Vector3::zeros(); MAX_JOINTS];
+        for (p, j) in pos.iter_mut().zip(model.joints()) {
+            *p = dh_origin(&j.dh);
+        }
+        let tool = model.tool();
+        Self {
+            n,
+            rot: [Matrix3::identity(); MAX_JOINTS],
+            pos,
+            tool_rot: dh_rotation(tool, 0.0),
+            tool_pos: dh_origin(tool),
+            omega: [Vector3::zeros(); MAX_JOINTS],
+            omega_dot: [Vector3::zeros(); MAX_JOINTS],
+            acc: [Vector3::zeros(); MAX_JOINTS],
+            force: [Vector3::zeros(); MAX_JOINTS],
+            moment: [Vector3::zeros(); MAX_JOINTS],
+            world_rot: [Matrix3::identity(); MAX_JOINTS + 1],
+            world_pos: [Vector3::zeros(); MAX_JOINTS + 1],
+            comp_mass: [0.0; MAX_JOINTS],
+            comp_com: [Vector3::zeros(); MAX_JOINTS],
+            comp_inertia: [Matrix3::zeros(); MAX_JOINTS],
+            mass: JointMatrix::zeros(n),
+            chol: JointMatrix::zeros(n),
+            tmp: [0.0; MAX_JOINTS],
+        }
+    }
+
+    /// Recomputes ^{i−1}R_i from q (one sin/cos pair per joint).
+    pub(crate) fn update_joint_rotations(&mut self, model: &ArmModel, q: &[f64]) {
+        assert_eq!(q.len(), self.n, "q has {} entries, the model {} joints", q.len(), self.n);
+        for (i, j) in model.joints().iter().enumerate() {
+            self.rot[i] = dh_rotation(&j.dh, q[i]);
+        }
+    }
+}
+
+/// RotX(α)·RotZ(θ) with θ = q + offset (Craig's ^{i−1}R_i).
+pub(crate) fn dh_rotation(dh: &DhRow, q: f64) -> Matrix3<f64> {
+    let (st, ct) = (q + dh.theta_offset_rad).sin_cos();
+    let (sa, ca) = dh.alpha_rad.sin_cos();
+    Matrix3::new(ct, -st, 0.0, ca * st, ca * ct, -sa, sa * st, sa * ct, ca)
+}
+
+/// TransX(a) then RotX(α)·TransZ(d): the origin of frame i in frame i−1.
+pub(crate) fn dh_origin(dh: &DhRow) -> Vector3<f64> {
+    let (sa, ca) = dh.alpha_rad.sin_cos();
+    Vector3::new(dh.a_m, -sa * dh.d_m, ca * dh.d_m)
+}
+
+fn check_len(ws: &Workspace, name: &str, v: &[f64]) {
+    assert_eq!(v.len(), ws.n, "{name} has {} entries, the model {} joints", v.len(), ws.n);
+}
+
+/// The recursive Newton–Euler algorithm with an explicit gravity vector; the joint rotations in
+/// `ws` must be current.
+fn rnea_with_gravity(
+    model: &ArmModel,
+    ws: &mut Workspace,
+    qd: &[f64],
+    qdd: &[f64],
+    gravity: Vector3<f64>,
+    tau: &mut [f64],
+) {
+    let n = ws.n;
+    let z = Vector3::z();
+    // Gravity enters as an upward acceleration of the base (Craig's trick).
+    let mut omega_prev = Vector3::zeros();
+    let mut omega_dot_prev = Vector3::zeros();
+    let mut acc_prev = -gravity;
+    for i in 0..n {
+        let rt = ws.rot[i].transpose();
+        let p = ws.pos[i];
+        let omega_in = rt * omega_prev;
+        let omega = omega_in + z * qd[i];
+        let omega_dot = rt * omega_dot_prev + omega_in.cross(&(z * qd[i])) + z * qdd[i];
+        let acc = rt * (omega_dot_prev.cross(&p) + omega_prev.cross(&omega_prev.cross(&p)) + acc_prev);
+        let link = &model.joints()[i].link;
+        let c = link.com_m;
+        let acc_com = omega_dot.cross(&c) + omega.cross(&omega.cross(&c)) + acc;
+        ws.force[i] = acc_com * link.mass_kg;
+        ws.moment[i] = link.inertia_kg_m2 * omega_dot + omega.cross(&(link.inertia_kg_m2 * omega));
+        ws.omega[i] = omega;
+        ws.omega_dot[i] = omega_dot;
+        ws.acc[i] = acc;
+        omega_prev = omega;
+        omega_dot_prev = omega_dot;
+        acc_prev = acc;
+    }
+    let mut f_next = Vector3::zeros();
+    let mut n_next = Vector3::zeros();
+    for i in (0..n).rev() {
+        let c = model.joints()[i].link.com_m;
+        // Force and moment of the outer link expressed in this frame.
+        let (f_out, n_out, p_next) = if i + 1 < n {
+            (ws.rot[i + 1] * f_next, ws.rot[i + 1] * n_next, ws.pos[i + 1])
+        } else {
+            (Vector3::zeros(), Vector3::zeros(), Vector3::zeros())
+        };
+        let f = f_out + ws.force[i];
+        let nm = ws.moment[i] + n_out + c.cross(&ws.force[i]) + p_next.cross(&f_out);
+        tau[i] = nm.z;
+        f_next = f;
+        n_next = nm;
+    }
+}
+
+/// Inverse dynamics: τ = M(q)·q̈ + c(q, q̇) + g(q) (friction not included).
+pub fn rnea(model: &ArmModel, ws: &mut Workspace, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
+    check_len(ws, "qd", qd);
+    check_len(ws, "qdd", qdd);
+    check_len(ws, "tau", tau);
+    ws.update_joint_rotations(model, q);
+    rnea_with_gravity(model, ws, qd, qdd, model.gravity_m_s2(), tau);
+}
+
+/// Gravity torque g(q) = rnea(q, 0, 0).
+pub fn gravity(model: &ArmModel, ws: &mut Workspace, q: &[f64], g: &mut [f64]) {
+    let zero = [0.0; MAX_JOINTS];
+    let n = ws.n;
+    rnea(model, ws, q, &zero[..n], &zero[..n], g);
+}
+
+/// Coriolis and centrifugal torque c(q, q̇) = C(q, q̇)·q̇ (no gravity).
+pub fn bias(model: &ArmModel, ws: &mut Workspace, q: &[f64], qd: &[f64], c: &mut [f64]) {
+    check_len(ws, "qd", qd);
+    check_len(ws, "c", c);
+    let zero = [0.0; MAX_JOINTS];
+    ws.update_joint_rotations(model, q);
+    let n = ws.n;
+    rnea_with_gravity(model, ws, qd, &zero[..n], Vector3::zeros(), c);
+}
+
+/// c(q, q̇) + g(q) in one pass (Pinocchio's `nonLinearEffects`).
+pub fn nonlinear_effects(model: &ArmModel, ws: &mut Workspace, q: &[f64], qd: &[f64], out: &mut [f64]) {
+    let zero = [0.0; MAX_JOINTS];
+    let n = ws.n;
+    rnea(model, ws, q, qd, &zero[..n], out);
+}
+
+/// World rotations and origins of every joint frame and of the tool frame (index n); the joint
+/// rotations in `ws` must be current.
+pub(crate) fn update_world_poses(ws: &mut Workspace) {
+    let mut r = Matrix3::identity();
+    let mut o = Vector3::zeros();
+    for i in 0..ws.n {
+        o += r * ws.pos[i];
+        r *= ws.rot[i];
+        ws.world_rot[i] = r;
+        ws.world_pos[i] = o;
+    }
+    ws.world_pos[ws.n] = o + r * ws.tool_pos;
+    ws.world_rot[ws.n] = r * ws.tool_rot;
+}
+
+/// |d|²·E − d·dᵀ: the parallel-axis term for a unit mass at offset d.
+fn parallel_axis(d: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::identity() * d.norm_squared() - d * d.transpose()
+}
+
+/// The composite-rigid-body algorithm: fills `ws.mass` with M(q) and returns it.
+///
+/// For each joint j, the bodies j..n move as one composite body when only q̈_j is non-zero; the
+/// wrench it needs, seen at joint i ≤ j, is M_ij. Composites are accumulated outwards-in in the
+/// base frame.
+pub fn crba<'w>(model: &ArmModel, ws: &'w mut Workspace, q: &[f64]) -> &'w JointMatrix {
+    ws.update_joint_rotations(model, q);
+    crba_current(model, ws);
+    &ws.mass
+}
+
+fn crba_current(model: &ArmModel, ws: &mut Workspace) {
+    update_world_poses(ws);
+    let n = ws.n;
+    for k in (0..n).rev() {
+        let link = &model.joints()[k].link;
+        let r = ws.world_rot[k];
+        let m1 = link.mass_kg;
+        let c1 = ws.world_pos[k] + r * link.com_m;
+        let i1 = r * link.inertia_kg_m2 * r.transpose();
+        if k + 1 < n {
+            let (m2, c2, i2) = (ws.comp_mass[k + 1], ws.comp_com[k + 1], ws.comp_inertia[k + 1]);
+            let m = m1 + m2;
+            let c = (c1 * m1 + c2 * m2) / m;
+            ws.comp_inertia[k] =
+                i1 + parallel_axis(&(c1 - c)) * m1 + i2 + parallel_axis(&(c2 - c)) * m2;
+            ws.comp_mass[k] = m;
+            ws.comp_com[k] = c;
+        } else {
+            ws.comp_mass[k] = m1;
+            ws.comp_com[k] = c1;
+            ws.comp_inertia[k] = i1;
+        }
+    }
+    for j in 0..n {
+        let zj = ws.world_rot[j].column(2).into_owned();
+        let oj = ws.world_pos[j];
+        let (m, c, ic) = (ws.comp_mass[j], ws.comp_com[j], ws.comp_inertia[j]);
+        let f = zj.cross(&(c - oj)) * m;
+        let n_com = ic * zj;
+        for i in 0..=j {
+            let zi = ws.world_rot[i].column(2).into_owned();
+            let v = zi.dot(&(n_com + (c - ws.world_pos[i]).cross(&f)));
+            ws.mass.set(i, j, v);
+            ws.mass.set(j, i, v);
+        }
+    }
+}
+
+/// Friction torque of eq. (2), f = fc·sign(q̇) + fv·q̇, with the exact sign function.
+pub fn friction_torque(model: &ArmModel, qd: &[f64], f: &mut [f64]) {
+    for ((out, j), v) in f.iter_mut().zip(model.joints()).zip(qd) {
+        *out = j.friction.torque_nm(*v);
+    }
+}
+
+/// Forward dynamics: q̈ = M(q)⁻¹ (τ − c(q, q̇) − g(q)), by CRBA and Cholesky. `tau` is the net
+/// joint torque (subtract friction before calling, as the simulator does). Leaves M(q) in
+/// `ws.mass`.
+pub fn forward_dynamics(
+    model: &ArmModel,
+    ws: &mut Workspace,
+    q: &[f64],
+    qd: &[f64],
+    tau: &[f64],
+    qdd: &mut [f64],
+) -> Result<(), NotPositiveDefinite> {
+    check_len(ws, "tau", tau);
+    check_len(ws, "qdd", qdd);
+    let n = ws.n;
+    let zero = [0.0; MAX_JOINTS];
+    let mut nle = [0.0; MAX_JOINTS];
+    ws.update_joint_rotations(model, q);
+    rnea_with_gravity(model, ws, qd, &zero[..n], model.gravity_m_s2(), &mut nle[..n]);
+    crba_current(model, ws);
+    ws.chol = ws.mass;
+    ws.chol.cholesky_in_place()?;
+    for i in 0..n {
+        ws.tmp[i] = tau[i] - nle[i];
+    }
+    ws.chol.cholesky_solve_in_place(&mut ws.tmp[..n]);
+    qdd.copy_from_slice(&ws.tmp[..n]);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_single_pendulum_matches_its_closed_form() {
+        // One link swinging about a horizontal axis: z1 is horizontal when α0 = 90°.
+        use crate::model::{Friction, Joint, JointLimits, LinkInertia};
+        let (m, l, izz) = (2.0, 0.3, 0.01);
+        let joint = Joint {
+            name: "p".into(),
+            dh: DhRow {
+                alpha_rad: std::f64::consts::FRAC_PI_2,
+                a_m: 0.0,
+                d_m: 0.0,
+                theta_offset_rad: 0.0,
+            },
+            link: LinkInertia {
+                mass_kg: m,
+                com_m: Vector3::new(l, 0.0, 0.0),
+                inertia_kg_m2: Matrix3::from_diagonal(&Vector3::new(0.004, 0.008, izz)),
+            },
+            friction: Friction::default(),
+            limits: JointLimits::default(),
+        };
+        let arm = ArmModel::new(
+            "pendulum",
+            vec![joint],
+            Vector3::new(0.0, 0.0, -9.81),
+            DhRow {
+                alpha_rad: 0.0,
+                a_m: 0.0,
+                d_m: 0.0,
+                theta_offset_rad: 0.0,
+            },
+        )
+        .unwrap();
+        let mut ws = Workspace::new(&arm);
+        let q = 0.7;
+        let (qd, qdd) = (1.3, -0.4);
+        let mut tau = [0.0];
+        rnea(&arm, &mut ws, &[q], &[qd], &[qdd], &mut tau);
+        // Frame 1's x axis at q is (cos q, 0, sin q) in the base, so the COM height is l·sin q.
+        let inertia = izz + m * l * l;
+        let expected = inertia * qdd + m * 9.81 * l * q.cos();
+        assert!((tau[0] - expected).abs() < 1e-12, "{} vs {expected}", tau[0]);
+        let mm = crba(&arm, &mut ws, &[q]);
+        assert!((mm.get(0, 0) - inertia).abs() < 1e-14);
+    }
+}

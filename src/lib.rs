@@ -1,0 +1,11 @@
+//! torqued: the DFONTSM-STA sliding-mode controller of Hu et al. (2022) and its baselines, with
+//! the arm model, rigid-body dynamics, trajectories and a plant simulator they run on.
+//!
+//! The core (`model`, `dynamics`, `kinematics`, `trajectory`, `sim`) is pure: no I/O, no async,
+//! deterministic, and allocation-free per step. See ARCHITECTURE.md for how the modules depend on
+//! each other.
+
+pub mod dynamics;
+pub mod kinematics;
+pub mod linalg;
+pub mod model;
