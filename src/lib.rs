@@ -5,7 +5,11 @@
 //! deterministic, and allocation-free per step. See ARCHITECTURE.md for how the modules depend on
 //! each other.
 
+pub mod differentiator;
 pub mod dynamics;
 pub mod kinematics;
 pub mod linalg;
 pub mod model;
+pub mod model_file;
+pub mod sim;
+pub mod trajectory;

@@ -238,21 +238,19 @@ impl ArmModel {
     /// The model of the paper's arm: Tables 1–4 read as NOTES items 7–12 say.
     pub fn paper_arm() -> Self {
         let deg = f64::to_radians;
-        let nano = 1e-9;
-        let milli = 1e-3;
+        // Literals in SI units so that `examples/paper-arm.toml` parses to the same bits.
         // Table 4 is printed with Ixx, Iyy, Izz, Ixy, Iyz, Ixz; NOTES item 10: used as printed.
         let tensor = |xx: f64, yy: f64, zz: f64, xy: f64, yz: f64, xz: f64| {
-            Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz) * nano
+            Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz)
         };
         let joint = |name: &str,
                      alpha_deg: f64,
                      d_m: f64,
                      offset_deg: f64,
-                     mass: f64,
-                     com: [f64; 3],
-                     inertia: Matrix3<f64>,
-                     fc: f64,
-                     fv: f64| Joint {
+                     mass_kg: f64,
+                     com_m: [f64; 3],
+                     inertia_kg_m2: Matrix3<f64>,
+                     (coulomb_nm, viscous_nm_s_per_rad): (f64, f64)| Joint {
             name: name.to_string(),
             dh: DhRow {
                 alpha_rad: deg(alpha_deg),
@@ -261,13 +259,14 @@ impl ArmModel {
                 theta_offset_rad: deg(offset_deg),
             },
             link: LinkInertia {
-                mass_kg: mass * milli,
-                com_m: Vector3::new(com[0], com[1], com[2]) * milli,
-                inertia_kg_m2: inertia,
+                mass_kg,
+                com_m: Vector3::from(com_m),
+                inertia_kg_m2,
             },
+            // NOTES item 12: fc in N·m, fv in N·m·s/rad.
             friction: Friction {
-                coulomb_nm: fc,
-                viscous_nm_s_per_rad: fv,
+                coulomb_nm,
+                viscous_nm_s_per_rad,
             },
             limits: JointLimits::default(),
         };
@@ -277,59 +276,55 @@ impl ArmModel {
                 0.0,
                 0.0,
                 0.0,
-                728.22,
-                [0.0, 0.0, 11.57],
-                tensor(1_709_909.71, 875_916.10, 1_375_449.61, 24.45, -47.57, 16.53),
-                1.25,
-                1.0,
+                0.72822,
+                [0.0, 0.0, 11.57e-3],
+                tensor(1.70990971e-3, 0.8759161e-3, 1.37544961e-3, 24.45e-9, -47.57e-9, 16.53e-9),
+                (1.25, 1.0),
             ),
             joint(
                 "shoulder_2",
                 90.0,
                 0.0,
                 -90.0,
-                7016.49,
-                [-0.04, 125.16, 7.71],
+                7.01649,
+                [-0.04e-3, 125.16e-3, 7.71e-3],
                 // NOTES item 9: Ixx read as 262,456,649.98e-9.
                 tensor(
-                    262_456_649.98,
-                    20_863_623.56,
-                    249_837_989.90,
-                    -46_664.65,
-                    17_384_004.90,
-                    185_311.42,
+                    0.26245664998,
+                    20.86362356e-3,
+                    0.2498379899,
+                    -46.66465e-6,
+                    17.3840049e-3,
+                    0.18531142e-3,
                 ),
-                1.25,
-                1.0,
+                (1.25, 1.0),
             ),
             joint(
                 "elbow_1",
                 90.0,
                 -0.313,
                 -90.0,
-                382.18,
-                [0.0, -7.0, -0.26],
-                tensor(625_787.92, 544_829.79, 270_182.90, 13.85, 279.02, -2.14),
-                0.125,
-                0.1,
+                0.38218,
+                [0.0, -7e-3, -0.26e-3],
+                tensor(0.62578792e-3, 0.54482979e-3, 0.2701829e-3, 13.85e-9, 279.02e-9, -2.14e-9),
+                (0.125, 0.1),
             ),
             joint(
                 "elbow_2",
                 90.0,
                 0.0,
                 -180.0,
-                3341.64,
-                [-0.94, 166.42, 6.97],
+                3.34164,
+                [-0.94e-3, 166.42e-3, 6.97e-3],
                 tensor(
-                    158_795_139.03,
-                    2_996_242.06,
-                    157_591_605.74,
-                    -1_391_395.68,
-                    707_363.35,
-                    107_519.45,
+                    0.15879513903,
+                    2.99624206e-3,
+                    0.15759160574,
+                    -1.39139568e-3,
+                    0.70736335e-3,
+                    0.10751945e-3,
                 ),
-                1.25,
-                1.0,
+                (1.25, 1.0),
             ),
         ];
         // NOTES item 8: the terminal row has α4 = 90°, not the printed 0°.
