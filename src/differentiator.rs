@@ -39,11 +39,6 @@ fn sign(x: f64) -> f64 {
     }
 }
 
-/// |x|^p·sign(x).
-fn sig(x: f64, p: f64) -> f64 {
-    x.abs().powf(p) * sign(x)
-}
-
 impl LevantDifferentiator {
     /// `lipschitz`: the bound L on |f'''|; `period_s`: time between samples; `substeps`: Euler
     /// steps per sample (the input is held in between); `initial`: the first value of f, taken to
@@ -72,8 +67,10 @@ impl LevantDifferentiator {
         let l = self.lipschitz;
         let (l13, l12) = (l.cbrt(), l.sqrt());
         for _ in 0..self.substeps {
-            let v0 = -2.0 * l13 * sig(self.z0 - f, 2.0 / 3.0) + self.z1;
-            let v1 = -1.5 * l12 * sig(self.z1 - v0, 0.5) + self.z2;
+            let e0 = self.z0 - f;
+            let v0 = -2.0 * l13 * (e0 * e0).cbrt() * sign(e0) + self.z1;
+            let e1 = self.z1 - v0;
+            let v1 = -1.5 * l12 * e1.abs().sqrt() * sign(e1) + self.z2;
             let v2 = -1.1 * l * sign(self.z2 - v1);
             self.z0 += self.h * v0;
             self.z1 += self.h * v1;

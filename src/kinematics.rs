@@ -77,7 +77,8 @@ mod tests {
             let (mut qp, mut qm) = (q, q);
             qp[j] += h;
             qm[j] -= h;
-            let d = (terminal_point(&arm, &mut ws, &qp) - terminal_point(&arm, &mut ws, &qm)) / (2.0 * h);
+            let d = (terminal_point(&arm, &mut ws, &qp) - terminal_point(&arm, &mut ws, &qm))
+                / (2.0 * h);
             for r in 0..3 {
                 assert!((jac[r][j] - d[r]).abs() < 1e-8, "J[{r}][{j}]");
             }

@@ -5,6 +5,9 @@
 //! deterministic, and allocation-free per step. See ARCHITECTURE.md for how the modules depend on
 //! each other.
 
+// Index loops mirror the equations (M_ij, q_i) and read better than zipped iterators here.
+#![allow(clippy::needless_range_loop)]
+
 pub mod differentiator;
 pub mod dynamics;
 pub mod kinematics;

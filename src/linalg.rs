@@ -52,7 +52,11 @@ impl JointMatrix {
     /// `out = self · x` over the first `n` entries.
     pub fn mul_vec(&self, x: &[f64], out: &mut [f64]) {
         for (i, o) in out.iter_mut().enumerate().take(self.n) {
-            *o = self.data[i][..self.n].iter().zip(x).map(|(a, b)| a * b).sum();
+            *o = self.data[i][..self.n]
+                .iter()
+                .zip(x)
+                .map(|(a, b)| a * b)
+                .sum();
         }
     }
 

@@ -1,1 +1,7 @@
-fn main() {}
+//! The `torqued` command: see `torqued --help`.
+
+mod cli;
+
+fn main() -> std::process::ExitCode {
+    cli::run()
+}

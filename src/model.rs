@@ -278,7 +278,14 @@ impl ArmModel {
                 0.0,
                 0.72822,
                 [0.0, 0.0, 11.57e-3],
-                tensor(1.70990971e-3, 0.8759161e-3, 1.37544961e-3, 24.45e-9, -47.57e-9, 16.53e-9),
+                tensor(
+                    1.70990971e-3,
+                    0.8759161e-3,
+                    1.37544961e-3,
+                    24.45e-9,
+                    -47.57e-9,
+                    16.53e-9,
+                ),
                 (1.25, 1.0),
             ),
             joint(
@@ -306,7 +313,14 @@ impl ArmModel {
                 -90.0,
                 0.38218,
                 [0.0, -7e-3, -0.26e-3],
-                tensor(0.62578792e-3, 0.54482979e-3, 0.2701829e-3, 13.85e-9, 279.02e-9, -2.14e-9),
+                tensor(
+                    0.62578792e-3,
+                    0.54482979e-3,
+                    0.2701829e-3,
+                    13.85e-9,
+                    279.02e-9,
+                    -2.14e-9,
+                ),
                 (0.125, 0.1),
             ),
             joint(
@@ -424,7 +438,10 @@ mod tests {
     fn paper_arm_is_valid_and_has_four_joints() {
         let arm = ArmModel::paper_arm();
         assert_eq!(arm.dof(), 4);
-        assert_eq!(arm.joints()[1].link.inertia_kg_m2[(0, 0)], 262_456_649.98e-9);
+        assert_eq!(
+            arm.joints()[1].link.inertia_kg_m2[(0, 0)],
+            262_456_649.98e-9
+        );
     }
 
     #[test]
@@ -445,8 +462,10 @@ mod tests {
     fn rejects_asymmetric_indefinite_and_triangle_breaking_inertia() {
         let e = with_joint0(|j| j.link.inertia_kg_m2[(0, 1)] += 1e-3).unwrap_err();
         assert!(e.reason.contains("symmetric"), "{e}");
-        let e = with_joint0(|j| j.link.inertia_kg_m2 = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -0.5)))
-            .unwrap_err();
+        let e = with_joint0(|j| {
+            j.link.inertia_kg_m2 = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -0.5))
+        })
+        .unwrap_err();
         assert!(e.reason.contains("positive definite"), "{e}");
         // Rod two with the other reading of Table 4 (NOTES item 9) breaks the triangle inequality.
         let e = with_joint0(|j| {
@@ -477,7 +496,10 @@ mod tests {
                 friction: 0.5,
             })
             .unwrap();
-        assert_eq!(s.joints()[2].link.mass_kg, 2.0 * arm.joints()[2].link.mass_kg);
+        assert_eq!(
+            s.joints()[2].link.mass_kg,
+            2.0 * arm.joints()[2].link.mass_kg
+        );
         assert_eq!(s.joints()[3].friction.coulomb_nm, 0.625);
         assert!(arm
             .scaled(&ModelScaling {

@@ -146,23 +146,27 @@ pub fn parse(text: &str, path: &str) -> Result<ArmModel, ModelFileError> {
             },
         });
     }
-    ArmModel::new(file.name, joints, Vector3::from(file.gravity_m_s2), file.tool.to_dh()).map_err(
-        |source| {
-            // Point at the joint's table when the field belongs to one.
-            let line = source
-                .field
-                .strip_prefix("joint[")
-                .and_then(|rest| rest.split(']').next())
-                .and_then(|k| k.parse::<usize>().ok())
-                .and_then(|k| joint_lines.get(k).copied())
-                .unwrap_or(1);
-            ModelFileError::Invalid {
-                path: path.to_string(),
-                line,
-                source,
-            }
-        },
+    ArmModel::new(
+        file.name,
+        joints,
+        Vector3::from(file.gravity_m_s2),
+        file.tool.to_dh(),
     )
+    .map_err(|source| {
+        // Point at the joint's table when the field belongs to one.
+        let line = source
+            .field
+            .strip_prefix("joint[")
+            .and_then(|rest| rest.split(']').next())
+            .and_then(|k| k.parse::<usize>().ok())
+            .and_then(|k| joint_lines.get(k).copied())
+            .unwrap_or(1);
+        ModelFileError::Invalid {
+            path: path.to_string(),
+            line,
+            source,
+        }
+    })
 }
 
 /// Reads, parses and validates a model file.
@@ -219,9 +223,15 @@ mod tests {
         );
         let arm = parse(&with, "f.toml").unwrap();
         let lim = arm.joints()[2].limits;
-        assert_eq!(lim.position_rad, Some((-90f64.to_radians(), 90f64.to_radians())));
+        assert_eq!(
+            lim.position_rad,
+            Some((-90f64.to_radians(), 90f64.to_radians()))
+        );
         assert_eq!(lim.torque_nm, Some(5.0));
         let inverted = with.replacen("[-90.0, 90.0]", "[90.0, -90.0]", 1);
-        assert!(parse(&inverted, "f.toml").unwrap_err().to_string().contains("position_limits"));
+        assert!(parse(&inverted, "f.toml")
+            .unwrap_err()
+            .to_string()
+            .contains("position_limits"));
     }
 }

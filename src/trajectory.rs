@@ -133,8 +133,14 @@ impl Sinusoid {
     pub fn new(joints: Vec<SineJoint>) -> Result<Self, TrajectoryError> {
         check_dof("sinusoid.joint", joints.len())?;
         for (j, s) in joints.iter().enumerate() {
-            finite(|| format!("sinusoid.joint[{j}].amplitude_rad"), s.amplitude_rad)?;
-            finite(|| format!("sinusoid.joint[{j}].frequency_hz"), s.frequency_hz)?;
+            finite(
+                || format!("sinusoid.joint[{j}].amplitude_rad"),
+                s.amplitude_rad,
+            )?;
+            finite(
+                || format!("sinusoid.joint[{j}].frequency_hz"),
+                s.frequency_hz,
+            )?;
             finite(|| format!("sinusoid.joint[{j}].phase_rad"), s.phase_rad)?;
             finite(|| format!("sinusoid.joint[{j}].offset_rad"), s.offset_rad)?;
             if s.frequency_hz < 0.0 {
@@ -278,12 +284,19 @@ impl Trajectory {
     ) -> Result<Self, TrajectoryError> {
         finite(|| "min_jerk.duration_s".into(), duration_s)?;
         if duration_s <= 0.0 {
-            return Err(err("min_jerk.duration_s", format!("must be > 0, got {duration_s}")));
+            return Err(err(
+                "min_jerk.duration_s",
+                format!("must be > 0, got {duration_s}"),
+            ));
         }
         if from.len() != to.len() {
             return Err(err(
                 "min_jerk.to_rad",
-                format!("expected {} joints like from_rad, got {}", from.len(), to.len()),
+                format!(
+                    "expected {} joints like from_rad, got {}",
+                    from.len(),
+                    to.len()
+                ),
             ));
         }
         let points = [
@@ -350,7 +363,12 @@ impl Trajectory {
         if self.dof() != model.dof() {
             return Err(err(
                 "trajectory",
-                format!("has {} joints, the model {} has {}", self.dof(), model.name(), model.dof()),
+                format!(
+                    "has {} joints, the model {} has {}",
+                    self.dof(),
+                    model.name(),
+                    model.dof()
+                ),
             ));
         }
         let within = |field: String, j: usize, lo: f64, hi: f64| -> Result<(), TrajectoryError> {
@@ -368,7 +386,12 @@ impl Trajectory {
             Trajectory::Sinusoid(s) => {
                 for (j, p) in s.joints.iter().enumerate() {
                     let a = p.amplitude_rad.abs();
-                    within(format!("sinusoid.joint[{j}]"), j, p.offset_rad - a, p.offset_rad + a)?;
+                    within(
+                        format!("sinusoid.joint[{j}]"),
+                        j,
+                        p.offset_rad - a,
+                        p.offset_rad + a,
+                    )?;
                     if let Some(vmax) = model.joints()[j].limits.velocity_rad_s {
                         let v = a * TAU * p.frequency_hz;
                         if v > vmax {
@@ -456,7 +479,14 @@ mod tests {
         let c = quintic(2.0, 0.1, -0.3, 0.7, 1.2, 0.4, -0.2);
         let (q0, v0, a0) = eval_quintic(&c, 0.0);
         let (q1, v1, a1) = eval_quintic(&c, 2.0);
-        for (got, want) in [(q0, 0.1), (v0, -0.3), (a0, 0.7), (q1, 1.2), (v1, 0.4), (a1, -0.2)] {
+        for (got, want) in [
+            (q0, 0.1),
+            (v0, -0.3),
+            (a0, 0.7),
+            (q1, 1.2),
+            (v1, 0.4),
+            (a1, -0.2),
+        ] {
             assert!((got - want).abs() < 1e-12, "{got} vs {want}");
         }
     }
@@ -537,6 +567,9 @@ mod tests {
         let limited = ArmModel::new("l", joints, arm.gravity_m_s2(), *arm.tool()).unwrap();
         let case = Case::preset("paper-benchmark").unwrap();
         assert!(case.trajectory.check_limits(&arm).is_ok());
-        assert_eq!(case.trajectory.check_limits(&limited).unwrap_err().field, "sinusoid.joint[2]");
+        assert_eq!(
+            case.trajectory.check_limits(&limited).unwrap_err().field,
+            "sinusoid.joint[2]"
+        );
     }
 }

@@ -63,7 +63,10 @@ fn rnea_at_rest_is_gravity_and_splits_into_m_qdd_plus_c_plus_g() {
         m.mul_vec(&qdd, &mut mq);
         for i in 0..4 {
             let split = mq[i] + c[i] + g[i];
-            assert!((tau[i] - split).abs() < 1e-10 * (1.0 + tau[i].abs()), "joint {i}");
+            assert!(
+                (tau[i] - split).abs() < 1e-10 * (1.0 + tau[i].abs()),
+                "joint {i}"
+            );
         }
     }
 }
@@ -114,7 +117,10 @@ fn mdot_minus_two_c_is_skew_along_qd() {
             }
             quad -= 2.0 * qd[i] * c[i];
         }
-        assert!(quad.abs() < 1e-6 * (1.0 + scale), "q̇ᵀ(Ṁ−2C)q̇ = {quad} at {q:?}");
+        assert!(
+            quad.abs() < 1e-6 * (1.0 + scale),
+            "q̇ᵀ(Ṁ−2C)q̇ = {quad} at {q:?}"
+        );
     }
 }
 
@@ -130,7 +136,12 @@ fn forward_dynamics_inverts_rnea() {
         let mut back = [0.0; 4];
         dynamics::rnea(&arm, &mut ws, &q, &qd, &qdd, &mut back);
         for i in 0..4 {
-            assert!((back[i] - tau[i]).abs() < 1e-9, "joint {i}: {} vs {}", back[i], tau[i]);
+            assert!(
+                (back[i] - tau[i]).abs() < 1e-9,
+                "joint {i}: {} vs {}",
+                back[i],
+                tau[i]
+            );
         }
     }
 }
@@ -140,7 +151,10 @@ fn terminal_point_at_zero_is_0754_0_0() {
     let arm = ArmModel::paper_arm();
     let mut ws = Workspace::new(&arm);
     let tip = kinematics::terminal_point(&arm, &mut ws, &[0.0; 4]);
-    assert!((tip - Vector3::new(0.754, 0.0, 0.0)).norm() < 1e-12, "{tip}");
+    assert!(
+        (tip - Vector3::new(0.754, 0.0, 0.0)).norm() < 1e-12,
+        "{tip}"
+    );
 }
 
 #[test]
@@ -199,7 +213,10 @@ fn matches_pinocchio_golden_values() {
     let arm = ArmModel::paper_arm();
     let mut ws = Workspace::new(&arm);
     let close = |a: f64, b: f64, what: &str| {
-        assert!((a - b).abs() < 1e-10 * (1.0 + b.abs()), "{what}: torqued {a} vs pinocchio {b}");
+        assert!(
+            (a - b).abs() < 1e-10 * (1.0 + b.abs()),
+            "{what}: torqued {a} vs pinocchio {b}"
+        );
     };
     for c in &golden.cases {
         let m = mass(&arm, &mut ws, &c.q);

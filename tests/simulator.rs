@@ -21,8 +21,13 @@ fn frictionless() -> ArmModel {
 
 #[test]
 fn energy_is_conserved_without_friction_or_torque() {
-    let mut plant =
-        Plant::new(frictionless(), PlantConfig::default(), &[0.3, -0.8, 0.5, 1.0], &[0.5, 0.0, -1.0, 0.3]).unwrap();
+    let mut plant = Plant::new(
+        frictionless(),
+        PlantConfig::default(),
+        &[0.3, -0.8, 0.5, 1.0],
+        &[0.5, 0.0, -1.0, 0.3],
+    )
+    .unwrap();
     let e0 = plant.energy_j();
     let mut worst: f64 = 0.0;
     let mut ke_scale: f64 = e0.abs();
@@ -37,13 +42,22 @@ fn energy_is_conserved_without_friction_or_torque() {
     assert!((plant.t_s() - 10.0).abs() < 1e-9);
     // The arm swings through large motions: the relative drift is against |E0|.
     let rel = worst / e0.abs();
-    assert!(rel < 1e-6, "relative energy drift {rel:e} over 10 s (E0 = {e0} J, scale {ke_scale})");
+    assert!(
+        rel < 1e-6,
+        "relative energy drift {rel:e} over 10 s (E0 = {e0} J, scale {ke_scale})"
+    );
 }
 
 #[test]
 fn viscous_friction_only_removes_energy() {
     let arm = ArmModel::paper_arm();
-    let mut plant = Plant::new(arm, PlantConfig::default(), &[0.3, -0.8, 0.5, 1.0], &[0.0; 4]).unwrap();
+    let mut plant = Plant::new(
+        arm,
+        PlantConfig::default(),
+        &[0.3, -0.8, 0.5, 1.0],
+        &[0.0; 4],
+    )
+    .unwrap();
     let mut last = plant.energy_j();
     for _ in 0..200 {
         for _ in 0..10 {
@@ -59,7 +73,8 @@ fn viscous_friction_only_removes_energy() {
 fn the_same_inputs_give_bit_identical_outputs() {
     let run = || {
         let arm = ArmModel::paper_arm();
-        let mut plant = Plant::new(arm.clone(), PlantConfig::default(), &[0.0; 4], &[0.0; 4]).unwrap();
+        let mut plant =
+            Plant::new(arm.clone(), PlantConfig::default(), &[0.0; 4], &[0.0; 4]).unwrap();
         let mut sensor = Sensor::new(SensorModel::by_name("hall").unwrap(), 4, 1e-3, &[0.0; 4]);
         let dist = Disturbance::Sine {
             amplitude_nm: [0.3; 7],
@@ -74,7 +89,9 @@ fn the_same_inputs_give_bit_identical_outputs() {
             let mut g = [0.0; 4];
             dynamics::gravity(&arm, &mut ws, &qm[..4], &mut g);
             let t = k as f64 * 1e-3;
-            let tau: Vec<f64> = (0..4).map(|i| g[i] + 20.0 * ((t).sin() * 0.3 - qm[i]) - 2.0 * qdm[i]).collect();
+            let tau: Vec<f64> = (0..4)
+                .map(|i| g[i] + 20.0 * ((t).sin() * 0.3 - qm[i]) - 2.0 * qdm[i])
+                .collect();
             plant.step(&tau, &dist).unwrap();
             trace.extend_from_slice(plant.q());
             trace.extend_from_slice(&qdm[..4]);
@@ -99,13 +116,23 @@ fn coulomb_friction_holds_a_joint_against_a_small_torque_without_chatter() {
     for _ in 0..2000 {
         let mut g = [0.0; 4];
         dynamics::gravity(&arm, &mut ws, plant.q(), &mut g);
-        let tau: Vec<f64> = (0..4).map(|i| g[i] + 0.5 * arm.joints()[i].friction.coulomb_nm).collect();
+        let tau: Vec<f64> = (0..4)
+            .map(|i| g[i] + 0.5 * arm.joints()[i].friction.coulomb_nm)
+            .collect();
         plant.step(&tau, &Disturbance::None).unwrap();
         max_speed = max_speed.max(plant.qd().iter().fold(0.0, |m, v| m.max(v.abs())));
     }
     // Creep bound: v_s·atanh(0.5) = 5.5 mrad/s, plus coupling transients.
-    assert!(max_speed < 0.02, "joint speed {max_speed} rad/s under a sub-Coulomb torque");
-    let moved = plant.q().iter().zip(&q0).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    assert!(
+        max_speed < 0.02,
+        "joint speed {max_speed} rad/s under a sub-Coulomb torque"
+    );
+    let moved = plant
+        .q()
+        .iter()
+        .zip(&q0)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
     assert!(moved < 0.02, "moved {moved} rad in 2 s");
 }
 

@@ -85,7 +85,12 @@ pub struct Plant {
 }
 
 impl Plant {
-    pub fn new(model: ArmModel, cfg: PlantConfig, q0: &[f64], qd0: &[f64]) -> Result<Self, SimError> {
+    pub fn new(
+        model: ArmModel,
+        cfg: PlantConfig,
+        q0: &[f64],
+        qd0: &[f64],
+    ) -> Result<Self, SimError> {
         let n = model.dof();
         if !(cfg.control_period_s.is_finite() && cfg.control_period_s > 0.0) {
             return Err(config_err(
@@ -98,11 +103,17 @@ impl Plant {
         }
         let vs = cfg.coulomb_smoothing_rad_s;
         if !(vs.is_finite() && vs > 0.0) {
-            return Err(config_err("coulomb_smoothing_rad_s", format!("must be > 0, got {vs}")));
+            return Err(config_err(
+                "coulomb_smoothing_rad_s",
+                format!("must be > 0, got {vs}"),
+            ));
         }
         for (name, v) in [("q0", q0), ("qd0", qd0)] {
             if v.len() != n {
-                return Err(config_err(name, format!("expected {n} joints, got {}", v.len())));
+                return Err(config_err(
+                    name,
+                    format!("expected {n} joints, got {}", v.len()),
+                ));
             }
             if let Some(j) = v.iter().position(|x| !x.is_finite()) {
                 return Err(config_err(&format!("{name}[{j}]"), "must be finite".into()));
@@ -113,7 +124,11 @@ impl Plant {
         // fastest rate is λ_max(M⁻¹·diag(fc))/v_s. Take its largest value over q0 and 512 fixed
         // pseudo-random configurations (setup cost only) and require h·rate ≤ 2 (RK4: 2.78).
         let h = cfg.control_period_s / f64::from(cfg.substeps);
-        let fc: Vec<f64> = model.joints().iter().map(|j| j.friction.coulomb_nm).collect();
+        let fc: Vec<f64> = model
+            .joints()
+            .iter()
+            .map(|j| j.friction.coulomb_nm)
+            .collect();
         let mut rate = coulomb_rate(dynamics::crba(&model, &mut ws, q0), &fc);
         let mut seed: u64 = 0x9E37_79B9_7F4A_7C15;
         let mut qs = [0.0; MAX_JOINTS];
@@ -184,17 +199,31 @@ impl Plant {
         dist.torque_nm(t, &mut net[..n]);
         let vs = self.cfg.coulomb_smoothing_rad_s;
         for (i, j) in self.model.joints().iter().enumerate() {
-            let f = j.friction.coulomb_nm * (qd[i] / vs).tanh() + j.friction.viscous_nm_s_per_rad * qd[i];
+            let f = j.friction.coulomb_nm * (qd[i] / vs).tanh()
+                + j.friction.viscous_nm_s_per_rad * qd[i];
             net[i] += tau[i] - f;
         }
-        dynamics::forward_dynamics(&self.model, &mut self.ws, &q[..n], &qd[..n], &net[..n], &mut qdd[..n])
-            .map_err(|source| SimError::Singular { t_s: t, source })
+        dynamics::forward_dynamics(
+            &self.model,
+            &mut self.ws,
+            &q[..n],
+            &qd[..n],
+            &net[..n],
+            &mut qdd[..n],
+        )
+        .map_err(|source| SimError::Singular { t_s: t, source })
     }
 
     /// Advances one control period holding `tau_nm`; the disturbance is evaluated at every RK4
     /// stage.
     pub fn step(&mut self, tau_nm: &[f64], dist: &Disturbance) -> Result<(), SimError> {
-        assert_eq!(tau_nm.len(), self.n, "tau has {} entries, the plant {} joints", tau_nm.len(), self.n);
+        assert_eq!(
+            tau_nm.len(),
+            self.n,
+            "tau has {} entries, the plant {} joints",
+            tau_nm.len(),
+            self.n
+        );
         let sub = self.cfg.substeps;
         let h = self.cfg.control_period_s / f64::from(sub);
         let t0 = self.steps as f64 * self.cfg.control_period_s;
@@ -202,7 +231,12 @@ impl Plant {
         for s in 0..sub {
             let t = t0 + f64::from(s) * h;
             let (q, qd) = (self.q, self.qd);
-            let (mut a1, mut a2, mut a3, mut a4) = ([0.0; MAX_JOINTS], [0.0; MAX_JOINTS], [0.0; MAX_JOINTS], [0.0; MAX_JOINTS]);
+            let (mut a1, mut a2, mut a3, mut a4) = (
+                [0.0; MAX_JOINTS],
+                [0.0; MAX_JOINTS],
+                [0.0; MAX_JOINTS],
+                [0.0; MAX_JOINTS],
+            );
             let (mut q2, mut qd2, mut q3, mut qd3, mut q4, mut qd4) = (q, qd, q, qd, q, qd);
             self.accel(&q, &qd, t, tau_nm, dist, &mut a1)?;
             for i in 0..n {
@@ -227,7 +261,11 @@ impl Plant {
         }
         self.steps += 1;
         self.t_s = self.steps as f64 * self.cfg.control_period_s;
-        if self.q[..n].iter().chain(&self.qd[..n]).any(|v| !v.is_finite()) {
+        if self.q[..n]
+            .iter()
+            .chain(&self.qd[..n])
+            .any(|v| !v.is_finite())
+        {
             return Err(SimError::NonFinite { t_s: self.t_s });
         }
         Ok(())

@@ -71,7 +71,9 @@ impl Sensor {
             SensorModel::Hall(c) => c,
             SensorModel::Ideal => HallConfig::default(),
         };
-        let mut diff = [LevantDifferentiator::new(cfg.lipschitz_rad_s3, period_s, cfg.substeps, 0.0); MAX_JOINTS];
+        let mut diff =
+            [LevantDifferentiator::new(cfg.lipschitz_rad_s3, period_s, cfg.substeps, 0.0);
+                MAX_JOINTS];
         for (d, q) in diff.iter_mut().zip(q0) {
             d.reset(quantise(&model, *q));
         }
@@ -83,7 +85,13 @@ impl Sensor {
     }
 
     /// Measures the true state: writes the measured q and q̇.
-    pub fn measure(&mut self, q: &[f64], qd: &[f64], q_meas: &mut JointArray, qd_meas: &mut JointArray) {
+    pub fn measure(
+        &mut self,
+        q: &[f64],
+        qd: &[f64],
+        q_meas: &mut JointArray,
+        qd_meas: &mut JointArray,
+    ) {
         for i in 0..self.n {
             match self.model {
                 SensorModel::Ideal => {

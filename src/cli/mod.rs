@@ -1,0 +1,68 @@
+//! Command-line front end: parses arguments, loads inputs, calls the library, prints results.
+//! Errors get their context here, once, and are printed by [`run`].
+
+mod model_cmd;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "torqued",
+    version,
+    about = "DFONTSM-STA sliding-mode control of a robot arm, as a service"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Evaluate the arm model at a state: mass matrix, c, g, friction, terminal point, rnea torque.
+    Model(model_cmd::ModelArgs),
+}
+
+/// Parses the command line and runs it; prints any error with its causes.
+pub fn run() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Model(args) => model_cmd::run(&args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("torqued: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Where a command gets its arm model from.
+#[derive(clap::Args, Debug)]
+#[group(multiple = false)]
+pub struct ModelSource {
+    /// A built-in model (paper-arm).
+    #[arg(long, default_value = "paper-arm")]
+    pub preset: String,
+    /// A model file (TOML, see examples/paper-arm.toml); overrides --preset.
+    #[arg(long, value_name = "FILE")]
+    pub model: Option<std::path::PathBuf>,
+}
+
+impl ModelSource {
+    pub fn load(&self) -> anyhow::Result<torqued::model::ArmModel> {
+        use anyhow::Context;
+        match &self.model {
+            Some(path) => Ok(torqued::model_file::load(path)?),
+            None => torqued::model::ArmModel::preset(&self.preset).with_context(|| {
+                format!(
+                    "--preset: unknown model '{}' (built in: {})",
+                    self.preset,
+                    torqued::model::ArmModel::PRESETS.join(", ")
+                )
+            }),
+        }
+    }
+}

@@ -1,0 +1,111 @@
+//! Proves that the per-step paths allocate nothing: a counting global allocator wraps the system
+//! one, and each path runs between two readings of the counter. (Its own test binary, so no other
+//! test's allocations interfere; the one test runs its checks in sequence.)
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+struct Counting;
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocations_in(f: impl FnOnce()) -> usize {
+    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    f();
+    ALLOCATIONS.load(Ordering::SeqCst) - before
+}
+
+use torqued::dynamics::{self, Workspace};
+use torqued::kinematics;
+use torqued::model::{ArmModel, MAX_JOINTS};
+use torqued::sim::{Disturbance, Plant, PlantConfig, Sensor, SensorModel};
+use torqued::trajectory::{Case, RefSample, Trajectory, Waypoint, Waypoints};
+
+#[test]
+fn per_step_paths_do_not_allocate() {
+    let arm = ArmModel::paper_arm();
+    let mut ws = Workspace::new(&arm);
+    let (q, qd, qdd) = (
+        [0.1, 0.2, -0.3, 0.4],
+        [1.0, -1.0, 0.5, 0.2],
+        [0.3, 0.1, -0.2, 1.0],
+    );
+    let mut out = [0.0; 4];
+    let mut jac = [[0.0; MAX_JOINTS]; 3];
+    let n = allocations_in(|| {
+        dynamics::rnea(&arm, &mut ws, &q, &qd, &qdd, &mut out);
+        dynamics::gravity(&arm, &mut ws, &q, &mut out);
+        dynamics::bias(&arm, &mut ws, &q, &qd, &mut out);
+        dynamics::nonlinear_effects(&arm, &mut ws, &q, &qd, &mut out);
+        let _ = dynamics::crba(&arm, &mut ws, &q);
+        dynamics::forward_dynamics(&arm, &mut ws, &q, &qd, &qdd, &mut out).unwrap();
+        dynamics::friction_torque(&arm, &qd, &mut out);
+        let _ = kinematics::terminal_point(&arm, &mut ws, &q);
+        let _ = kinematics::terminal_jacobian(&arm, &mut ws, &q, &mut jac);
+    });
+    assert_eq!(n, 0, "dynamics and kinematics allocated {n} times");
+
+    let case = Case::preset("paper-benchmark").unwrap();
+    let wps = Trajectory::Waypoints(
+        Waypoints::new(&[
+            Waypoint {
+                t_s: 0.0,
+                q_rad: vec![0.0; 4],
+                qd_rad_s: None,
+                qdd_rad_s2: None,
+            },
+            Waypoint {
+                t_s: 1.0,
+                q_rad: vec![1.0; 4],
+                qd_rad_s: None,
+                qdd_rad_s2: None,
+            },
+            Waypoint {
+                t_s: 2.0,
+                q_rad: vec![0.0; 4],
+                qd_rad_s: None,
+                qdd_rad_s2: None,
+            },
+        ])
+        .unwrap(),
+    );
+    let mut r = RefSample::default();
+    let n = allocations_in(|| {
+        for k in 0..100 {
+            case.trajectory.sample(k as f64 * 0.03, &mut r);
+            wps.sample(k as f64 * 0.03, &mut r);
+        }
+    });
+    assert_eq!(n, 0, "trajectory sampling allocated {n} times");
+
+    let mut plant = Plant::new(arm.clone(), PlantConfig::default(), &[0.0; 4], &[0.0; 4]).unwrap();
+    let mut sensor = Sensor::new(SensorModel::by_name("hall").unwrap(), 4, 1e-3, &[0.0; 4]);
+    let dist = Disturbance::Sine {
+        amplitude_nm: [0.1; 7],
+        frequency_hz: 1.0,
+    };
+    let (mut qm, mut qdm) = ([0.0; 7], [0.0; 7]);
+    let n = allocations_in(|| {
+        for _ in 0..100 {
+            sensor.measure(plant.q(), plant.qd(), &mut qm, &mut qdm);
+            plant.step(&[0.5, 20.0, 0.0, 0.0], &dist).unwrap();
+        }
+    });
+    assert_eq!(n, 0, "the simulator step allocated {n} times");
+}
