@@ -12,9 +12,9 @@
 //! let mut v = 0.0;
 //! for k in 1..=3000 {
 //!     let t = k as f64 * 1e-3;
-//!     v = d.update((2.0 * t).sin());
+//!     v = d.update(t.sin()); // the third derivative is bounded by 1 < L
 //! }
-//! assert!((v - 2.0 * (2.0 * 3.0_f64).cos()).abs() < 1e-2);
+//! assert!((v - 3.0_f64.cos()).abs() < 1e-2);
 //! ```
 
 /// One channel of the differentiator.
