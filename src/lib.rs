@@ -10,6 +10,7 @@
 
 pub mod differentiator;
 pub mod dynamics;
+pub mod fractional;
 pub mod kinematics;
 pub mod linalg;
 pub mod model;
