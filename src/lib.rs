@@ -8,13 +8,16 @@
 // Index loops mirror the equations (M_ij, q_i) and read better than zipped iterators here.
 #![allow(clippy::needless_range_loop)]
 
+pub mod closed_loop;
 pub mod control;
 pub mod differentiator;
 pub mod dynamics;
 pub mod fractional;
 pub mod kinematics;
 pub mod linalg;
+pub mod metrics;
 pub mod model;
 pub mod model_file;
+pub mod reproduce;
 pub mod sim;
 pub mod trajectory;

@@ -2,6 +2,8 @@
 //! Errors get their context here, once, and are printed by [`run`].
 
 mod model_cmd;
+mod plots;
+mod reproduce_cmd;
 
 use std::process::ExitCode;
 
@@ -22,6 +24,8 @@ struct Cli {
 enum Command {
     /// Evaluate the arm model at a state: mass matrix, c, g, friction, terminal point, rnea torque.
     Model(model_cmd::ModelArgs),
+    /// Run the paper's comparison (DFONTSM-STA, FONTSM-STA, FONTSM) on the simulated arm.
+    Reproduce(reproduce_cmd::ReproduceArgs),
 }
 
 /// Parses the command line and runs it; prints any error with its causes.
@@ -29,6 +33,7 @@ pub fn run() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Model(args) => model_cmd::run(&args),
+        Command::Reproduce(args) => reproduce_cmd::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
