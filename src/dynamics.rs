@@ -1,6 +1,7 @@
 //! Rigid-body dynamics of a modified-D-H arm, named as robotics engineers know the algorithms:
 //! [`rnea`] (inverse dynamics), [`crba`] (mass matrix), [`bias`] (c(q, q̇) = C(q, q̇)·q̇),
-//! [`gravity`] (g(q)), [`nonlinear_effects`] (c + g), [`forward_dynamics`] (CRBA + Cholesky) and
+//! [`gravity`] (g(q)), [`nonlinear_effects`] (c + g), [`mass_and_nonlinear_effects`] (both in one
+//! pass), [`forward_dynamics`] (CRBA + Cholesky) and
 //! [`friction_torque`] (eq. 2).
 //!
 //! The equation of motion is eq. (1) of the paper: `M(q)·q̈ + c(q, q̇) + g(q) + f(q̇) = τ`.
@@ -387,6 +388,25 @@ fn crba_current(model: &ArmModel, ws: &mut Workspace) {
             ws.mass.set(j, i, nm.z);
         }
     }
+}
+
+/// M(q) (left in `ws.mass` and returned) and c(q, q̇) + g(q) in `nle`, sharing one evaluation of
+/// the joint rotations: what a computed-torque controller needs each step.
+pub fn mass_and_nonlinear_effects<'w>(
+    model: &ArmModel,
+    ws: &'w mut Workspace,
+    q: &[f64],
+    qd: &[f64],
+    nle: &mut [f64],
+) -> &'w JointMatrix {
+    check_len(ws, "qd", qd);
+    check_len(ws, "nle", nle);
+    let zero = [0.0; MAX_JOINTS];
+    let n = ws.n;
+    ws.update_joint_rotations(model, q);
+    rnea_with_gravity(model, ws, qd, &zero[..n], model.gravity_m_s2(), nle);
+    crba_current(model, ws);
+    &ws.mass
 }
 
 /// Friction torque of eq. (2), f = fc·sign(q̇) + fv·q̇, with the exact sign function.

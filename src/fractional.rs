@@ -31,7 +31,7 @@
 //!     out = op.push(1.0);
 //! }
 //! assert!((out.d_lambda - 0.10511).abs() < 1e-3);              // t^−0.9 / Γ(0.1)
-//! assert!((out.d_lambda_minus_1 - 0.9516).abs() < 1e-3);       // t^0.1 / Γ(1.1)
+//! assert!((out.d_lambda_minus_1 - 1.0511).abs() < 1e-3);       // t^0.1 / Γ(1.1)
 //! ```
 
 use std::f64::consts::PI;
@@ -43,7 +43,16 @@ pub const WINDOW: usize = 16;
 /// Exponential terms for the older part of the kernel (including the pole at s = 0).
 pub const POLES: usize = 91;
 
+/// Storage for the poles, padded to a multiple of [`LANES`] with zero coefficients.
+const POLE_SLOTS: usize = 96;
+/// Independent partial sums: a single running sum would be one chain of dependent additions.
+const LANES: usize = 8;
+
 const LOG_S_STEP: f64 = 0.45;
+/// Pole states smaller than this are set to zero every FLUSH_EVERY steps (see
+/// [`FractionalIntegral::push`]).
+const FLUSH_BELOW: f64 = 1e-150;
+const FLUSH_EVERY: u64 = 64;
 const S_MIN: f64 = 1e-17;
 
 /// A fractional operator could not be set up.
@@ -106,9 +115,9 @@ pub struct FractionalIntegral {
     weights_rev: [f64; WINDOW],
     /// Each sample is written twice (at i and i + W) so the newest W are always contiguous.
     buffer: [f64; 2 * WINDOW],
-    coef: [f64; POLES],
-    decay: [f64; POLES],
-    state: [f64; POLES],
+    coef: [f64; POLE_SLOTS],
+    decay: [f64; POLE_SLOTS],
+    state: [f64; POLE_SLOTS],
     n: u64,
 }
 
@@ -127,8 +136,9 @@ impl FractionalIntegral {
         }
         let s = pole_rates();
         let c = pole_coefficients(order, &s);
-        let mut coef = [0.0; POLES];
-        let mut decay = [0.0; POLES];
+        // Slots past POLES keep coefficient and decay 0: they contribute nothing.
+        let mut coef = [0.0; POLE_SLOTS];
+        let mut decay = [0.0; POLE_SLOTS];
         for k in 0..POLES {
             // The tail starts at j = W: fold e^(−s_k W) into the coefficient.
             coef[k] = c[k] * (-s[k] * WINDOW as f64).exp();
@@ -142,7 +152,7 @@ impl FractionalIntegral {
             buffer: [0.0; 2 * WINDOW],
             coef,
             decay,
-            state: [0.0; POLES],
+            state: [0.0; POLE_SLOTS],
             n: 0,
         })
     }
@@ -164,7 +174,7 @@ impl FractionalIntegral {
     /// Forgets all history: the next sample is at the time origin.
     pub fn reset(&mut self) {
         self.buffer = [0.0; 2 * WINDOW];
-        self.state = [0.0; POLES];
+        self.state = [0.0; POLE_SLOTS];
         self.n = 0;
     }
 
@@ -175,21 +185,46 @@ impl FractionalIntegral {
         if self.n >= WINDOW as u64 {
             // f_{n−W} leaves the window and enters every pole's state.
             let leaving = self.buffer[idx];
-            for k in 0..POLES {
-                let y = self.decay[k] * self.state[k] + leaving;
-                self.state[k] = y;
-                tail += self.coef[k] * y;
+            let mut acc = [0.0; LANES];
+            let lanes = self
+                .state
+                .chunks_exact_mut(LANES)
+                .zip(self.decay.chunks_exact(LANES))
+                .zip(self.coef.chunks_exact(LANES));
+            for ((state, decay), coef) in lanes {
+                for l in 0..LANES {
+                    let y = decay[l] * state[l] + leaving;
+                    state[l] = y;
+                    acc[l] += coef[l] * y;
+                }
+            }
+            tail = acc.iter().sum();
+        }
+        if self.n % FLUSH_EVERY == 0 {
+            // With a zero input the fast poles decay geometrically towards subnormal numbers,
+            // which are ~100× slower to compute with. A state below FLUSH_BELOW contributes
+            // nothing measurable; one above it can fall by at most e^(−s_max·FLUSH_EVERY) ≈ 1e-70
+            // before the next sweep, so no state ever becomes subnormal.
+            for y in &mut self.state {
+                if y.abs() < FLUSH_BELOW {
+                    *y = 0.0;
+                }
             }
         }
         self.buffer[idx] = f;
         self.buffer[idx + WINDOW] = f;
         // buffer[idx + 1 + i] = f_{n−(W−1−i)}: pairs with w_{W−1−i}.
         let recent = &self.buffer[idx + 1..idx + 1 + WINDOW];
-        let head: f64 = recent
-            .iter()
-            .zip(&self.weights_rev)
-            .map(|(x, w)| x * w)
-            .sum();
+        let mut acc = [0.0; LANES];
+        for (x, w) in recent
+            .chunks_exact(LANES)
+            .zip(self.weights_rev.chunks_exact(LANES))
+        {
+            for l in 0..LANES {
+                acc[l] += x[l] * w[l];
+            }
+        }
+        let head: f64 = acc.iter().sum();
         self.n += 1;
         self.scale * (head + tail)
     }

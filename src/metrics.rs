@@ -168,9 +168,9 @@ mod tests {
         let m = compute(&recording(&e, &tau), &cfg);
         // Last excursion above 0.01 at k = 3, so converged from t = 0.04.
         assert!((m.convergence_s[0].unwrap() - 0.04).abs() < 1e-12);
-        // |τ(t) − τ(t − 20 ms)|: max is |3 − 0| at k = 2; after 30 ms: |2 − 3| = 1.
+        // |τ(t) − τ(t − 20 ms)|: max is |3 − 0| at k = 2; from t = 30 ms on: |τ3 − τ1| = 2.
         assert_eq!(m.chattering_nm[0], 3.0);
-        assert_eq!(m.chattering_after_1s_nm[0], 1.0);
+        assert_eq!(m.chattering_after_1s_nm[0], 2.0);
         assert_eq!(m.max_abs_torque_nm[0], 3.0);
         assert!(
             (m.torque_squared_integral_nm2_s[0] - (1.0 + 9.0 + 9.0 + 4.0 * 3.0) * 0.01).abs()

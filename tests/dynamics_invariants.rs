@@ -125,6 +125,21 @@ fn mdot_minus_two_c_is_skew_along_qd() {
 }
 
 #[test]
+fn mass_and_nonlinear_effects_agree_with_the_separate_algorithms() {
+    let arm = ArmModel::paper_arm();
+    let mut ws = Workspace::new(&arm);
+    let mut rng = Rng(17);
+    for _ in 0..50 {
+        let (q, qd) = (rng.vec4(3.0), rng.vec4(3.0));
+        let (mut nle, mut nle_sep) = ([0.0; 4], [0.0; 4]);
+        let both = *dynamics::mass_and_nonlinear_effects(&arm, &mut ws, &q, &qd, &mut nle);
+        dynamics::nonlinear_effects(&arm, &mut ws, &q, &qd, &mut nle_sep);
+        assert_eq!(nle, nle_sep);
+        assert_eq!(both, mass(&arm, &mut ws, &q));
+    }
+}
+
+#[test]
 fn forward_dynamics_inverts_rnea() {
     let arm = ArmModel::paper_arm();
     let mut ws = Workspace::new(&arm);

@@ -1,23 +1,32 @@
 //! Proves that the per-step paths allocate nothing: a counting global allocator wraps the system
-//! one, and each path runs between two readings of the counter. (Its own test binary, so no other
-//! test's allocations interfere; the one test runs its checks in sequence.)
+//! one, and each path runs between two readings of the counter. The count is per thread, so tests
+//! running in parallel do not see each other's allocations.
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::cell::Cell;
 
 struct Counting;
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+thread_local! {
+    // Const-initialised: reading it never allocates.
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
+
+fn count_one() {
+    // try_with: the slot may be gone while a thread is being torn down.
+    let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        count_one();
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        count_one();
         unsafe { System.realloc(ptr, layout, new_size) }
     }
 }
@@ -26,9 +35,9 @@ unsafe impl GlobalAlloc for Counting {
 static GLOBAL: Counting = Counting;
 
 fn allocations_in(f: impl FnOnce()) -> usize {
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    let before = ALLOCATIONS.with(Cell::get);
     f();
-    ALLOCATIONS.load(Ordering::SeqCst) - before
+    ALLOCATIONS.with(Cell::get) - before
 }
 
 use torqued::dynamics::{self, Workspace};
@@ -36,6 +45,14 @@ use torqued::kinematics;
 use torqued::model::{ArmModel, MAX_JOINTS};
 use torqued::sim::{Disturbance, Plant, PlantConfig, Sensor, SensorModel};
 use torqued::trajectory::{Case, RefSample, Trajectory, Waypoint, Waypoints};
+
+#[test]
+fn the_counter_sees_an_allocation() {
+    let n = allocations_in(|| {
+        std::hint::black_box(vec![1u8; 16]);
+    });
+    assert!(n >= 1, "the counting allocator missed a Vec");
+}
 
 #[test]
 fn per_step_paths_do_not_allocate() {
@@ -53,6 +70,7 @@ fn per_step_paths_do_not_allocate() {
         dynamics::gravity(&arm, &mut ws, &q, &mut out);
         dynamics::bias(&arm, &mut ws, &q, &qd, &mut out);
         dynamics::nonlinear_effects(&arm, &mut ws, &q, &qd, &mut out);
+        let _ = dynamics::mass_and_nonlinear_effects(&arm, &mut ws, &q, &qd, &mut out);
         let _ = dynamics::crba(&arm, &mut ws, &q);
         dynamics::forward_dynamics(&arm, &mut ws, &q, &qd, &qdd, &mut out).unwrap();
         dynamics::friction_torque(&arm, &qd, &mut out);
@@ -108,4 +126,27 @@ fn per_step_paths_do_not_allocate() {
         }
     });
     assert_eq!(n, 0, "the simulator step allocated {n} times");
+}
+
+#[test]
+fn a_controller_step_does_not_allocate_even_after_a_long_run() {
+    use torqued::control::{
+        ControlOutput, Controller, ControllerConfig, ControllerGains, ControllerKind,
+    };
+    let arm = ArmModel::paper_arm();
+    let case = Case::preset("paper-benchmark").unwrap();
+    for kind in ControllerKind::ALL {
+        let gains = ControllerGains::preset(kind, "paper-sim").unwrap();
+        let (mut ctl, _) = Controller::new(&arm, ControllerConfig::new(gains, 1e-3)).unwrap();
+        let mut r = RefSample::default();
+        let mut out = ControlOutput::default();
+        let q = [0.1, -0.1, 0.05, 0.2];
+        let n = allocations_in(|| {
+            for k in 0..5_000 {
+                case.trajectory.sample(k as f64 * 1e-3, &mut r);
+                ctl.step(&r, &q, &[0.0; 4], &mut out);
+            }
+        });
+        assert_eq!(n, 0, "{kind:?} allocated {n} times in 5000 steps");
+    }
 }

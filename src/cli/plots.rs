@@ -141,6 +141,9 @@ fn draw(path: &Path, title: &str, rows: usize, cols: usize, panels: &[Panel]) ->
     Ok(path.to_path_buf())
 }
 
+/// A value of run, joint, sample.
+type Pick<'a> = &'a dyn Fn(&Run, usize, usize) -> f64;
+
 /// (t, f(k)) for every sample of a run.
 fn series(run: &Run, f: impl Fn(usize) -> f64) -> Vec<(f64, f64)> {
     let rec = &run.recording;
@@ -152,7 +155,7 @@ fn per_joint(
     y_label: &str,
     what: &str,
     f: impl Fn(&Run, usize, usize) -> f64,
-    reference: Option<&dyn Fn(&Run, usize, usize) -> f64>,
+    reference: Option<Pick>,
 ) -> Vec<Panel> {
     (0..4)
         .map(|i| {

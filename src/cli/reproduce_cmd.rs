@@ -28,7 +28,7 @@ pub struct ReproduceArgs {
     #[arg(long, default_value = "ideal", value_parser = ["ideal", "hall"])]
     sensor: String,
     /// Simulated time, s (default: the case's 10 s).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     duration: Option<f64>,
     /// Write one CSV per controller and PNG plots into this directory.
     #[arg(long, value_name = "DIR")]

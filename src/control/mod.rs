@@ -279,8 +279,8 @@ impl Controller {
             out.s[i] = s;
             out.k_star[i] = k_star;
         }
-        dynamics::nonlinear_effects(&self.model, &mut self.ws, q, qd, &mut nle[..n]);
-        let m = dynamics::crba(&self.model, &mut self.ws, q);
+        let m =
+            dynamics::mass_and_nonlinear_effects(&self.model, &mut self.ws, q, qd, &mut nle[..n]);
         m.mul_vec(&v[..n], &mut out.tau_nm[..n]);
         let uses_integral = self.kind() != ControllerKind::Fontsm;
         for i in 0..n {
