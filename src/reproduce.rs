@@ -1,9 +1,10 @@
 //! The paper's comparison: the three controllers on `paper-arm` in the simulator, their metrics,
 //! the paper's published figures beside them, and which of the paper's claims held.
 //!
-//! The claims (NOTES item 15) are relative: DFONTSM-STA converges fastest on every joint; it has
-//! the lowest terminal RMSE (distance); both super-twisting variants chatter less than FONTSM on
-//! every joint (whole run). Whatever the results, they are reported as computed: nothing is tuned
+//! The claims (NOTES item 15) are relative: DFONTSM-STA converges fastest on every joint (it must
+//! settle on each joint, and no other controller sooner); it has the lowest terminal RMSE
+//! (distance); both super-twisting variants chatter less than FONTSM on every joint (whole run,
+//! as in the paper's tables; the detail also compares after the first second). Whatever the results, they are reported as computed: nothing is tuned
 //! to make a claim hold.
 
 use serde::Serialize;
@@ -162,17 +163,36 @@ pub fn claims(runs: &[Run]) -> Vec<Claim> {
     };
     let conv = |r: &Run, i: usize| r.metrics.convergence_s[i].unwrap_or(f64::INFINITY);
     let n = d.metrics.convergence_s.len();
-    let slower: Vec<String> = (0..n)
-        .filter(|&i| conv(d, i) > conv(s, i).min(conv(f, i)))
+    let never: Vec<String> = (0..n)
+        .filter(|&i| d.metrics.convergence_s[i].is_none())
         .map(|i| format!("joint {}", i + 1))
         .collect();
+    let slower: Vec<String> = (0..n)
+        .filter(|&i| {
+            d.metrics.convergence_s[i].is_some() && conv(d, i) > conv(s, i).min(conv(f, i))
+        })
+        .map(|i| format!("joint {}", i + 1))
+        .collect();
+    let mut why = Vec::new();
+    if !never.is_empty() {
+        why.push(format!(
+            "DFONTSM-STA never settled within the threshold on {}",
+            never.join(", ")
+        ));
+    }
+    if !slower.is_empty() {
+        why.push(format!(
+            "another controller settled sooner on {}",
+            slower.join(", ")
+        ));
+    }
     let fastest = Claim {
         claim: "DFONTSM-STA converges fastest on every joint",
-        held: slower.is_empty(),
-        detail: if slower.is_empty() {
-            "no joint converged later under DFONTSM-STA".into()
+        held: why.is_empty(),
+        detail: if why.is_empty() {
+            "it settled first on every joint".into()
         } else {
-            format!("DFONTSM-STA was not the fastest on {}", slower.join(", "))
+            why.join("; ")
         },
     };
     let dist = |r: &Run| r.metrics.terminal_rmse_mm.distance;
@@ -195,13 +215,31 @@ pub fn claims(runs: &[Run]) -> Vec<Claim> {
                 .map(move |(_, name)| format!("{name} on joint {}", i + 1))
         })
         .collect();
+    let late: Vec<String> = (0..n)
+        .flat_map(|i| {
+            [(d, "DFONTSM-STA"), (s, "FONTSM-STA")]
+                .into_iter()
+                .filter(move |(r, _)| {
+                    r.metrics.chattering_after_1s_nm[i] >= f.metrics.chattering_after_1s_nm[i]
+                })
+                .map(move |(_, name)| format!("{name} on joint {}", i + 1))
+        })
+        .collect();
+    let after = if late.is_empty() {
+        "; also after the first second".to_string()
+    } else {
+        format!(
+            "; after the first second FONTSM chatters less than {}",
+            late.join(", ")
+        )
+    };
     let smoother = Claim {
         claim: "both STA variants chatter less than FONTSM",
         held: louder.is_empty(),
         detail: if louder.is_empty() {
-            "on every joint, whole run".into()
+            format!("on every joint over the whole run{after}")
         } else {
-            format!("not for {}", louder.join(", "))
+            format!("not for {} (whole run){after}", louder.join(", "))
         },
     };
     vec![fastest, lowest, smoother]

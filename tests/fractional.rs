@@ -178,6 +178,7 @@ fn worst_case_bound_over_one_hour_is_below_1e6_for_every_checked_order() {
 #[ignore = "prints the bound table for the README: cargo test --release --test fractional -- --ignored --nocapture"]
 fn print_bound_table() {
     println!("| order μ of the integral (λ = 1 − μ) | bound, integral | bound, derivative |");
+    println!("|---|---|---|");
     for mu in [0.02, 0.1, 0.3, 0.5, 0.7, 0.9, 0.98] {
         let (ei, ed) = error_bound(mu, 1e-3, 3_600_000).unwrap();
         println!("| {mu} (λ = {:.2}) | {ei:.2e} | {ed:.2e} |", 1.0 - mu);
