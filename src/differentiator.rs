@@ -17,6 +17,8 @@
 //! assert!((v - 3.0_f64.cos()).abs() < 1e-2);
 //! ```
 
+use crate::math::sign;
+
 /// One channel of the differentiator.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LevantDifferentiator {
@@ -26,17 +28,6 @@ pub struct LevantDifferentiator {
     z0: f64,
     z1: f64,
     z2: f64,
-}
-
-/// sign(x) with sign(0) = 0 (`f64::signum` gives 1 at +0).
-fn sign(x: f64) -> f64 {
-    if x > 0.0 {
-        1.0
-    } else if x < 0.0 {
-        -1.0
-    } else {
-        0.0
-    }
 }
 
 impl LevantDifferentiator {

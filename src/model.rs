@@ -56,14 +56,7 @@ pub struct Friction {
 impl Friction {
     /// The friction torque of eq. (2) with the exact sign function (sign(0) = 0).
     pub fn torque_nm(&self, qd_rad_s: f64) -> f64 {
-        let sign = if qd_rad_s > 0.0 {
-            1.0
-        } else if qd_rad_s < 0.0 {
-            -1.0
-        } else {
-            0.0
-        };
-        self.coulomb_nm * sign + self.viscous_nm_s_per_rad * qd_rad_s
+        self.coulomb_nm * crate::math::sign(qd_rad_s) + self.viscous_nm_s_per_rad * qd_rad_s
     }
 }
 

@@ -150,3 +150,53 @@ fn a_controller_step_does_not_allocate_even_after_a_long_run() {
         assert_eq!(n, 0, "{kind:?} allocated {n} times in 5000 steps");
     }
 }
+
+#[test]
+fn a_session_step_does_not_allocate_through_a_splice_and_a_gap() {
+    use torqued::control::{ControllerConfig, ControllerGains, ControllerKind};
+    use torqued::session::{
+        Command, Session, SessionConfig, StateSample, UpdateMode, VelocitySource,
+    };
+    let gains = ControllerGains::preset(ControllerKind::DfontsmSta, "paper-sim").unwrap();
+    let mut cfg = SessionConfig::new(
+        ArmModel::paper_arm(),
+        ControllerConfig::new(gains, 1e-3),
+        VelocitySource::Estimate,
+    );
+    cfg.trajectory = Some(Case::preset("paper-benchmark").unwrap().trajectory);
+    let (mut session, _) = Session::new(cfg).unwrap();
+    // The update itself may allocate (it builds the splice); the samples after it must not.
+    let next = Trajectory::min_jerk(&[0.1; 4], &[-0.1; 4], 0.0, 2.0).unwrap();
+    session
+        .update_trajectory(
+            next,
+            UpdateMode::Splice {
+                at_s: 0.2,
+                blend_s: 0.1,
+            },
+        )
+        .unwrap();
+    let mut cmd = Command::default();
+    let n = allocations_in(|| {
+        for k in 0..1000u64 {
+            // Every 100th sample is missing: a gap of one period held over.
+            if k % 100 == 99 {
+                continue;
+            }
+            let t = k as f64 * 1e-3;
+            let q = [0.05 * t, 0.0, -0.02 * t, 0.01];
+            session
+                .step(
+                    &StateSample {
+                        seq: k,
+                        t_s: t,
+                        q_rad: &q,
+                        qd_rad_s: &[],
+                    },
+                    &mut cmd,
+                )
+                .unwrap();
+        }
+    });
+    assert_eq!(n, 0, "a session step allocated {n} times");
+}

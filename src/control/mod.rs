@@ -49,6 +49,7 @@ use thiserror::Error;
 use crate::dynamics::{self, Workspace};
 use crate::fractional::{FractionalDerivative, FractionalError};
 use crate::linalg::JointArray;
+use crate::math::{sig, sign};
 use crate::model::{ArmModel, MAX_JOINTS};
 use crate::trajectory::RefSample;
 
@@ -121,6 +122,10 @@ struct JointState {
     frac: FractionalDerivative,
     /// ∫₀^t sgn(s) dt.
     sgn_integral_s: f64,
+    /// The last step's fractional input sig(e)^α and the integral's last increment, held over
+    /// missed periods by [`Controller::hold`].
+    last_x: f64,
+    last_increment: f64,
 }
 
 /// A running controller: gains, nominal model, and per-joint memory.
@@ -133,21 +138,6 @@ pub struct Controller {
     joints: Vec<JointState>,
     limits: JointArray,
     steps: u64,
-}
-
-fn sign(x: f64) -> f64 {
-    if x > 0.0 {
-        1.0
-    } else if x < 0.0 {
-        -1.0
-    } else {
-        0.0
-    }
-}
-
-/// |x|^p·sgn(x).
-fn sig(x: f64, p: f64) -> f64 {
-    x.abs().powf(p) * sign(x)
 }
 
 impl Controller {
@@ -190,6 +180,8 @@ impl Controller {
                 Ok(JointState {
                     frac: FractionalDerivative::new(l, cfg.period_s)?,
                     sgn_integral_s: 0.0,
+                    last_x: 0.0,
+                    last_increment: 0.0,
                 })
             })
             .collect::<Result<Vec<_>, FractionalError>>()?;
@@ -227,8 +219,28 @@ impl Controller {
         for j in &mut self.joints {
             j.frac.reset();
             j.sgn_integral_s = 0.0;
+            j.last_x = 0.0;
+            j.last_increment = 0.0;
         }
         self.steps = 0;
+    }
+
+    /// Carries the memory over `periods` control periods for which no measurement came: the
+    /// fractional operators receive the last input again (a zero-order hold of sig(e)^α, so their
+    /// uniform time grid stays true) and the super-twisting integral takes the last increment
+    /// again. Costs `periods` fractional pushes per joint; no torque is computed. Does nothing
+    /// before the first step.
+    pub fn hold(&mut self, periods: u32) {
+        if self.steps == 0 {
+            return;
+        }
+        for j in &mut self.joints {
+            for _ in 0..periods {
+                j.frac.push(j.last_x);
+                j.sgn_integral_s += j.last_increment;
+            }
+        }
+        self.steps += u64::from(periods);
     }
 
     /// One control period: the reference and the measured q, q̇ (length `dof()`) in, the torque
@@ -261,7 +273,9 @@ impl Controller {
                     (g.alpha, k_star, dk)
                 }
             };
-            let frac = js.frac.push(sig(e, alpha));
+            let x = sig(e, alpha);
+            js.last_x = x;
+            let frac = js.frac.push(x);
             let s = ed + k_star * frac.d_lambda_minus_1;
             let reaching = match &self.cfg.gains {
                 ControllerGains::Fontsm(g) => g[i].k2 * sig(s, g[i].b) + g[i].k1 * s,
@@ -291,9 +305,13 @@ impl Controller {
             out.clipped[i] = clipped;
             // Explicit Euler: the integral used above covers [0, t); add this step's h·sgn(s)
             // unless the joint saturates in the direction the increment would push.
-            if uses_integral && !(clipped && sgn_s[i] * tau > 0.0) {
-                self.joints[i].sgn_integral_s += h * sgn_s[i];
-            }
+            let increment = if uses_integral && !(clipped && sgn_s[i] * tau > 0.0) {
+                h * sgn_s[i]
+            } else {
+                0.0
+            };
+            self.joints[i].sgn_integral_s += increment;
+            self.joints[i].last_increment = increment;
         }
         self.steps += 1;
     }
@@ -408,6 +426,32 @@ mod tests {
         );
         // Joint 1 is not clipped and integrates normally (s = 0 there: nothing to add).
         assert!(!out.clipped[1]);
+    }
+
+    #[test]
+    fn hold_is_the_same_as_repeating_the_last_input() {
+        // Holding k periods equals k steps fed the same error and velocity as the last one, as
+        // far as the memory is concerned: the next real step gives the same torque.
+        let mut a = controller(ControllerKind::DfontsmSta);
+        let mut b = controller(ControllerKind::DfontsmSta);
+        let mut r = RefSample::default();
+        let (q, qd) = ([0.02, -0.01, 0.03, 0.0], [0.1, 0.0, -0.2, 0.05]);
+        let mut out = ControlOutput::default();
+        for k in 0..20 {
+            r.q[0] = 0.01 * k as f64;
+            a.step(&r, &q, &qd, &mut out);
+            b.step(&r, &q, &qd, &mut out);
+        }
+        a.hold(5);
+        for _ in 0..5 {
+            b.step(&r, &q, &qd, &mut out);
+        }
+        let (mut oa, mut ob) = (ControlOutput::default(), ControlOutput::default());
+        r.q[0] = 0.3;
+        a.step(&r, &q, &qd, &mut oa);
+        b.step(&r, &q, &qd, &mut ob);
+        assert_eq!(oa, ob);
+        assert_eq!(a.steps(), b.steps());
     }
 
     #[test]

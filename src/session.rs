@@ -1,0 +1,715 @@
+//! A controller session without its transport: what `torqued serve` (issue 4) runs for each
+//! client, and what its tests can drive directly. Pure and deterministic: the session's clock is
+//! the state samples' `t_s`, never a wall clock, so the same samples in give bit-identical
+//! torques out.
+//!
+//! Per state sample: validate (nothing changes when a sample is rejected), sample the reference at
+//! `t_s`, estimate q̇ if the sample carries none and the session asked for that, step the
+//! controller, and return one [`Command`].
+//!
+//! **Missed samples.** The fractional operators assume one sample per control period h. A sample
+//! whose time is k periods after the previous one (k = round(Δt / h), so jitter below h/2 is
+//! absorbed) first holds the controller's memory over the k − 1 missed periods
+//! ([`Controller::hold`]: the last fractional input and the last integral increment are
+//! repeated), then steps. `Command::missed_periods` reports k − 1. A gap of more than
+//! [`SessionConfig::max_gap_periods`] is refused: such a session should be closed and a new one
+//! opened.
+//!
+//! **Trajectory updates.** `Replace` takes effect for the next sample. `Splice { at_s, blend_s }`
+//! keeps the current reference until `at_s`, then follows the new trajectory plus a quintic
+//! correction that starts at the old reference's position, velocity and acceleration offset at
+//! `at_s` and fades to zero over `blend_s`: the reference stays C² through the splice, whatever the
+//! kinds of the two trajectories. With no trajectory, the reference is the first sample's q held
+//! at rest; after a trajectory ends it holds its last point.
+//!
+//! ```
+//! use torqued::control::{ControllerConfig, ControllerGains, ControllerKind};
+//! use torqued::model::ArmModel;
+//! use torqued::session::{Command, Session, SessionConfig, StateSample, VelocitySource};
+//! let gains = ControllerGains::preset(ControllerKind::DfontsmSta, "paper-sim").unwrap();
+//! let cfg = SessionConfig::new(ArmModel::paper_arm(), ControllerConfig::new(gains, 1e-3), VelocitySource::Client);
+//! let (mut session, _warnings) = Session::new(cfg).unwrap();
+//! let mut cmd = Command::default();
+//! let sample = StateSample { seq: 1, t_s: 0.0, q_rad: &[0.0; 4], qd_rad_s: &[0.0; 4] };
+//! session.step(&sample, &mut cmd).unwrap();
+//! assert_eq!(cmd.seq, 1);
+//! assert!((cmd.deadline_s - 1e-3).abs() < 1e-15);
+//! // Time must move forward: this sample is refused and changes nothing.
+//! let err = session.step(&StateSample { seq: 2, t_s: 0.0, ..sample }, &mut cmd).unwrap_err();
+//! assert_eq!(err.field, "state.t_s");
+//! ```
+
+use thiserror::Error;
+
+use crate::control::{ControlOutput, Controller, ControllerConfig, ControllerError};
+use crate::differentiator::LevantDifferentiator;
+use crate::linalg::JointArray;
+use crate::model::{ArmModel, MAX_JOINTS};
+use crate::trajectory::{RefSample, Trajectory};
+
+/// Where a session's joint velocities come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VelocitySource {
+    /// Every sample must carry q̇.
+    Client,
+    /// Samples may leave q̇ out; the server estimates it from q with a second-order Levant
+    /// differentiator (L = [`SessionConfig::estimator_lipschitz_rad_s3`]). A sample that carries
+    /// q̇ is used as it is.
+    Estimate,
+}
+
+/// Everything a session is created with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionConfig {
+    pub model: ArmModel,
+    pub controller: ControllerConfig,
+    pub velocity: VelocitySource,
+    /// `deadline = t_s + deadline_offset_s`; the control period when `None`.
+    pub deadline_offset_s: Option<f64>,
+    /// The longest gap, in control periods, that is held over (default 1000).
+    pub max_gap_periods: u32,
+    /// The differentiator's bound on |q'''| when velocities are estimated (default 10).
+    pub estimator_lipschitz_rad_s3: f64,
+    pub trajectory: Option<Trajectory>,
+}
+
+impl SessionConfig {
+    pub fn new(model: ArmModel, controller: ControllerConfig, velocity: VelocitySource) -> Self {
+        Self {
+            model,
+            controller,
+            velocity,
+            deadline_offset_s: None,
+            max_gap_periods: 1000,
+            estimator_lipschitz_rad_s3: 10.0,
+            trajectory: None,
+        }
+    }
+}
+
+/// How a trajectory update takes effect.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum UpdateMode {
+    /// From the next sample on.
+    Replace,
+    /// At `at_s`, blending position, velocity and acceleration over `blend_s` seconds.
+    Splice { at_s: f64, blend_s: f64 },
+}
+
+/// One state sample from the client. `qd_rad_s` is empty when the sample carries no velocity.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StateSample<'a> {
+    pub seq: u64,
+    pub t_s: f64,
+    pub q_rad: &'a [f64],
+    pub qd_rad_s: &'a [f64],
+}
+
+/// The answer to one state sample.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Command {
+    /// The sample's seq, echoed.
+    pub seq: u64,
+    pub t_s: f64,
+    /// The torque must not be applied after this time (client clock).
+    pub deadline_s: f64,
+    pub control: ControlOutput,
+    /// Control periods held over before this sample (0 when none was missed).
+    pub missed_periods: u32,
+    /// The reference used, q_d.
+    pub reference_q_rad: JointArray,
+    /// True for the first sample at or after the trajectory's end.
+    pub trajectory_ended: bool,
+}
+
+/// Why a sample or an update was refused. Nothing in the session changed.
+#[derive(Debug, Clone, PartialEq, Error)]
+#[error("{field}: {reason}")]
+pub struct Rejection {
+    pub kind: RejectionKind,
+    /// A path into the request, such as `state.q_rad[2]`.
+    pub field: String,
+    pub reason: String,
+}
+
+/// The class of a rejection (maps onto gRPC status codes at the transport).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RejectionKind {
+    /// Malformed: wrong counts, non-finite numbers (INVALID_ARGUMENT).
+    Invalid,
+    /// Well formed but not acceptable now: time not advancing, a gap too long
+    /// (FAILED_PRECONDITION / OUT_OF_RANGE).
+    OutOfOrder,
+}
+
+fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Rejection {
+    Rejection {
+        kind: RejectionKind::Invalid,
+        field: field.into(),
+        reason: reason.into(),
+    }
+}
+
+/// Why a session could not be created.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum SessionError {
+    #[error("controller: {0}")]
+    Controller(#[from] ControllerError),
+    #[error("{0}")]
+    Rejected(Rejection),
+}
+
+/// The quintic correction of a splice: δ(t) for t in [at, at + blend], per joint.
+#[derive(Debug, Clone, PartialEq)]
+struct Blend {
+    at_s: f64,
+    blend_s: f64,
+    /// δ(τ) = Σ c_k τ^k with δ(0) = offset, δ'(0), δ''(0) given, zero at τ = blend.
+    coeffs: [[f64; 6]; MAX_JOINTS],
+}
+
+/// The active reference: a trajectory, optionally a pending or running splice.
+#[derive(Debug, Clone, PartialEq)]
+enum Reference {
+    /// Hold q at rest (set by the first sample when no trajectory was given).
+    Hold(Option<JointArray>),
+    Follow(Trajectory),
+    Spliced(Box<Splice>),
+}
+
+/// The old trajectory until `at_s`, then the new one plus a fading correction.
+#[derive(Debug, Clone, PartialEq)]
+struct Splice {
+    before: Trajectory,
+    after: Trajectory,
+    /// Fixed by the first sample at or after `at_s`.
+    blend: Option<Blend>,
+    at_s: f64,
+    blend_s: f64,
+}
+
+/// A live controller session.
+#[derive(Debug, Clone)]
+pub struct Session {
+    n: usize,
+    period_s: f64,
+    deadline_offset_s: f64,
+    max_gap_periods: u32,
+    velocity: VelocitySource,
+    controller: Controller,
+    estimators: [LevantDifferentiator; MAX_JOINTS],
+    estimator_lipschitz: f64,
+    reference: Reference,
+    last_t_s: Option<f64>,
+    samples: u64,
+    ended_reported: bool,
+}
+
+fn check_values(field: &str, v: &[f64], n: usize) -> Result<(), Rejection> {
+    if v.len() != n {
+        return Err(invalid(
+            field,
+            format!("expected {n} values (one per joint), got {}", v.len()),
+        ));
+    }
+    if let Some(j) = v.iter().position(|x| !x.is_finite()) {
+        return Err(invalid(
+            format!("{field}[{j}]"),
+            format!("must be finite, got {}", v[j]),
+        ));
+    }
+    Ok(())
+}
+
+impl Session {
+    /// Builds a session; returns the controller's stability warnings.
+    pub fn new(cfg: SessionConfig) -> Result<(Self, Vec<String>), SessionError> {
+        let n = cfg.model.dof();
+        let period_s = cfg.controller.period_s;
+        let deadline_offset_s = cfg.deadline_offset_s.unwrap_or(period_s);
+        if !(deadline_offset_s.is_finite() && deadline_offset_s > 0.0) {
+            return Err(SessionError::Rejected(invalid(
+                "deadline_offset_s",
+                format!("must be > 0, got {deadline_offset_s}"),
+            )));
+        }
+        if !(cfg.estimator_lipschitz_rad_s3.is_finite() && cfg.estimator_lipschitz_rad_s3 > 0.0) {
+            return Err(SessionError::Rejected(invalid(
+                "estimator_lipschitz_rad_s3",
+                format!("must be > 0, got {}", cfg.estimator_lipschitz_rad_s3),
+            )));
+        }
+        if let Some(t) = &cfg.trajectory {
+            t.check_limits(&cfg.model).map_err(|e| {
+                SessionError::Rejected(invalid(format!("trajectory.{}", e.field), e.reason))
+            })?;
+        }
+        let (controller, warnings) = Controller::new(&cfg.model, cfg.controller)?;
+        let lipschitz = cfg.estimator_lipschitz_rad_s3;
+        Ok((
+            Self {
+                n,
+                period_s,
+                deadline_offset_s,
+                max_gap_periods: cfg.max_gap_periods,
+                velocity: cfg.velocity,
+                controller,
+                estimators: [LevantDifferentiator::new(lipschitz, period_s, 10, 0.0); MAX_JOINTS],
+                estimator_lipschitz: lipschitz,
+                reference: match cfg.trajectory {
+                    Some(t) => Reference::Follow(t),
+                    None => Reference::Hold(None),
+                },
+                last_t_s: None,
+                samples: 0,
+                ended_reported: false,
+            },
+            warnings.iter().map(ToString::to_string).collect(),
+        ))
+    }
+
+    pub fn dof(&self) -> usize {
+        self.n
+    }
+    pub fn period_s(&self) -> f64 {
+        self.period_s
+    }
+    /// Samples accepted so far.
+    pub fn samples(&self) -> u64 {
+        self.samples
+    }
+    /// Time of the last accepted sample.
+    pub fn last_t_s(&self) -> Option<f64> {
+        self.last_t_s
+    }
+    pub fn controller(&self) -> &Controller {
+        &self.controller
+    }
+
+    /// Replaces or splices the reference. The trajectory must have the session's joint count.
+    pub fn update_trajectory(
+        &mut self,
+        trajectory: Trajectory,
+        mode: UpdateMode,
+    ) -> Result<(), Rejection> {
+        if trajectory.dof() != self.n {
+            return Err(invalid(
+                "trajectory",
+                format!("has {} joints, the session {}", trajectory.dof(), self.n),
+            ));
+        }
+        match mode {
+            UpdateMode::Replace => {
+                self.reference = Reference::Follow(trajectory);
+            }
+            UpdateMode::Splice { at_s, blend_s } => {
+                if !at_s.is_finite() {
+                    return Err(invalid(
+                        "trajectory.splice_at_s",
+                        format!("must be finite, got {at_s}"),
+                    ));
+                }
+                if !(blend_s.is_finite() && blend_s > 0.0) {
+                    return Err(invalid(
+                        "trajectory.blend_s",
+                        format!("must be > 0, got {blend_s}"),
+                    ));
+                }
+                if let Some(last) = self.last_t_s {
+                    if at_s <= last {
+                        return Err(Rejection {
+                            kind: RejectionKind::OutOfOrder,
+                            field: "trajectory.splice_at_s".into(),
+                            reason: format!("{at_s} is not after the last sample's time {last}"),
+                        });
+                    }
+                }
+                let before = self.current_trajectory();
+                self.reference = Reference::Spliced(Box::new(Splice {
+                    before,
+                    after: trajectory,
+                    blend: None,
+                    at_s,
+                    blend_s,
+                }));
+            }
+        }
+        self.ended_reported = false;
+        Ok(())
+    }
+
+    /// The reference as a trajectory (a hold becomes a one-point trajectory).
+    fn current_trajectory(&self) -> Trajectory {
+        match &self.reference {
+            Reference::Follow(t) => t.clone(),
+            Reference::Spliced(sp) => sp.after.clone(),
+            Reference::Hold(q) => {
+                let q = q.unwrap_or([0.0; MAX_JOINTS]);
+                Trajectory::min_jerk(&q[..self.n], &q[..self.n], 0.0, 1e-9).unwrap_or_else(|_| {
+                    unreachable!("a hold of finite values is a valid trajectory")
+                })
+            }
+        }
+    }
+
+    fn sample_reference(&mut self, t: f64, out: &mut RefSample) {
+        let n = self.n;
+        match &mut self.reference {
+            Reference::Hold(q) => {
+                out.q = q.unwrap_or([0.0; MAX_JOINTS]);
+                out.qd = [0.0; MAX_JOINTS];
+                out.qdd = [0.0; MAX_JOINTS];
+            }
+            Reference::Follow(tr) => tr.sample(t, out),
+            Reference::Spliced(sp) => {
+                let Splice {
+                    before,
+                    after,
+                    blend,
+                    at_s,
+                    blend_s,
+                } = sp.as_mut();
+                if t < *at_s {
+                    before.sample(t, out);
+                    return;
+                }
+                if blend.is_none() {
+                    // First sample past the splice: fix the correction from the offset at at_s.
+                    let (mut old, mut new) = (RefSample::default(), RefSample::default());
+                    before.sample(*at_s, &mut old);
+                    after.sample(*at_s, &mut new);
+                    let mut coeffs = [[0.0; 6]; MAX_JOINTS];
+                    for j in 0..n {
+                        coeffs[j] = quintic_to_zero(
+                            *blend_s,
+                            old.q[j] - new.q[j],
+                            old.qd[j] - new.qd[j],
+                            old.qdd[j] - new.qdd[j],
+                        );
+                    }
+                    *blend = Some(Blend {
+                        at_s: *at_s,
+                        blend_s: *blend_s,
+                        coeffs,
+                    });
+                }
+                after.sample(t, out);
+                if let Some(b) = blend {
+                    let tau = t - b.at_s;
+                    if tau < b.blend_s {
+                        for j in 0..n {
+                            let (d, dd, ddd) = eval(&b.coeffs[j], tau);
+                            out.q[j] += d;
+                            out.qd[j] += dd;
+                            out.qdd[j] += ddd;
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    fn trajectory_end(&self) -> Option<f64> {
+        match &self.reference {
+            Reference::Hold(_) => None,
+            Reference::Follow(t) => t.end_s(),
+            Reference::Spliced(sp) => sp.after.end_s().map(|e| e.max(sp.at_s + sp.blend_s)),
+        }
+    }
+
+    /// Validates a sample and, if it is acceptable, steps the controller. On `Err` nothing in the
+    /// session has changed.
+    pub fn step(&mut self, s: &StateSample, out: &mut Command) -> Result<(), Rejection> {
+        let n = self.n;
+        if !s.t_s.is_finite() {
+            return Err(invalid(
+                "state.t_s",
+                format!("must be finite, got {}", s.t_s),
+            ));
+        }
+        check_values("state.q_rad", s.q_rad, n)?;
+        let has_qd = !s.qd_rad_s.is_empty();
+        if has_qd {
+            check_values("state.qd_rad_s", s.qd_rad_s, n)?;
+        } else if self.velocity == VelocitySource::Client {
+            return Err(invalid(
+                "state.qd_rad_s",
+                "this session takes velocities from the client: every sample must carry one per joint",
+            ));
+        }
+        let mut missed = 0u32;
+        if let Some(last) = self.last_t_s {
+            let periods = ((s.t_s - last) / self.period_s).round();
+            // Both times are finite, so `periods` is a number.
+            if periods < 1.0 {
+                return Err(Rejection {
+                    kind: RejectionKind::OutOfOrder,
+                    field: "state.t_s".into(),
+                    reason: format!(
+                        "{} is not at least half a control period ({} s) after the last sample's {}",
+                        s.t_s, self.period_s, last
+                    ),
+                });
+            }
+            if periods - 1.0 > f64::from(self.max_gap_periods) {
+                return Err(Rejection {
+                    kind: RejectionKind::OutOfOrder,
+                    field: "state.t_s".into(),
+                    reason: format!(
+                        "a gap of {periods} control periods exceeds the {} this session holds over; \
+                         close it and open a new one",
+                        self.max_gap_periods
+                    ),
+                });
+            }
+            missed = (periods - 1.0) as u32;
+        }
+        // Accepted: from here on the session changes.
+        if let Reference::Hold(q @ None) = &mut self.reference {
+            let mut held = [0.0; MAX_JOINTS];
+            held[..n].copy_from_slice(s.q_rad);
+            *q = Some(held);
+        }
+        if self.last_t_s.is_none() {
+            for (d, q) in self.estimators.iter_mut().zip(s.q_rad) {
+                *d = LevantDifferentiator::new(self.estimator_lipschitz, self.period_s, 10, *q);
+            }
+        }
+        self.controller.hold(missed);
+        let mut qd = [0.0; MAX_JOINTS];
+        for j in 0..n {
+            // The estimator runs on every sample so it is warm when a sample lacks q̇; over a
+            // gap it sees the new q as if one period had passed (its error then settles).
+            let estimate = self.estimators[j].update(s.q_rad[j]);
+            qd[j] = if has_qd { s.qd_rad_s[j] } else { estimate };
+        }
+        let mut r = RefSample::default();
+        self.sample_reference(s.t_s, &mut r);
+        self.controller
+            .step(&r, s.q_rad, &qd[..n], &mut out.control);
+        out.seq = s.seq;
+        out.t_s = s.t_s;
+        out.deadline_s = s.t_s + self.deadline_offset_s;
+        out.missed_periods = missed;
+        out.reference_q_rad = r.q;
+        out.trajectory_ended = false;
+        if let Some(end) = self.trajectory_end() {
+            if s.t_s >= end && !self.ended_reported {
+                out.trajectory_ended = true;
+                self.ended_reported = true;
+            }
+        }
+        self.last_t_s = Some(s.t_s);
+        self.samples += 1;
+        Ok(())
+    }
+}
+
+/// δ(τ) with δ(0) = p, δ'(0) = v, δ''(0) = a and δ = δ' = δ'' = 0 at τ = T.
+fn quintic_to_zero(t: f64, p: f64, v: f64, a: f64) -> [f64; 6] {
+    let (t2, t3) = (t * t, t * t * t);
+    [
+        p,
+        v,
+        a / 2.0,
+        (-20.0 * p - 12.0 * v * t - 3.0 * a * t2) / (2.0 * t3),
+        (30.0 * p + 16.0 * v * t + 3.0 * a * t2) / (2.0 * t3 * t),
+        (-12.0 * p - 6.0 * v * t - a * t2) / (2.0 * t3 * t2),
+    ]
+}
+
+fn eval(c: &[f64; 6], tau: f64) -> (f64, f64, f64) {
+    let q = c[0] + tau * (c[1] + tau * (c[2] + tau * (c[3] + tau * (c[4] + tau * c[5]))));
+    let qd = c[1] + tau * (2.0 * c[2] + tau * (3.0 * c[3] + tau * (4.0 * c[4] + tau * 5.0 * c[5])));
+    let qdd = 2.0 * c[2] + tau * (6.0 * c[3] + tau * (12.0 * c[4] + tau * 20.0 * c[5]));
+    (q, qd, qdd)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::{ControllerGains, ControllerKind};
+    use crate::trajectory::Case;
+
+    fn session(velocity: VelocitySource, trajectory: Option<Trajectory>) -> Session {
+        let gains = ControllerGains::preset(ControllerKind::DfontsmSta, "paper-sim").unwrap();
+        let mut cfg = SessionConfig::new(
+            ArmModel::paper_arm(),
+            ControllerConfig::new(gains, 1e-3),
+            velocity,
+        );
+        cfg.trajectory = trajectory;
+        Session::new(cfg).unwrap().0
+    }
+
+    fn sample(seq: u64, t_s: f64, q: &[f64]) -> StateSample<'_> {
+        StateSample {
+            seq,
+            t_s,
+            q_rad: q,
+            qd_rad_s: &[0.0; 4],
+        }
+    }
+
+    #[test]
+    fn rejected_samples_change_nothing() {
+        let mut a = session(
+            VelocitySource::Client,
+            Case::preset("paper-benchmark").map(|c| c.trajectory),
+        );
+        let mut cmd = Command::default();
+        let q = [0.01, 0.0, 0.0, 0.0];
+        a.step(&sample(1, 0.0, &q), &mut cmd).unwrap();
+        let before = format!("{:?}", a);
+        let bad: [(StateSample, &str); 6] = [
+            (sample(2, 0.0, &q), "state.t_s"),
+            (sample(2, f64::NAN, &q), "state.t_s"),
+            (sample(2, 0.001, &[0.0; 3]), "state.q_rad"),
+            (
+                sample(2, 0.001, &[0.0, f64::INFINITY, 0.0, 0.0]),
+                "state.q_rad[1]",
+            ),
+            (
+                StateSample {
+                    qd_rad_s: &[],
+                    ..sample(2, 0.001, &q)
+                },
+                "state.qd_rad_s",
+            ),
+            (sample(2, 5.0, &q), "state.t_s"),
+        ];
+        for (s, field) in bad {
+            let e = a.step(&s, &mut cmd).unwrap_err();
+            assert_eq!(e.field, field, "{e}");
+            assert_eq!(
+                format!("{:?}", a),
+                before,
+                "a rejected sample changed the session"
+            );
+        }
+        a.step(&sample(2, 0.001, &q), &mut cmd).unwrap();
+        assert_eq!(a.samples(), 2);
+    }
+
+    #[test]
+    fn a_gap_is_held_over_and_reported() {
+        let traj = Case::preset("paper-benchmark").map(|c| c.trajectory);
+        let (mut a, mut b) = (
+            session(VelocitySource::Client, traj.clone()),
+            session(VelocitySource::Client, traj),
+        );
+        let mut cmd = Command::default();
+        let q = [0.01, 0.0, 0.0, 0.0];
+        for k in 0..10 {
+            a.step(&sample(k, k as f64 * 1e-3, &q), &mut cmd).unwrap();
+            b.step(&sample(k, k as f64 * 1e-3, &q), &mut cmd).unwrap();
+        }
+        // a misses samples 10..13; 0.4 ms of jitter is absorbed.
+        a.step(&sample(14, 0.0144, &q), &mut cmd).unwrap();
+        assert_eq!(cmd.missed_periods, 4);
+        let mut hold = b.controller.clone();
+        hold.hold(4);
+        let mut r = RefSample::default();
+        b.sample_reference(0.0144, &mut r);
+        let mut direct = ControlOutput::default();
+        hold.step(&r, &q, &[0.0; 4], &mut direct);
+        assert_eq!(cmd.control, direct);
+    }
+
+    #[test]
+    fn estimated_velocities_when_samples_carry_none() {
+        let mut s = session(VelocitySource::Estimate, None);
+        let mut cmd = Command::default();
+        for k in 0..3000 {
+            let t = k as f64 * 1e-3;
+            let q = [0.3 * t.sin(), 0.0, 0.0, 0.0];
+            s.step(
+                &StateSample {
+                    seq: k,
+                    t_s: t,
+                    q_rad: &q,
+                    qd_rad_s: &[],
+                },
+                &mut cmd,
+            )
+            .unwrap();
+        }
+        // Holding the first q (all zeros) at rest: e = −q, and the estimate feeds ė.
+        let (_, v, _) = s.estimators[0].state();
+        assert!((v - 0.3 * 2.999f64.cos()).abs() < 0.01, "{v}");
+    }
+
+    #[test]
+    fn splice_keeps_position_and_velocity_continuous() {
+        let traj = Case::preset("paper-benchmark").unwrap().trajectory;
+        let mut s = session(VelocitySource::Client, Some(traj));
+        let mut cmd = Command::default();
+        let mut trace = Vec::new();
+        let new = Trajectory::min_jerk(&[0.2; 4], &[-0.2; 4], 0.0, 3.0).unwrap();
+        for k in 0..1500 {
+            let t = k as f64 * 1e-3;
+            if k == 100 {
+                s.update_trajectory(
+                    new.clone(),
+                    UpdateMode::Splice {
+                        at_s: 0.5,
+                        blend_s: 0.3,
+                    },
+                )
+                .unwrap();
+            }
+            s.step(&sample(k, t, &[0.0; 4]), &mut cmd).unwrap();
+            trace.push(cmd.reference_q_rad);
+        }
+        // No jumps anywhere: consecutive reference samples differ by at most max|q̇_d|·h.
+        for w in trace.windows(2) {
+            for j in 0..4 {
+                assert!((w[1][j] - w[0][j]).abs() < 5e-3, "jump at a splice");
+            }
+        }
+        // After the blend the new trajectory is followed exactly.
+        let mut r = RefSample::default();
+        new.sample(1.2, &mut r);
+        assert!((trace[1200][0] - r.q[0]).abs() < 1e-12);
+        // A splice in the past is refused.
+        let e = s
+            .update_trajectory(
+                new,
+                UpdateMode::Splice {
+                    at_s: 0.1,
+                    blend_s: 0.3,
+                },
+            )
+            .unwrap_err();
+        assert_eq!(e.kind, RejectionKind::OutOfOrder);
+    }
+
+    #[test]
+    fn the_same_samples_give_bit_identical_torques() {
+        let run = || {
+            let mut s = session(
+                VelocitySource::Estimate,
+                Case::preset("paper-benchmark").map(|c| c.trajectory),
+            );
+            let mut cmd = Command::default();
+            let mut taus = Vec::new();
+            for k in 0..500 {
+                let t = k as f64 * 1e-3;
+                let q = [0.1 * t, -0.05 * t, 0.0, 0.02];
+                s.step(
+                    &StateSample {
+                        seq: k,
+                        t_s: t,
+                        q_rad: &q,
+                        qd_rad_s: &[],
+                    },
+                    &mut cmd,
+                )
+                .unwrap();
+                taus.push(cmd.control.tau_nm.map(f64::to_bits));
+            }
+            taus
+        };
+        assert_eq!(run(), run());
+    }
+}
