@@ -4,6 +4,7 @@
 mod model_cmd;
 mod plots;
 mod reproduce_cmd;
+mod serve_cmd;
 
 use std::process::ExitCode;
 
@@ -26,6 +27,9 @@ enum Command {
     Model(model_cmd::ModelArgs),
     /// Run the paper's comparison (DFONTSM-STA, FONTSM-STA, FONTSM) on the simulated arm.
     Reproduce(reproduce_cmd::ReproduceArgs),
+    /// Host controller sessions over gRPC (torqued.v1.ControlService). First part of issue 4:
+    /// no TLS, authentication, health or reflection yet.
+    Serve(serve_cmd::ServeArgs),
 }
 
 /// Parses the command line and runs it; prints any error with its causes.
@@ -34,6 +38,7 @@ pub fn run() -> ExitCode {
     let result = match cli.command {
         Command::Model(args) => model_cmd::run(&args),
         Command::Reproduce(args) => reproduce_cmd::run(&args),
+        Command::Serve(args) => serve_cmd::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
