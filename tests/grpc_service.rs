@@ -11,22 +11,41 @@ use torqued::control::{ControllerConfig, ControllerGains, ControllerKind};
 use torqued::model::ArmModel;
 use torqued::proto::v1 as pb;
 use torqued::proto::v1::control_service_client::ControlServiceClient;
-use torqued::service::{self, Service};
+use torqued::service;
 use torqued::session::{Command, Session, SessionConfig, StateSample, VelocitySource};
 use torqued::trajectory::Case;
 
 type Client = ControlServiceClient<tonic::transport::Channel>;
 
 async fn start() -> (Client, tokio::sync::oneshot::Sender<()>) {
+    let (client, stop, _, _) = start_full().await;
+    (client, stop)
+}
+
+/// The client, the stop switch, the server task and the address.
+async fn start_full() -> (
+    Client,
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<Result<(), service::ServeError>>,
+    std::net::SocketAddr,
+) {
     let (listener, addr) = service::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    tokio::spawn(service::serve_on(listener, Service::new(4), async {
+    let server = tokio::spawn(service::serve_on(listener, 4, async {
         let _ = stopped.await;
     }));
     let client = ControlServiceClient::connect(format!("http://{addr}"))
         .await
         .unwrap();
-    (client, stop)
+    (client, stop, server, addr)
+}
+
+async fn channel(addr: std::net::SocketAddr) -> tonic::transport::Channel {
+    tonic::transport::Channel::from_shared(format!("http://{addr}"))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap()
 }
 
 fn paper_benchmark() -> pb::Trajectory {
@@ -425,4 +444,77 @@ async fn echo_returns_its_payload() {
         .unwrap()
         .into_inner();
     assert_eq!(r.payload, vec![1, 2, 3]);
+}
+
+#[tokio::test]
+async fn health_and_reflection_describe_the_server() {
+    use tonic_health::pb::health_client::HealthClient;
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::{
+        server_reflection_request, server_reflection_response, ServerReflectionRequest,
+    };
+    let (_client, _stop, _server, addr) = start_full().await;
+    let mut health = HealthClient::new(channel(addr).await);
+    let status = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "torqued.v1.ControlService".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .status;
+    assert_eq!(
+        status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    let mut reflection = ServerReflectionClient::new(channel(addr).await);
+    let request = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(server_reflection_request::MessageRequest::ListServices(
+            String::new(),
+        )),
+    };
+    let mut replies = reflection
+        .server_reflection_info(tokio_stream::iter([request]))
+        .await
+        .unwrap()
+        .into_inner();
+    let reply = replies.message().await.unwrap().unwrap();
+    let Some(server_reflection_response::MessageResponse::ListServicesResponse(list)) =
+        reply.message_response
+    else {
+        panic!("expected a service list, got {reply:?}");
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    for want in ["torqued.v1.ControlService", "grpc.health.v1.Health"] {
+        assert!(
+            names.iter().any(|n| n == want),
+            "{want} missing from {names:?}"
+        );
+    }
+}
+
+#[tokio::test]
+async fn shutdown_ends_attached_streams_and_stops_the_server() {
+    let (mut client, stop, server, _) = start_full().await;
+    let id = client
+        .create_session(create_request())
+        .await
+        .unwrap()
+        .into_inner()
+        .session
+        .unwrap()
+        .id;
+    let (_tx, mut inbound) = open(&mut client, &id).await;
+    stop.send(()).unwrap();
+    // The attached stream is told, and the server finishes despite the idle client.
+    let end = tokio::time::timeout(Duration::from_secs(20), inbound.message())
+        .await
+        .expect("stream ended");
+    assert_eq!(end.unwrap_err().code(), Code::Unavailable);
+    tokio::time::timeout(Duration::from_secs(20), server)
+        .await
+        .expect("server stopped")
+        .unwrap()
+        .unwrap();
 }

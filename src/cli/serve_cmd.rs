@@ -3,7 +3,7 @@
 use std::net::SocketAddr;
 
 use anyhow::{bail, Context, Result};
-use torqued::service::{self, Service};
+use torqued::service;
 
 #[derive(clap::Args, Debug)]
 pub struct ServeArgs {
@@ -66,7 +66,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         }
         // One line on stdout with the address, so scripts and tests can find an ephemeral port.
         println!("torqued serve: listening on {addr}");
-        service::serve_on(listener, Service::new(args.max_sessions), shutdown_signal())
+        service::serve_on(listener, args.max_sessions, shutdown_signal())
             .await
             .context("serving")?;
         eprintln!("torqued serve: stopped");

@@ -2,9 +2,10 @@
 //!
 //! Built: CreateSession / GetSession / ListSessions / CloseSession, the bidirectional Control
 //! stream (attach, trajectory updates, one TorqueCommand or one rejection event per state sample,
-//! in order), Echo, a limit on the number of sessions, message size limits. **Not built yet**:
-//! authentication and TLS, per-caller limits, expiry of detached sessions, health, reflection,
-//! metrics, graceful stream shutdown, the Python client and the load tool (see the README).
+//! in order), Echo, a limit on the number of sessions, message size limits, gRPC health and
+//! reflection (v1 and v1alpha), and a shutdown that first ends attached streams (health goes
+//! NOT_SERVING). **Not built yet**: authentication and TLS, per-caller limits, expiry of detached
+//! sessions, metrics, the Python client and the load tool (see the README).
 //!
 //! The per-sample work of a stream is: decode (tonic), validate + controller step
 //! ([`crate::session::Session::step`], no allocation), encode (the reply's repeated fields are
@@ -36,13 +37,21 @@ const STREAM_BUFFER: usize = 256;
 /// The service state shared by all calls.
 pub struct Service {
     registry: Arc<Registry>,
+    /// Turns true when the server is stopping: every attached stream ends.
+    stopping: tokio::sync::watch::Receiver<bool>,
 }
 
 impl Service {
-    pub fn new(max_sessions: usize) -> Self {
-        Self {
-            registry: Arc::new(Registry::new(max_sessions)),
-        }
+    /// A service, and the switch that tells its streams the server is stopping.
+    pub fn new(max_sessions: usize) -> (Self, tokio::sync::watch::Sender<bool>) {
+        let (stop, stopping) = tokio::sync::watch::channel(false);
+        (
+            Self {
+                registry: Arc::new(Registry::new(max_sessions)),
+                stopping,
+            },
+            stop,
+        )
     }
 
     /// The tonic service with this project's message size limits.
@@ -147,8 +156,9 @@ impl ControlService for Service {
         let (core, info, closed) = self.registry.attach(&id)?;
         let (tx, rx) = mpsc::channel(STREAM_BUFFER);
         let registry = self.registry.clone();
+        let mut stopping = self.stopping.clone();
         tokio::spawn(async move {
-            let core = run_stream(core, info, &mut inbound, &tx, &closed).await;
+            let core = run_stream(core, info, &mut inbound, &tx, &closed, &mut stopping).await;
             registry.detach(&id, core);
         });
         Ok(Response::new(
@@ -174,6 +184,7 @@ async fn run_stream(
     inbound: &mut Streaming<pb::ControlRequest>,
     tx: &mpsc::Sender<Result<pb::ControlResponse, Status>>,
     closed: &std::sync::atomic::AtomicBool,
+    stopping: &mut tokio::sync::watch::Receiver<bool>,
 ) -> Box<Session> {
     let n = core.dof();
     let mut attached = info.clone();
@@ -188,7 +199,17 @@ async fn run_stream(
     }
     let mut cmd = Command::default();
     loop {
-        let msg = match inbound.message().await {
+        let next = tokio::select! {
+            m = inbound.message() => Some(m),
+            _ = stopping.wait_for(|stop| *stop) => None,
+        };
+        let Some(next) = next else {
+            let _ = tx
+                .send(Err(Status::unavailable("the server is shutting down")))
+                .await;
+            return core;
+        };
+        let msg = match next {
             Ok(Some(m)) => m,
             // The client finished or the connection broke: keep the session for a re-attach.
             Ok(None) | Err(_) => return core,
@@ -268,13 +289,14 @@ async fn run_stream(
     }
 }
 
-/// Serves on an already bound listener until `shutdown` resolves. TCP_NODELAY is set on every
-/// accepted connection (tonic does not when given a listener).
+/// Serves on an already bound listener until `shutdown` resolves; then health turns
+/// NOT_SERVING, attached streams are ended (UNAVAILABLE) and the server stops. TCP_NODELAY is set
+/// on every accepted connection (tonic does not when given a listener).
 pub async fn serve_on(
     listener: tokio::net::TcpListener,
-    service: Service,
+    max_sessions: usize,
     shutdown: impl std::future::Future<Output = ()> + Send,
-) -> Result<(), tonic::transport::Error> {
+) -> Result<(), ServeError> {
     let incoming = TcpListenerStream::new(listener).map(|s| {
         if let Ok(stream) = &s {
             // Without it, small replies can wait ~40 ms for Nagle's algorithm.
@@ -282,11 +304,45 @@ pub async fn serve_on(
         }
         s
     });
+    let (service, stop) = Service::new(max_sessions);
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<ControlServiceServer<Service>>().await;
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_v1 = reflection().build_v1()?;
+    let reflection_v1alpha = reflection().build_v1alpha()?;
+    let stopping = async move {
+        shutdown.await;
+        health
+            .set_not_serving::<ControlServiceServer<Service>>()
+            .await;
+        health
+            .set_service_status("", tonic_health::ServingStatus::NotServing)
+            .await;
+        // Streams would otherwise keep the graceful shutdown waiting for ever.
+        let _ = stop.send(true);
+    };
     tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(std::time::Duration::from_secs(10)))
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
         .add_service(service.into_server())
-        .serve_with_incoming_shutdown(incoming, shutdown)
-        .await
+        .serve_with_incoming_shutdown(incoming, stopping)
+        .await?;
+    Ok(())
+}
+
+/// The server could not be set up or failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("reflection: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+    #[error("transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
 }
 
 /// Binds `addr` (use port 0 for an ephemeral one) and returns the listener and its address.
