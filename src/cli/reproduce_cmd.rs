@@ -55,11 +55,10 @@ fn table(out: &mut String, title: &str, rows: &[(String, [String; 3])]) {
         "{:<12}{:>22}{:>22}{:>22}",
         "", "DFONTSM-STA", "FONTSM-STA", "FONTSM"
     );
-    let _ = writeln!(
-        out,
-        "{:<12}{:>22}{:>22}{:>22}",
-        "", "ours (paper)", "ours (paper)", "ours (paper)"
-    );
+    // "(paper)" only where the cells carry the paper's figure.
+    let with_paper = rows.iter().any(|(_, c)| c.iter().any(|x| x.contains('(')));
+    let sub = if with_paper { "ours (paper)" } else { "ours" };
+    let _ = writeln!(out, "{:<12}{:>22}{:>22}{:>22}", "", sub, sub, sub);
     for (name, cells) in rows {
         let _ = writeln!(
             out,
