@@ -45,7 +45,7 @@ use crate::control::{ControlOutput, Controller, ControllerConfig, ControllerErro
 use crate::differentiator::LevantDifferentiator;
 use crate::linalg::JointArray;
 use crate::model::{ArmModel, MAX_JOINTS};
-use crate::trajectory::{RefSample, Trajectory};
+use crate::trajectory::{eval_quintic, quintic, RefSample, Trajectory};
 
 /// Where a session's joint velocities come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -380,11 +380,15 @@ impl Session {
                     after.sample(*at_s, &mut new);
                     let mut coeffs = [[0.0; 6]; MAX_JOINTS];
                     for j in 0..n {
-                        coeffs[j] = quintic_to_zero(
+                        // From the offset at the splice to zero offset, at rest, after blend_s.
+                        coeffs[j] = quintic(
                             *blend_s,
                             old.q[j] - new.q[j],
                             old.qd[j] - new.qd[j],
                             old.qdd[j] - new.qdd[j],
+                            0.0,
+                            0.0,
+                            0.0,
                         );
                     }
                     *blend = Some(Blend {
@@ -398,7 +402,7 @@ impl Session {
                     let tau = t - b.at_s;
                     if tau < b.blend_s {
                         for j in 0..n {
-                            let (d, dd, ddd) = eval(&b.coeffs[j], tau);
+                            let (d, dd, ddd) = eval_quintic(&b.coeffs[j], tau);
                             out.q[j] += d;
                             out.qd[j] += dd;
                             out.qdd[j] += ddd;
@@ -503,26 +507,6 @@ impl Session {
         self.samples += 1;
         Ok(())
     }
-}
-
-/// δ(τ) with δ(0) = p, δ'(0) = v, δ''(0) = a and δ = δ' = δ'' = 0 at τ = T.
-fn quintic_to_zero(t: f64, p: f64, v: f64, a: f64) -> [f64; 6] {
-    let (t2, t3) = (t * t, t * t * t);
-    [
-        p,
-        v,
-        a / 2.0,
-        (-20.0 * p - 12.0 * v * t - 3.0 * a * t2) / (2.0 * t3),
-        (30.0 * p + 16.0 * v * t + 3.0 * a * t2) / (2.0 * t3 * t),
-        (-12.0 * p - 6.0 * v * t - a * t2) / (2.0 * t3 * t2),
-    ]
-}
-
-fn eval(c: &[f64; 6], tau: f64) -> (f64, f64, f64) {
-    let q = c[0] + tau * (c[1] + tau * (c[2] + tau * (c[3] + tau * (c[4] + tau * c[5]))));
-    let qd = c[1] + tau * (2.0 * c[2] + tau * (3.0 * c[3] + tau * (4.0 * c[4] + tau * 5.0 * c[5])));
-    let qdd = 2.0 * c[2] + tau * (6.0 * c[3] + tau * (12.0 * c[4] + tau * 20.0 * c[5]));
-    (q, qd, qdd)
 }
 
 #[cfg(test)]

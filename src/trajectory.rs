@@ -84,7 +84,7 @@ pub struct Waypoint {
 }
 
 /// Quintic coefficients of one joint over one segment: q(τ) = Σ c_k τ^k, τ = t − t_start.
-type Quintic = [f64; 6];
+pub(crate) type Quintic = [f64; 6];
 
 /// Waypoints joined by quintics that match position, velocity and acceleration at both ends, so
 /// the path is C² through every waypoint.
@@ -109,7 +109,8 @@ pub enum Trajectory {
     Waypoints(Waypoints),
 }
 
-fn quintic(t: f64, p0: f64, v0: f64, a0: f64, p1: f64, v1: f64, a1: f64) -> Quintic {
+/// The quintic over [0, t] from (p0, v0, a0) to (p1, v1, a1).
+pub(crate) fn quintic(t: f64, p0: f64, v0: f64, a0: f64, p1: f64, v1: f64, a1: f64) -> Quintic {
     let (t2, t3) = (t * t, t * t * t);
     let dp = p1 - p0;
     [
@@ -122,7 +123,8 @@ fn quintic(t: f64, p0: f64, v0: f64, a0: f64, p1: f64, v1: f64, a1: f64) -> Quin
     ]
 }
 
-fn eval_quintic(c: &Quintic, tau: f64) -> (f64, f64, f64) {
+/// (q, q̇, q̈) of a quintic at τ.
+pub(crate) fn eval_quintic(c: &Quintic, tau: f64) -> (f64, f64, f64) {
     let q = c[0] + tau * (c[1] + tau * (c[2] + tau * (c[3] + tau * (c[4] + tau * c[5]))));
     let qd = c[1] + tau * (2.0 * c[2] + tau * (3.0 * c[3] + tau * (4.0 * c[4] + tau * 5.0 * c[5])));
     let qdd = 2.0 * c[2] + tau * (6.0 * c[3] + tau * (12.0 * c[4] + tau * 20.0 * c[5]));
