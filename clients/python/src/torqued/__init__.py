@@ -1,0 +1,36 @@
+"""Python client for torqued: open a controller session, stream joint states, get torques.
+
+    import torqued
+    with torqued.Client("127.0.0.1:50051") as client:
+        session = client.create_session(trajectory=torqued.sinusoid([0.5, 0.4, 0.6, 0.8], 0.25))
+        with client.control(session.id) as stream:
+            torque = stream.step(seq=0, t_s=0.0, q_rad=[0.0] * 4, qd_rad_s=[0.0] * 4)
+            print(torque.tau_nm)
+
+The generated messages and stubs are in ``torqued.v1.control_pb2`` and
+``torqued.v1.control_pb2_grpc`` for anything the helper does not cover.
+"""
+
+from .client import (
+    Client,
+    ControlStream,
+    Rejected,
+    SessionInfo,
+    Torque,
+    TorquedError,
+    minimum_jerk,
+    sinusoid,
+    waypoints,
+)
+
+__all__ = [
+    "Client",
+    "ControlStream",
+    "Rejected",
+    "SessionInfo",
+    "Torque",
+    "TorquedError",
+    "minimum_jerk",
+    "sinusoid",
+    "waypoints",
+]

@@ -1,0 +1,203 @@
+"""A thin typed layer over the generated torqued.v1 stubs."""
+
+from __future__ import annotations
+
+import queue
+from dataclasses import dataclass
+from typing import Iterator, Optional, Sequence
+
+import grpc
+
+from torqued.v1 import control_pb2 as pb
+from torqued.v1 import control_pb2_grpc as pb_grpc
+
+_KINDS = {
+    "fontsm": pb.CONTROLLER_KIND_FONTSM,
+    "fontsm_sta": pb.CONTROLLER_KIND_FONTSM_STA,
+    "dfontsm_sta": pb.CONTROLLER_KIND_DFONTSM_STA,
+}
+_VELOCITY = {"client": pb.VELOCITY_SOURCE_CLIENT, "estimated": pb.VELOCITY_SOURCE_ESTIMATED}
+
+
+class TorquedError(Exception):
+    """An error reported by the server."""
+
+
+class Rejected(TorquedError):
+    """A state sample or trajectory update was refused; the session is unchanged."""
+
+    def __init__(self, field: str, message: str, seq: int):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+        self.seq = seq
+
+
+@dataclass(frozen=True)
+class SessionInfo:
+    id: str
+    model_name: str
+    dof: int
+    control_period_s: float
+    warnings: tuple
+
+
+@dataclass(frozen=True)
+class Torque:
+    """One torque command. Never apply it after ``deadline_s`` (your clock)."""
+
+    seq: int
+    t_s: float
+    tau_nm: tuple
+    deadline_s: float
+    e_rad: tuple
+    s: tuple
+    k_star: tuple
+    clipped: tuple
+    missed_periods: int
+
+
+def sinusoid(amplitudes_rad: Sequence[float], frequency_hz: float, phases_rad: Optional[Sequence[float]] = None,
+             offsets_rad: Optional[Sequence[float]] = None) -> pb.Trajectory:
+    """q_j(t) = offset_j + amplitude_j sin(2π f t + phase_j)."""
+    n = len(amplitudes_rad)
+    phases = phases_rad or [0.0] * n
+    offsets = offsets_rad or [0.0] * n
+    return pb.Trajectory(sinusoid=pb.Sinusoid(joints=[
+        pb.SineJoint(amplitude_rad=a, frequency_hz=frequency_hz, phase_rad=p, offset_rad=o)
+        for a, p, o in zip(amplitudes_rad, phases, offsets)
+    ]))
+
+
+def waypoints(points: Sequence[tuple]) -> pb.Trajectory:
+    """Quintic through ``(t_s, q_rad)`` points (velocities and accelerations filled in)."""
+    return pb.Trajectory(waypoints=pb.Waypoints(points=[pb.Waypoint(t_s=t, q_rad=list(q)) for t, q in points]))
+
+
+def minimum_jerk(from_rad: Sequence[float], to_rad: Sequence[float], start_s: float, duration_s: float) -> pb.Trajectory:
+    return pb.Trajectory(minimum_jerk=pb.MinimumJerk(
+        from_rad=list(from_rad), to_rad=list(to_rad), start_s=start_s, duration_s=duration_s))
+
+
+class ControlStream:
+    """One attached Control stream, driven in lockstep: each ``step`` sends a sample and waits
+    for its answer. Trajectory-end and warning events are collected in ``events``."""
+
+    def __init__(self, stub: pb_grpc.ControlServiceStub, session_id: str, timeout_s: float):
+        self._requests: "queue.Queue[Optional[pb.ControlRequest]]" = queue.Queue()
+        self._requests.put(pb.ControlRequest(attach=pb.Attach(session_id=session_id)))
+        self._timeout_s = timeout_s
+        self._responses = stub.Control(self._request_iter())
+        self.events: list = []
+        first = self._next()
+        if not first.HasField("attached"):
+            raise TorquedError(f"expected an attach confirmation, got {first}")
+        self.session = first.attached.session
+
+    def _request_iter(self) -> Iterator[pb.ControlRequest]:
+        while True:
+            item = self._requests.get()
+            if item is None:
+                return
+            yield item
+
+    def _next(self) -> pb.ControlResponse:
+        try:
+            return next(self._responses)
+        except grpc.RpcError as e:  # the stream ended with a status
+            raise TorquedError(f"{e.code().name}: {e.details()}") from e
+        except StopIteration as e:
+            raise TorquedError("the server ended the stream") from e
+
+    def step(self, seq: int, t_s: float, q_rad: Sequence[float], qd_rad_s: Optional[Sequence[float]] = None) -> Torque:
+        """Sends one state sample and returns its torque; raises ``Rejected`` if refused."""
+        self._requests.put(pb.ControlRequest(state=pb.StateSample(
+            seq=seq, t_s=t_s, q_rad=list(q_rad), qd_rad_s=list(qd_rad_s or []))))
+        while True:
+            r = self._next()
+            if r.HasField("torque"):
+                t = r.torque
+                d = t.diagnostics
+                return Torque(t.seq, t.t_s, tuple(t.tau_nm), t.deadline_s, tuple(d.e_rad), tuple(d.s),
+                              tuple(d.k_star), tuple(d.clipped), t.missed_periods)
+            if r.HasField("event"):
+                e = r.event
+                if e.kind in (pb.EVENT_KIND_SAMPLE_REJECTED, pb.EVENT_KIND_UPDATE_REJECTED):
+                    raise Rejected(e.field, e.message, e.seq)
+                self.events.append(e)
+
+    def update_trajectory(self, trajectory: pb.Trajectory, splice_at_s: Optional[float] = None,
+                          blend_s: float = 0.2) -> None:
+        """Replaces the reference now, or splices it in at ``splice_at_s`` with a C² blend.
+        A refusal arrives as ``Rejected`` from the next ``step``."""
+        if splice_at_s is None:
+            update = pb.TrajectoryUpdate(trajectory=trajectory, mode=pb.UPDATE_MODE_REPLACE)
+        else:
+            update = pb.TrajectoryUpdate(trajectory=trajectory, mode=pb.UPDATE_MODE_SPLICE,
+                                         splice_at_s=splice_at_s, blend_s=blend_s)
+        self._requests.put(pb.ControlRequest(trajectory=update))
+
+    def close(self) -> None:
+        """Ends the stream; the session stays and can be attached again."""
+        self._requests.put(None)
+        for _ in self._responses:  # drain until the server closes its side
+            pass
+
+    def __enter__(self) -> "ControlStream":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class Client:
+    """A connection to ``torqued serve``."""
+
+    def __init__(self, address: str = "127.0.0.1:50051", timeout_s: float = 10.0):
+        self._channel = grpc.insecure_channel(address)
+        self._stub = pb_grpc.ControlServiceStub(self._channel)
+        self._timeout_s = timeout_s
+
+    def create_session(self, *, model: str = "paper-arm", model_toml: Optional[str] = None,
+                       controller: str = "dfontsm_sta", gains: str = "paper-sim",
+                       control_period_s: float = 0.001, velocity: str = "client",
+                       trajectory: Optional[pb.Trajectory] = None,
+                       torque_limits_nm: Optional[Sequence[float]] = None) -> SessionInfo:
+        """Creates a session. ``controller``: fontsm, fontsm_sta or dfontsm_sta; ``gains``:
+        paper-sim or paper-experiment; ``velocity``: client or estimated."""
+        if controller not in _KINDS:
+            raise ValueError(f"controller must be one of {sorted(_KINDS)}, got {controller!r}")
+        if velocity not in _VELOCITY:
+            raise ValueError(f"velocity must be one of {sorted(_VELOCITY)}, got {velocity!r}")
+        spec = pb.ArmModelSpec(toml=model_toml) if model_toml is not None else pb.ArmModelSpec(preset=model)
+        req = pb.CreateSessionRequest(
+            model=spec,
+            controller=pb.ControllerSpec(kind=_KINDS[controller], preset=gains),
+            control_period_s=control_period_s,
+            velocity_source=_VELOCITY[velocity],
+            torque_limits_nm=list(torque_limits_nm or []),
+        )
+        if trajectory is not None:
+            req.initial_trajectory.CopyFrom(trajectory)
+        try:
+            r = self._stub.CreateSession(req, timeout=self._timeout_s)
+        except grpc.RpcError as e:
+            raise TorquedError(f"{e.code().name}: {e.details()}") from e
+        s = r.session
+        return SessionInfo(s.id, s.model_name, s.dof, s.control_period_s, tuple(r.warnings))
+
+    def close_session(self, session_id: str) -> None:
+        self._stub.CloseSession(pb.CloseSessionRequest(session_id=session_id), timeout=self._timeout_s)
+
+    def control(self, session_id: str) -> ControlStream:
+        """Attaches a Control stream to a session."""
+        return ControlStream(self._stub, session_id, self._timeout_s)
+
+    def close(self) -> None:
+        self._channel.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

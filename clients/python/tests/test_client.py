@@ -1,0 +1,63 @@
+"""The Python client against a real `torqued serve`."""
+
+import math
+import struct
+
+import pytest
+
+import torqued
+
+
+def bits(x: float) -> str:
+    return struct.pack(">d", x).hex()
+
+
+def test_torques_are_bit_identical_to_the_rust_library(server, rust_golden):
+    with torqued.Client(server) as client:
+        session = client.create_session(controller="dfontsm_sta", gains="paper-sim",
+                                        trajectory=torqued.sinusoid([0.5, 0.4, 0.6, 0.8], 0.25))
+        assert len(session.warnings) == 4  # the paper-sim gains break Section 4's condition
+        with client.control(session.id) as stream:
+            for sample, want in zip(rust_golden["samples"], rust_golden["tau_bits"]):
+                torque = stream.step(sample["seq"], sample["t_s"], sample["q_rad"], sample["qd_rad_s"])
+                assert torque.seq == sample["seq"]
+                assert [bits(x) for x in torque.tau_nm] == want, f"sample {sample['seq']}"
+    assert len(rust_golden["samples"]) == 500
+
+
+def test_a_rejected_sample_names_the_field_and_changes_nothing(server):
+    with torqued.Client(server) as client:
+        ids = [client.create_session(trajectory=torqued.sinusoid([0.5, 0.4, 0.6, 0.8], 0.25)).id for _ in range(2)]
+        with client.control(ids[0]) as a, client.control(ids[1]) as b:
+            q, qd = [0.01, 0.0, 0.0, 0.0], [0.0] * 4
+            a.step(0, 0.0, q, qd)
+            b.step(0, 0.0, q, qd)
+            with pytest.raises(torqued.Rejected) as err:
+                a.step(1, 0.001, [0.0] * 3, qd)
+            assert err.value.field == "state.q_rad" and err.value.seq == 1
+            with pytest.raises(torqued.Rejected) as err:
+                a.step(2, 0.001, [0.0, math.nan, 0.0, 0.0], qd)
+            assert err.value.field == "state.q_rad[1]"
+            # Both sessions saw the same accepted samples: the same torque, to the bit.
+            assert a.step(3, 0.001, q, qd).tau_nm == b.step(3, 0.001, q, qd).tau_nm
+
+
+def test_estimated_velocities_and_a_trajectory_update(server):
+    with torqued.Client(server) as client:
+        session = client.create_session(velocity="estimated")
+        with client.control(session.id) as stream:
+            first = stream.step(0, 0.0, [0.0] * 4)
+            assert len(first.tau_nm) == 4 and all(math.isfinite(x) for x in first.tau_nm)
+            stream.update_trajectory(torqued.minimum_jerk([0.0] * 4, [0.2] * 4, 0.0, 1.0), splice_at_s=0.01)
+            for k in range(1, 100):
+                torque = stream.step(k, k * 1e-3, [0.0] * 4)
+                assert torque.missed_periods == 0
+            assert torque.e_rad[0] > 0.0  # the reference moved away from the held q = 0
+
+
+def test_bad_sessions_are_refused_with_the_field(server):
+    with torqued.Client(server) as client:
+        with pytest.raises(torqued.TorquedError, match="model.preset"):
+            client.create_session(model="no-such-arm")
+        with pytest.raises(ValueError):
+            client.create_session(controller="pid")
