@@ -31,7 +31,11 @@ async fn start_full() -> (
 ) {
     let (listener, addr) = service::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(service::serve_on(listener, 4, async {
+    let limits = service::Limits {
+        max_sessions: 4,
+        ..Default::default()
+    };
+    let server = tokio::spawn(service::serve_on(listener, limits, async {
         let _ = stopped.await;
     }));
     let client = ControlServiceClient::connect(format!("http://{addr}"))
@@ -517,4 +521,51 @@ async fn shutdown_ends_attached_streams_and_stops_the_server() {
         .expect("server stopped")
         .unwrap()
         .unwrap();
+}
+
+#[tokio::test]
+async fn a_session_left_without_a_stream_expires_after_the_grace_period() {
+    let (listener, addr) = service::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    let limits = service::Limits {
+        max_sessions: 4,
+        detach_grace: Duration::from_millis(200),
+    };
+    tokio::spawn(service::serve_on(listener, limits, std::future::pending()));
+    let mut client = ControlServiceClient::connect(format!("http://{addr}"))
+        .await
+        .unwrap();
+    let id = client
+        .create_session(create_request())
+        .await
+        .unwrap()
+        .into_inner()
+        .session
+        .unwrap()
+        .id;
+    // An attached session is kept however long it is attached...
+    let (tx, mut inbound) = open(&mut client, &id).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    tx.send(state_msg(0, 0.0)).await.unwrap();
+    expect_torque(next(&mut inbound).await);
+    // ...and freed once it has had no stream for longer than the grace period.
+    drop(tx);
+    let mut gone = false;
+    for _ in 0..200 {
+        match client
+            .get_session(pb::GetSessionRequest {
+                session_id: id.clone(),
+            })
+            .await
+        {
+            Err(e) if e.code() == Code::NotFound => {
+                gone = true;
+                break;
+            }
+            _ => tokio::time::sleep(Duration::from_millis(50)).await,
+        }
+    }
+    assert!(
+        gone,
+        "the session was still there 10 s after its stream ended"
+    );
 }

@@ -17,6 +17,9 @@ pub struct ServeArgs {
     /// The most sessions hosted at once.
     #[arg(long, default_value_t = 64)]
     max_sessions: usize,
+    /// Seconds a session without a stream (new, or whose stream ended) is kept for a re-attach.
+    #[arg(long, default_value_t = 10.0)]
+    detach_grace_s: f64,
 }
 
 async fn shutdown_signal() {
@@ -51,6 +54,19 @@ pub fn run(args: &ServeArgs) -> Result<()> {
     if args.max_sessions == 0 {
         bail!("--max-sessions: must be at least 1");
     }
+    if !(args.detach_grace_s.is_finite()
+        && args.detach_grace_s > 0.0
+        && args.detach_grace_s <= 86_400.0)
+    {
+        bail!(
+            "--detach-grace-s: must be in (0, 86400] s, got {}",
+            args.detach_grace_s
+        );
+    }
+    let limits = service::Limits {
+        max_sessions: args.max_sessions,
+        detach_grace: std::time::Duration::from_secs_f64(args.detach_grace_s),
+    };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -66,7 +82,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         }
         // One line on stdout with the address, so scripts and tests can find an ephemeral port.
         println!("torqued serve: listening on {addr}");
-        service::serve_on(listener, args.max_sessions, shutdown_signal())
+        service::serve_on(listener, limits, shutdown_signal())
             .await
             .context("serving")?;
         eprintln!("torqued serve: stopped");

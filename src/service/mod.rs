@@ -4,8 +4,8 @@
 //! stream (attach, trajectory updates, one TorqueCommand or one rejection event per state sample,
 //! in order), Echo, a limit on the number of sessions, message size limits, gRPC health and
 //! reflection (v1 and v1alpha), and a shutdown that first ends attached streams (health goes
-//! NOT_SERVING). **Not built yet**: authentication and TLS, per-caller limits, expiry of detached
-//! sessions, metrics, the Python client and the load tool (see the README).
+//! NOT_SERVING), expiry of sessions left without a stream. **Not built yet**: authentication and
+//! TLS, per-caller limits, metrics and the load tool (see the README).
 //!
 //! The per-sample work of a stream is: decode (tonic), validate + controller step
 //! ([`crate::session::Session::step`], no allocation), encode (the reply's repeated fields are
@@ -34,6 +34,23 @@ pub const MAX_MESSAGE_BYTES: usize = 1 << 20;
 /// Replies buffered per stream before the server waits for the client to read.
 const STREAM_BUFFER: usize = 256;
 
+/// How many sessions a server hosts and how long an unattached one is kept.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Limits {
+    pub max_sessions: usize,
+    /// A session with no stream (new, or whose stream ended) is freed after this long.
+    pub detach_grace: std::time::Duration,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_sessions: 64,
+            detach_grace: std::time::Duration::from_secs(10),
+        }
+    }
+}
+
 /// The service state shared by all calls.
 pub struct Service {
     registry: Arc<Registry>,
@@ -43,11 +60,11 @@ pub struct Service {
 
 impl Service {
     /// A service, and the switch that tells its streams the server is stopping.
-    pub fn new(max_sessions: usize) -> (Self, tokio::sync::watch::Sender<bool>) {
+    pub fn new(limits: Limits) -> (Self, tokio::sync::watch::Sender<bool>) {
         let (stop, stopping) = tokio::sync::watch::channel(false);
         (
             Self {
-                registry: Arc::new(Registry::new(max_sessions)),
+                registry: Arc::new(Registry::new(limits.max_sessions, limits.detach_grace)),
                 stopping,
             },
             stop,
@@ -294,7 +311,7 @@ async fn run_stream(
 /// on every accepted connection (tonic does not when given a listener).
 pub async fn serve_on(
     listener: tokio::net::TcpListener,
-    max_sessions: usize,
+    limits: Limits,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> Result<(), ServeError> {
     let incoming = TcpListenerStream::new(listener).map(|s| {
@@ -304,7 +321,17 @@ pub async fn serve_on(
         }
         s
     });
-    let (service, stop) = Service::new(max_sessions);
+    let (service, stop) = Service::new(limits);
+    // Frees sessions left without a stream past the grace period.
+    let registry = service.registry.clone();
+    let sweep = (limits.detach_grace / 4).max(std::time::Duration::from_millis(50));
+    let reaper = tokio::spawn(async move {
+        let mut tick = tokio::time::interval(sweep);
+        loop {
+            tick.tick().await;
+            registry.expire(std::time::Instant::now());
+        }
+    });
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<ControlServiceServer<Service>>().await;
     let reflection = || {
@@ -325,14 +352,16 @@ pub async fn serve_on(
         // Streams would otherwise keep the graceful shutdown waiting for ever.
         let _ = stop.send(true);
     };
-    tonic::transport::Server::builder()
+    let served = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(std::time::Duration::from_secs(10)))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(service.into_server())
         .serve_with_incoming_shutdown(incoming, stopping)
-        .await?;
+        .await;
+    reaper.abort();
+    served?;
     Ok(())
 }
 

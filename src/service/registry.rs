@@ -5,6 +5,7 @@
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
 
 use tonic::Status;
 
@@ -30,12 +31,16 @@ struct Slot {
     core: Option<Box<Session>>,
     /// Set by CloseSession; an attached stream ends at its next message.
     closed: Arc<AtomicBool>,
+    /// When the session was created or its last stream ended (`None` while attached).
+    idle_since: Option<Instant>,
 }
 
-/// The registry with its limit on the number of sessions.
+/// The registry with its limit on the number of sessions and the time an unattached session is
+/// kept.
 pub struct Registry {
     slots: Mutex<HashMap<String, Slot>>,
     max_sessions: usize,
+    grace: Duration,
 }
 
 fn new_id() -> Result<String, Status> {
@@ -46,11 +51,31 @@ fn new_id() -> Result<String, Status> {
 }
 
 impl Registry {
-    pub fn new(max_sessions: usize) -> Self {
+    /// `grace`: how long a session without a stream is kept (after its creation or after its
+    /// last stream ended) before [`Registry::expire`] frees it.
+    pub fn new(max_sessions: usize, grace: Duration) -> Self {
         Self {
             slots: Mutex::new(HashMap::new()),
             max_sessions,
+            grace,
         }
+    }
+
+    /// Frees every session that has had no stream for longer than the grace period; returns how
+    /// many. The server calls it periodically.
+    pub fn expire(&self, now: Instant) -> usize {
+        let grace = self.grace;
+        let mut slots = self.lock();
+        let before = slots.len();
+        slots.retain(|_, s| {
+            s.idle_since
+                .is_none_or(|t| now.saturating_duration_since(t) <= grace)
+        });
+        before - slots.len()
+    }
+
+    pub fn grace(&self) -> Duration {
+        self.grace
     }
 
     fn lock(&self) -> MutexGuard<'_, HashMap<String, Slot>> {
@@ -85,6 +110,7 @@ impl Registry {
                 info: info.clone(),
                 core: Some(Box::new(session)),
                 closed: Arc::new(AtomicBool::new(false)),
+                idle_since: Some(Instant::now()),
             },
         );
         Ok(info)
@@ -120,6 +146,7 @@ impl Registry {
             ))
         })?;
         slot.info.attached = true;
+        slot.idle_since = None;
         Ok((core, slot.info.clone(), slot.closed.clone()))
     }
 
@@ -130,10 +157,48 @@ impl Registry {
             slot.info.samples = core.samples();
             slot.info.last_t_s = core.last_t_s().unwrap_or(0.0);
             slot.core = Some(core);
+            slot.idle_since = Some(Instant::now());
         }
     }
 }
 
 fn not_found(id: &str) -> Status {
     Status::not_found(format!("no session {id}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::{ControllerConfig, ControllerGains};
+    use crate::model::ArmModel;
+    use crate::session::{SessionConfig, VelocitySource};
+
+    fn session() -> Session {
+        let gains = ControllerGains::preset(ControllerKind::Fontsm, "paper-sim").unwrap();
+        let cfg = SessionConfig::new(
+            ArmModel::paper_arm(),
+            ControllerConfig::new(gains, 1e-3),
+            VelocitySource::Client,
+        );
+        Session::new(cfg).unwrap().0
+    }
+
+    #[test]
+    fn unattached_sessions_expire_after_the_grace_period_attached_ones_never() {
+        let reg = Registry::new(8, Duration::from_secs(10));
+        let idle = reg.insert(session(), "paper-arm").unwrap().id;
+        let busy = reg.insert(session(), "paper-arm").unwrap().id;
+        let (core, _, _) = reg.attach(&busy).unwrap();
+        let t0 = Instant::now();
+        assert_eq!(reg.expire(t0 + Duration::from_secs(5)), 0);
+        assert_eq!(reg.expire(t0 + Duration::from_secs(11)), 1);
+        assert_eq!(reg.get(&idle).unwrap_err().code(), tonic::Code::NotFound);
+        assert!(reg.get(&busy).is_ok(), "an attached session never expires");
+        // Once its stream ends, the clock starts for it too.
+        reg.detach(&busy, core);
+        let t1 = Instant::now();
+        assert_eq!(reg.expire(t1 + Duration::from_secs(9)), 0);
+        assert_eq!(reg.expire(t1 + Duration::from_secs(11)), 1);
+        assert!(reg.list().is_empty());
+    }
 }
