@@ -83,7 +83,7 @@ impl Workspace {
             pos_is_zero,
             link_inertia_origin,
             alpha_sin_cos,
-            tool_rot: dh_rotation(tool.alpha_rad.sin_cos(), tool.theta_offset_rad),
+            tool_rot: DhRotation::new(tool.alpha_rad.sin_cos(), tool.theta_offset_rad).matrix(),
             tool_pos: dh_origin(tool),
             force: [Vector3::zeros(); MAX_JOINTS],
             moment: [Vector3::zeros(); MAX_JOINTS],
@@ -177,12 +177,6 @@ impl DhRotation {
         let (sa, ca, st, ct) = (self.sa, self.ca, self.st, self.ct);
         Matrix3::new(ct, -st, 0.0, ca * st, ca * ct, -sa, sa * st, sa * ct, ca)
     }
-}
-
-/// RotX(α)·RotZ(θ) (Craig's ^{i−1}R_i), given (sin α, cos α) and θ = q + offset.
-pub(crate) fn dh_rotation((sa, ca): (f64, f64), theta: f64) -> Matrix3<f64> {
-    let (st, ct) = theta.sin_cos();
-    Matrix3::new(ct, -st, 0.0, ca * st, ca * ct, -sa, sa * st, sa * ct, ca)
 }
 
 /// TransX(a) then RotX(α)·TransZ(d): the origin of frame i in frame i−1.

@@ -45,7 +45,7 @@ use crate::control::{ControlOutput, Controller, ControllerConfig, ControllerErro
 use crate::differentiator::LevantDifferentiator;
 use crate::linalg::JointArray;
 use crate::model::{ArmModel, MAX_JOINTS};
-use crate::trajectory::{eval_quintic, quintic, RefSample, Trajectory};
+use crate::trajectory::{eval_quintic, quintic, RefSample, Trajectory, Waypoint, Waypoints};
 
 /// Where a session's joint velocities come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -344,10 +344,19 @@ impl Session {
             Reference::Follow(t) => t.clone(),
             Reference::Spliced(sp) => sp.after.clone(),
             Reference::Hold(q) => {
+                // One waypoint: held at rest for all t.
                 let q = q.unwrap_or([0.0; MAX_JOINTS]);
-                Trajectory::min_jerk(&q[..self.n], &q[..self.n], 0.0, 1e-9).unwrap_or_else(|_| {
-                    unreachable!("a hold of finite values is a valid trajectory")
-                })
+                let point = Waypoint {
+                    t_s: 0.0,
+                    q_rad: q[..self.n].to_vec(),
+                    qd_rad_s: None,
+                    qdd_rad_s2: None,
+                };
+                Waypoints::new(&[point])
+                    .map(Trajectory::Waypoints)
+                    .unwrap_or_else(|_| {
+                        unreachable!("a hold of accepted, finite values is a valid waypoint")
+                    })
             }
         }
     }
@@ -666,6 +675,39 @@ mod tests {
             )
             .unwrap_err();
         assert_eq!(e.kind, RejectionKind::OutOfOrder);
+    }
+
+    #[test]
+    fn splice_from_a_hold_starts_at_the_held_point() {
+        let mut s = session(VelocitySource::Client, None);
+        let mut cmd = Command::default();
+        let q0 = [0.1, -0.2, 0.3, 0.0];
+        s.step(&sample(0, 0.0, &q0), &mut cmd).unwrap();
+        let to = Trajectory::min_jerk(&[0.5; 4], &[0.5; 4], 0.0, 1.0).unwrap();
+        s.update_trajectory(
+            to,
+            UpdateMode::Splice {
+                at_s: 0.01,
+                blend_s: 0.2,
+            },
+        )
+        .unwrap();
+        let mut prev = cmd.reference_q_rad;
+        for k in 1..400 {
+            s.step(&sample(k, k as f64 * 1e-3, &q0), &mut cmd).unwrap();
+            for j in 0..4 {
+                // Continuous from the held q0 to the new target: no step anywhere.
+                assert!(
+                    (cmd.reference_q_rad[j] - prev[j]).abs() < 5e-3,
+                    "jump at sample {k}"
+                );
+            }
+            prev = cmd.reference_q_rad;
+        }
+        assert!(
+            (prev[0] - 0.5).abs() < 1e-12,
+            "after the blend the new trajectory is followed"
+        );
     }
 
     #[test]

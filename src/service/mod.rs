@@ -26,7 +26,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::proto::v1 as pb;
 use crate::proto::v1::control_service_server::{ControlService, ControlServiceServer};
-use crate::session::{Command, RejectionKind, Session, StateSample};
+use crate::session::{Command, Session, StateSample};
 use registry::{Registry, SessionInfo};
 
 /// Largest message a client may send (a TOML model or a long waypoint list fits easily).
@@ -204,11 +204,10 @@ async fn run_stream(
     stopping: &mut tokio::sync::watch::Receiver<bool>,
 ) -> Box<Session> {
     let n = core.dof();
-    let mut attached = info.clone();
-    attached.attached = true;
+    // `Registry::attach` has already marked the info attached.
     let hello = pb::ControlResponse {
         msg: Some(pb::control_response::Msg::Attached(pb::Attached {
-            session: Some(session_message(&attached)),
+            session: Some(session_message(&info)),
         })),
     };
     if tx.send(Ok(hello)).await.is_err() {
@@ -264,14 +263,7 @@ async fn run_stream(
                             torque
                         }
                     }
-                    Err(r) => {
-                        let kind = match r.kind {
-                            RejectionKind::Invalid | RejectionKind::OutOfOrder => {
-                                pb::EventKind::SampleRejected
-                            }
-                        };
-                        event(kind, r.reason, r.field, s.seq)
-                    }
+                    Err(r) => event(pb::EventKind::SampleRejected, r.reason, r.field, s.seq),
                 }
             }
             Some(pb::control_request::Msg::Trajectory(u)) => {
