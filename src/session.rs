@@ -684,21 +684,25 @@ mod tests {
         let q0 = [0.1, -0.2, 0.3, 0.0];
         s.step(&sample(0, 0.0, &q0), &mut cmd).unwrap();
         let to = Trajectory::min_jerk(&[0.5; 4], &[0.5; 4], 0.0, 1.0).unwrap();
+        let blend_s = 0.5;
         s.update_trajectory(
             to,
             UpdateMode::Splice {
                 at_s: 0.01,
-                blend_s: 0.2,
+                blend_s,
             },
         )
         .unwrap();
+        // A quintic blend over T moving Δ peaks at 1.875·Δ/T: per 1 ms step, for the largest
+        // offset here (0.7 rad), 2.6e-3 rad. A jump would be the whole offset.
+        let max_step = 1.875 * 0.7 / blend_s * 1e-3 * 1.01;
         let mut prev = cmd.reference_q_rad;
-        for k in 1..400 {
+        for k in 1..700 {
             s.step(&sample(k, k as f64 * 1e-3, &q0), &mut cmd).unwrap();
             for j in 0..4 {
                 // Continuous from the held q0 to the new target: no step anywhere.
                 assert!(
-                    (cmd.reference_q_rad[j] - prev[j]).abs() < 5e-3,
+                    (cmd.reference_q_rad[j] - prev[j]).abs() <= max_step,
                     "jump at sample {k}"
                 );
             }
