@@ -8,6 +8,7 @@
 // Index loops mirror the equations (M_ij, q_i) and read better than zipped iterators here.
 #![allow(clippy::needless_range_loop)]
 
+pub mod client;
 pub mod closed_loop;
 pub mod control;
 pub mod differentiator;

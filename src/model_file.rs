@@ -103,7 +103,8 @@ impl FileDh {
     }
 }
 
-fn line_of(text: &str, byte: usize) -> usize {
+/// The 1-based line of a byte offset (for errors that point into a TOML file).
+pub(crate) fn line_of(text: &str, byte: usize) -> usize {
     text[..byte.min(text.len())].matches('\n').count() + 1
 }
 

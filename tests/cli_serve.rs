@@ -16,7 +16,7 @@ fn refuses_a_non_loopback_address_without_insecure() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains("--listen 0.0.0.0:0: not a loopback address"),
+        err.contains("listen 0.0.0.0:0: not a loopback address"),
         "{err}"
     );
 }

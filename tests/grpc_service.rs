@@ -31,11 +31,14 @@ async fn start_full() -> (
 ) {
     let (listener, addr) = service::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let limits = service::Limits {
-        max_sessions: 4,
+    let options = service::ServeOptions {
+        limits: service::Limits {
+            max_sessions: 4,
+            ..Default::default()
+        },
         ..Default::default()
     };
-    let server = tokio::spawn(service::serve_on(listener, limits, async {
+    let server = tokio::spawn(service::serve_on(listener, options, async {
         let _ = stopped.await;
     }));
     let client = ControlServiceClient::connect(format!("http://{addr}"))
@@ -526,11 +529,15 @@ async fn shutdown_ends_attached_streams_and_stops_the_server() {
 #[tokio::test]
 async fn a_session_left_without_a_stream_expires_after_the_grace_period() {
     let (listener, addr) = service::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
-    let limits = service::Limits {
-        max_sessions: 4,
-        detach_grace: Duration::from_millis(200),
+    let options = service::ServeOptions {
+        limits: service::Limits {
+            max_sessions: 4,
+            max_sessions_per_principal: 4,
+            detach_grace: Duration::from_millis(200),
+        },
+        ..Default::default()
     };
-    tokio::spawn(service::serve_on(listener, limits, std::future::pending()));
+    tokio::spawn(service::serve_on(listener, options, std::future::pending()));
     let mut client = ControlServiceClient::connect(format!("http://{addr}"))
         .await
         .unwrap();

@@ -1,25 +1,51 @@
 //! `torqued serve`: hosts controller sessions over gRPC until SIGINT or SIGTERM.
+//!
+//! Settings: `--config FILE` (or `TORQUED_CONFIG`), then environment variables, then flags; see
+//! `examples/torqued.toml`.
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
 
-use anyhow::{bail, Context, Result};
-use torqued::service;
+use anyhow::{Context, Result};
+use torqued::service::config::{ConfigFile, LogFormat, Overrides, Settings};
+use torqued::service::{self, ServeOptions};
 
 #[derive(clap::Args, Debug)]
 pub struct ServeArgs {
-    /// Address to listen on. Anything but loopback needs --insecure (TLS and tokens are not built
-    /// yet).
-    #[arg(long, default_value = "127.0.0.1:50051")]
-    listen: SocketAddr,
-    /// Allow a non-loopback address without TLS or authentication.
+    /// A TOML config file (see examples/torqued.toml). Flags and environment variables override
+    /// it.
+    #[arg(long, env = "TORQUED_CONFIG")]
+    config: Option<PathBuf>,
+    /// Address to listen on [default: 127.0.0.1:50051]. Anything but loopback needs TLS and
+    /// tokens in the config file, or --insecure.
+    #[arg(long, env = "TORQUED_LISTEN")]
+    listen: Option<SocketAddr>,
+    /// Serve Prometheus metrics at http://ADDR/metrics (loopback unless --insecure).
+    #[arg(long, env = "TORQUED_METRICS_LISTEN")]
+    metrics_listen: Option<SocketAddr>,
+    /// Allow a non-loopback address without TLS or tokens (logs a warning).
     #[arg(long)]
     insecure: bool,
-    /// The most sessions hosted at once.
-    #[arg(long, default_value_t = 64)]
-    max_sessions: usize,
-    /// Seconds a session without a stream (new, or whose stream ended) is kept for a re-attach.
-    #[arg(long, default_value_t = 10.0)]
-    detach_grace_s: f64,
+    /// The most sessions hosted at once [default: 64].
+    #[arg(long, env = "TORQUED_MAX_SESSIONS")]
+    max_sessions: Option<usize>,
+    /// The most sessions one principal may have [default: --max-sessions].
+    #[arg(long, env = "TORQUED_MAX_SESSIONS_PER_PRINCIPAL")]
+    max_sessions_per_principal: Option<usize>,
+    /// Seconds a session without a stream (new, or whose stream ended) is kept for a re-attach
+    /// [default: 10].
+    #[arg(long, env = "TORQUED_DETACH_GRACE_S")]
+    detach_grace_s: Option<f64>,
+    /// Seconds a shutdown waits for open calls before it stops anyway [default: 5].
+    #[arg(long, env = "TORQUED_SHUTDOWN_GRACE_S")]
+    shutdown_grace_s: Option<f64>,
+    /// Log format [default: text].
+    #[arg(long, env = "TORQUED_LOG_FORMAT", value_enum)]
+    log_format: Option<LogFormat>,
+    /// Log filter, as RUST_LOG: e.g. `info`, `torqued=debug` [default: info].
+    #[arg(long, env = "TORQUED_LOG")]
+    log: Option<String>,
 }
 
 async fn shutdown_signal() {
@@ -43,49 +69,93 @@ async fn shutdown_signal() {
     }
 }
 
-pub fn run(args: &ServeArgs) -> Result<()> {
-    if !args.listen.ip().is_loopback() && !args.insecure {
-        bail!(
-            "--listen {}: not a loopback address, and TLS and tokens are not available yet; \
-             pass --insecure to serve it in plaintext without authentication",
-            args.listen
-        );
-    }
-    if args.max_sessions == 0 {
-        bail!("--max-sessions: must be at least 1");
-    }
-    if !(args.detach_grace_s.is_finite()
-        && args.detach_grace_s > 0.0
-        && args.detach_grace_s <= 86_400.0)
-    {
-        bail!(
-            "--detach-grace-s: must be in (0, 86400] s, got {}",
-            args.detach_grace_s
-        );
-    }
-    let limits = service::Limits {
-        max_sessions: args.max_sessions,
-        detach_grace: std::time::Duration::from_secs_f64(args.detach_grace_s),
+/// Logs to stderr (stdout carries only the "listening on" line).
+fn init_logging(format: LogFormat, filter: &str) -> Result<()> {
+    let filter = tracing_subscriber::EnvFilter::try_new(filter)
+        .with_context(|| format!("log filter '{filter}'"))?;
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let installed = match format {
+        LogFormat::Text => builder.try_init(),
+        LogFormat::Json => builder.json().try_init(),
     };
+    installed.map_err(|e| anyhow::anyhow!("installing the logger: {e}"))
+}
+
+pub fn settings(args: &ServeArgs) -> Result<Settings> {
+    let file = args
+        .config
+        .as_deref()
+        .map(ConfigFile::load)
+        .transpose()?;
+    let over = Overrides {
+        listen: args.listen,
+        metrics_listen: args.metrics_listen,
+        insecure: args.insecure,
+        max_sessions: args.max_sessions,
+        max_sessions_per_principal: args.max_sessions_per_principal,
+        detach_grace_s: args.detach_grace_s,
+        shutdown_grace_s: args.shutdown_grace_s,
+        log_format: args.log_format,
+        log_filter: args.log.clone(),
+    };
+    Ok(Settings::resolve(file.as_ref(), &over)?)
+}
+
+pub fn run(args: &ServeArgs) -> Result<()> {
+    let settings = settings(args)?;
+    init_logging(settings.log_format, &settings.log_filter)?;
+    let tls = settings.tls.as_ref().map(|t| t.load()).transpose()?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
         .context("starting the async runtime")?;
     rt.block_on(async {
-        let (listener, addr) = service::bind(args.listen)
+        let (listener, addr) = service::bind(settings.listen)
             .await
-            .with_context(|| format!("--listen {}: cannot bind", args.listen))?;
-        if args.insecure && !addr.ip().is_loopback() {
-            eprintln!(
-                "torqued: warning: serving {addr} in plaintext without authentication (--insecure)"
+            .with_context(|| format!("listen {}: cannot bind", settings.listen))?;
+        let metrics_listener = match settings.metrics_listen {
+            Some(m) => {
+                let (l, a) = service::bind(m)
+                    .await
+                    .with_context(|| format!("metrics_listen {m}: cannot bind"))?;
+                tracing::info!("metrics at http://{a}/metrics");
+                Some(l)
+            }
+            None => None,
+        };
+        if settings.insecure {
+            tracing::warn!(
+                %addr,
+                tls = tls.is_some(),
+                tokens = settings.tokens.is_some(),
+                "insecure mode (--insecure): non-loopback addresses are served even without TLS or tokens"
             );
         }
+        if settings.tokens.is_none() {
+            tracing::info!("no tokens configured: every caller is 'anonymous'");
+        }
+        tracing::info!(
+            %addr,
+            tls = tls.is_some(),
+            mtls = settings.tls.as_ref().is_some_and(|t| t.client_ca.is_some()),
+            "serving"
+        );
         // One line on stdout with the address, so scripts and tests can find an ephemeral port.
         println!("torqued serve: listening on {addr}");
-        service::serve_on(listener, limits, shutdown_signal())
+        let options = ServeOptions {
+            limits: settings.limits,
+            tokens: settings.tokens.clone(),
+            tls,
+            shutdown_grace: settings.shutdown_grace,
+            metrics_listener,
+            metrics: Arc::default(),
+        };
+        service::serve_on(listener, options, shutdown_signal())
             .await
             .context("serving")?;
-        eprintln!("torqued serve: stopped");
+        tracing::info!("stopped");
         Ok(())
     })
 }

@@ -1,23 +1,28 @@
-//! `torqued.v1.ControlService`: controller sessions over gRPC (issue 4, first part).
+//! `torqued.v1.ControlService`: controller sessions over gRPC.
 //!
-//! Built: CreateSession / GetSession / ListSessions / CloseSession, the bidirectional Control
-//! stream (attach, trajectory updates, one TorqueCommand or one rejection event per state sample,
-//! in order), Echo, a limit on the number of sessions, message size limits, gRPC health and
-//! reflection (v1 and v1alpha), and a shutdown that first ends attached streams (health goes
-//! NOT_SERVING), expiry of sessions left without a stream. **Not built yet**: authentication and
-//! TLS, per-caller limits, metrics and the load tool (see the README).
+//! CreateSession / GetSession / ListSessions / CloseSession, the bidirectional Control stream
+//! (attach, trajectory updates, one TorqueCommand or one rejection event per state sample, in
+//! order), Echo and EchoStream (the transport's floor), limits on sessions in all and per
+//! principal, message size limits, bearer tokens ([`auth`]), optional TLS / mTLS, Prometheus
+//! metrics ([`metrics`]), gRPC health and reflection (v1 and v1alpha), expiry of sessions left
+//! without a stream, and a shutdown that turns health NOT_SERVING, ends attached streams and waits
+//! a bounded time.
 //!
 //! The per-sample work of a stream is: decode (tonic), validate + controller step
-//! ([`crate::session::Session::step`], no allocation), encode (the reply's repeated fields are
-//! allocated by prost).
+//! ([`crate::session::Session::step`], no allocation), a few relaxed atomic adds for the metrics,
+//! encode (the reply's repeated fields are allocated by prost).
 
+pub mod auth;
+pub mod config;
 pub mod convert;
+pub mod metrics;
 pub mod registry;
 
 use std::net::SocketAddr;
 use std::pin::Pin;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
@@ -27,6 +32,8 @@ use tonic::{Request, Response, Status, Streaming};
 use crate::proto::v1 as pb;
 use crate::proto::v1::control_service_server::{ControlService, ControlServiceServer};
 use crate::session::{Command, Session, StateSample};
+use auth::{principal_of, Authenticator, Tokens};
+use metrics::Metrics;
 use registry::{Registry, SessionInfo};
 
 /// Largest message a client may send (a TOML model or a long waypoint list fits easily).
@@ -38,15 +45,45 @@ const STREAM_BUFFER: usize = 256;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Limits {
     pub max_sessions: usize,
+    /// The most sessions one principal may have at once.
+    pub max_sessions_per_principal: usize,
     /// A session with no stream (new, or whose stream ended) is freed after this long.
-    pub detach_grace: std::time::Duration,
+    pub detach_grace: Duration,
 }
 
 impl Default for Limits {
     fn default() -> Self {
         Self {
             max_sessions: 64,
-            detach_grace: std::time::Duration::from_secs(10),
+            max_sessions_per_principal: 64,
+            detach_grace: Duration::from_secs(10),
+        }
+    }
+}
+
+/// How a server runs, beyond its listener.
+pub struct ServeOptions {
+    pub limits: Limits,
+    /// `None`: no authentication (every caller is [`auth::Principal::anonymous`]).
+    pub tokens: Option<Tokens>,
+    pub tls: Option<tonic::transport::ServerTlsConfig>,
+    /// How long a shutdown waits for calls and streams to finish before it gives up on them.
+    pub shutdown_grace: Duration,
+    /// Where to serve `GET /metrics` (plain HTTP), if anywhere.
+    pub metrics_listener: Option<tokio::net::TcpListener>,
+    /// Shared with the caller, who may read them (tests do).
+    pub metrics: Arc<Metrics>,
+}
+
+impl Default for ServeOptions {
+    fn default() -> Self {
+        Self {
+            limits: Limits::default(),
+            tokens: None,
+            tls: None,
+            shutdown_grace: Duration::from_secs(5),
+            metrics_listener: None,
+            metrics: Arc::new(Metrics::default()),
         }
     }
 }
@@ -54,21 +91,31 @@ impl Default for Limits {
 /// The service state shared by all calls.
 pub struct Service {
     registry: Arc<Registry>,
+    metrics: Arc<Metrics>,
     /// Turns true when the server is stopping: every attached stream ends.
     stopping: tokio::sync::watch::Receiver<bool>,
 }
 
 impl Service {
     /// A service, and the switch that tells its streams the server is stopping.
-    pub fn new(limits: Limits) -> (Self, tokio::sync::watch::Sender<bool>) {
+    pub fn new(limits: Limits, metrics: Arc<Metrics>) -> (Self, tokio::sync::watch::Sender<bool>) {
         let (stop, stopping) = tokio::sync::watch::channel(false);
         (
             Self {
-                registry: Arc::new(Registry::new(limits.max_sessions, limits.detach_grace)),
+                registry: Arc::new(Registry::new(limits)),
+                metrics,
                 stopping,
             },
             stop,
         )
+    }
+
+    /// Counts an error by its code on its way out.
+    fn counted<T>(&self, r: Result<T, Status>) -> Result<T, Status> {
+        if let Err(e) = &r {
+            self.metrics.count_error(e.code());
+        }
+        r
     }
 
     /// The tonic service with this project's message size limits.
@@ -115,42 +162,60 @@ impl ControlService for Service {
         &self,
         request: Request<pb::CreateSessionRequest>,
     ) -> Result<Response<pb::CreateSessionResponse>, Status> {
-        let req = request.into_inner();
-        let cfg = convert::session_config(&req)?;
-        let model_name = cfg.model.name().to_string();
-        let (session, warnings) = Session::new(cfg).map_err(|e| match e {
-            crate::session::SessionError::Rejected(r) => convert::invalid(&r.field, r.reason),
-            other => Status::invalid_argument(other.to_string()),
-        })?;
-        let info = self.registry.insert(session, &model_name)?;
-        Ok(Response::new(pb::CreateSessionResponse {
-            session: Some(session_message(&info)),
-            warnings,
-        }))
+        let result = (|| {
+            let caller = principal_of(&request)?;
+            let req = request.get_ref();
+            let cfg = convert::session_config(req)?;
+            let model_name = cfg.model.name().to_string();
+            let (session, warnings) = Session::new(cfg).map_err(|e| match e {
+                crate::session::SessionError::Rejected(r) => convert::invalid(&r.field, r.reason),
+                other => Status::invalid_argument(other.to_string()),
+            })?;
+            let info = self.registry.insert(session, &model_name, &caller)?;
+            tracing::info!(
+                session = %info.id, owner = %caller, model = %info.model_name,
+                controller = ?info.kind, dof = info.dof, "session created"
+            );
+            Ok(Response::new(pb::CreateSessionResponse {
+                session: Some(session_message(&info)),
+                warnings,
+            }))
+        })();
+        self.counted(result)
     }
 
     async fn get_session(
         &self,
         request: Request<pb::GetSessionRequest>,
     ) -> Result<Response<pb::Session>, Status> {
-        let info = self.registry.get(&request.into_inner().session_id)?;
-        Ok(Response::new(session_message(&info)))
+        let result = principal_of(&request)
+            .and_then(|caller| self.registry.get(&request.get_ref().session_id, &caller))
+            .map(|info| Response::new(session_message(&info)));
+        self.counted(result)
     }
 
     async fn list_sessions(
         &self,
-        _request: Request<pb::ListSessionsRequest>,
+        request: Request<pb::ListSessionsRequest>,
     ) -> Result<Response<pb::ListSessionsResponse>, Status> {
-        let sessions = self.registry.list().iter().map(session_message).collect();
-        Ok(Response::new(pb::ListSessionsResponse { sessions }))
+        let result = principal_of(&request).map(|caller| {
+            let sessions = self.registry.list(&caller).iter().map(session_message).collect();
+            Response::new(pb::ListSessionsResponse { sessions })
+        });
+        self.counted(result)
     }
 
     async fn close_session(
         &self,
         request: Request<pb::CloseSessionRequest>,
     ) -> Result<Response<pb::CloseSessionResponse>, Status> {
-        self.registry.close(&request.into_inner().session_id)?;
-        Ok(Response::new(pb::CloseSessionResponse {}))
+        let id = &request.get_ref().session_id;
+        let result = principal_of(&request).and_then(|caller| {
+            self.registry.close(id, &caller)?;
+            tracing::info!(session = %id, owner = %caller, "session closed");
+            Ok(Response::new(pb::CloseSessionResponse {}))
+        });
+        self.counted(result)
     }
 
     type ControlStream = ControlStream;
@@ -159,28 +224,33 @@ impl ControlService for Service {
         &self,
         request: Request<Streaming<pb::ControlRequest>>,
     ) -> Result<Response<Self::ControlStream>, Status> {
+        let result = self.attach(request).await;
+        self.counted(result)
+    }
+
+    type EchoStreamStream =
+        Pin<Box<dyn Stream<Item = Result<pb::EchoResponse, Status>> + Send>>;
+
+    async fn echo_stream(
+        &self,
+        request: Request<Streaming<pb::EchoRequest>>,
+    ) -> Result<Response<Self::EchoStreamStream>, Status> {
         let mut inbound = request.into_inner();
-        let first = inbound
-            .message()
-            .await?
-            .ok_or_else(|| Status::invalid_argument("attach: the stream ended before an attach"))?;
-        let Some(pb::control_request::Msg::Attach(attach)) = first.msg else {
-            return Err(Status::invalid_argument(
-                "attach: the first message of a Control stream must be an attach",
-            ));
-        };
-        let id = attach.session_id;
-        let (core, info, closed) = self.registry.attach(&id)?;
         let (tx, rx) = mpsc::channel(STREAM_BUFFER);
-        let registry = self.registry.clone();
         let mut stopping = self.stopping.clone();
         tokio::spawn(async move {
-            let core = run_stream(core, info, &mut inbound, &tx, &closed, &mut stopping).await;
-            registry.detach(&id, core);
+            loop {
+                let next = tokio::select! {
+                    m = inbound.message() => m,
+                    _ = stopping.wait_for(|stop| *stop) => return,
+                };
+                let Ok(Some(m)) = next else { return };
+                if tx.send(Ok(pb::EchoResponse { payload: m.payload })).await.is_err() {
+                    return;
+                }
+            }
         });
-        Ok(Response::new(
-            Box::pin(ReceiverStream::new(rx)) as ControlStream
-        ))
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx)) as Self::EchoStreamStream))
     }
 
     async fn echo(
@@ -193,21 +263,78 @@ impl ControlService for Service {
     }
 }
 
-/// Serves one attached stream until the client ends it, the session is closed, or the reply
-/// channel is gone; returns the session's core.
-async fn run_stream(
-    mut core: Box<Session>,
+impl Service {
+    /// Reads the attach, takes the session's core and spawns the stream's task.
+    async fn attach(
+        &self,
+        request: Request<Streaming<pb::ControlRequest>>,
+    ) -> Result<Response<ControlStream>, Status> {
+        let caller = principal_of(&request)?;
+        let mut inbound = request.into_inner();
+        let first = inbound
+            .message()
+            .await?
+            .ok_or_else(|| Status::invalid_argument("attach: the stream ended before an attach"))?;
+        let Some(pb::control_request::Msg::Attach(attach)) = first.msg else {
+            return Err(Status::invalid_argument(
+                "attach: the first message of a Control stream must be an attach",
+            ));
+        };
+        let id = attach.session_id;
+        let (core, info, closed) = self.registry.attach(&id, &caller)?;
+        tracing::info!(session = %id, owner = %caller, "stream attached");
+        let (tx, rx) = mpsc::channel(STREAM_BUFFER);
+        let registry = self.registry.clone();
+        let metrics = self.metrics.clone();
+        let mut stopping = self.stopping.clone();
+        tokio::spawn(async move {
+            metrics.streams_attached.fetch_add(1, Ordering::Relaxed);
+            let stream = AttachedStream {
+                info,
+                tx: &tx,
+                closed: &closed,
+                metrics: &metrics,
+            };
+            let core = stream.run(core, &mut inbound, &mut stopping).await;
+            metrics.streams_attached.fetch_sub(1, Ordering::Relaxed);
+            tracing::info!(session = %id, samples = core.samples(), "stream ended; session kept for a re-attach");
+            registry.detach(&id, core);
+        });
+        Ok(Response::new(
+            Box::pin(ReceiverStream::new(rx)) as ControlStream
+        ))
+    }
+}
+
+/// What one attached stream works with.
+struct AttachedStream<'a> {
     info: SessionInfo,
+    tx: &'a mpsc::Sender<Result<pb::ControlResponse, Status>>,
+    closed: &'a std::sync::atomic::AtomicBool,
+    metrics: &'a Metrics,
+}
+
+impl AttachedStream<'_> {
+    /// Sends an error that ends the stream, counting it.
+    async fn end_with(&self, status: Status) {
+        self.metrics.count_error(status.code());
+        let _ = self.tx.send(Err(status)).await;
+    }
+
+/// Serves the stream until the client ends it, the session is closed, or the reply
+/// channel is gone; returns the session's core.
+async fn run(
+    &self,
+    mut core: Box<Session>,
     inbound: &mut Streaming<pb::ControlRequest>,
-    tx: &mpsc::Sender<Result<pb::ControlResponse, Status>>,
-    closed: &std::sync::atomic::AtomicBool,
     stopping: &mut tokio::sync::watch::Receiver<bool>,
 ) -> Box<Session> {
+    let (info, tx, closed, metrics) = (&self.info, self.tx, self.closed, self.metrics);
     let n = core.dof();
     // `Registry::attach` has already marked the info attached.
     let hello = pb::ControlResponse {
         msg: Some(pb::control_response::Msg::Attached(pb::Attached {
-            session: Some(session_message(&info)),
+            session: Some(session_message(info)),
         })),
     };
     if tx.send(Ok(hello)).await.is_err() {
@@ -220,20 +347,18 @@ async fn run_stream(
             _ = stopping.wait_for(|stop| *stop) => None,
         };
         let Some(next) = next else {
-            let _ = tx
-                .send(Err(Status::unavailable("the server is shutting down")))
+            self.end_with(Status::unavailable("the server is shutting down"))
                 .await;
             return core;
         };
+        let received = Instant::now();
         let msg = match next {
             Ok(Some(m)) => m,
             // The client finished or the connection broke: keep the session for a re-attach.
             Ok(None) | Err(_) => return core,
         };
         if closed.load(Ordering::Acquire) {
-            let _ = tx
-                .send(Err(Status::not_found("the session was closed")))
-                .await;
+            self.end_with(Status::not_found("the session was closed")).await;
             return core;
         }
         let reply = match msg.msg {
@@ -244,8 +369,11 @@ async fn run_stream(
                     q_rad: &s.q_rad,
                     qd_rad_s: &s.qd_rad_s,
                 };
-                match core.step(&sample, &mut cmd) {
+                let stepped = core.step(&sample, &mut cmd);
+                metrics.step.observe(received.elapsed());
+                match stepped {
                     Ok(()) => {
+                        metrics.samples.fetch_add(1, Ordering::Relaxed);
                         let torque = pb::ControlResponse {
                             msg: Some(pb::control_response::Msg::Torque(convert::torque(&cmd, n))),
                         };
@@ -263,7 +391,11 @@ async fn run_stream(
                             torque
                         }
                     }
-                    Err(r) => event(pb::EventKind::SampleRejected, r.reason, r.field, s.seq),
+                    Err(r) => {
+                        metrics.samples_rejected.fetch_add(1, Ordering::Relaxed);
+                        tracing::debug!(session = %info.id, seq = s.seq, field = %r.field, reason = %r.reason, "sample rejected");
+                        event(pb::EventKind::SampleRejected, r.reason, r.field, s.seq)
+                    }
                 }
             }
             Some(pb::control_request::Msg::Trajectory(u)) => {
@@ -275,8 +407,16 @@ async fn run_stream(
                             .map_err(|r| (r.field, r.reason))
                     });
                 match result {
-                    Ok(()) => continue,
-                    Err((field, reason)) => event(pb::EventKind::UpdateRejected, reason, field, 0),
+                    Ok(()) => {
+                        metrics.updates_accepted.fetch_add(1, Ordering::Relaxed);
+                        tracing::debug!(session = %info.id, "trajectory updated");
+                        continue;
+                    }
+                    Err((field, reason)) => {
+                        metrics.updates_rejected.fetch_add(1, Ordering::Relaxed);
+                        tracing::debug!(session = %info.id, field = %field, reason = %reason, "trajectory update rejected");
+                        event(pb::EventKind::UpdateRejected, reason, field, 0)
+                    }
                 }
             }
             Some(pb::control_request::Msg::Attach(_)) => event(
@@ -295,15 +435,18 @@ async fn run_stream(
         if tx.send(Ok(reply)).await.is_err() {
             return core;
         }
+        metrics.reply.observe(received.elapsed());
     }
+}
 }
 
 /// Serves on an already bound listener until `shutdown` resolves; then health turns
-/// NOT_SERVING, attached streams are ended (UNAVAILABLE) and the server stops. TCP_NODELAY is set
-/// on every accepted connection (tonic does not when given a listener).
+/// NOT_SERVING, attached streams are ended (UNAVAILABLE), and the server stops once its calls are
+/// done or `shutdown_grace` has passed. TCP_NODELAY is set on every accepted connection (tonic
+/// does not when given a listener).
 pub async fn serve_on(
     listener: tokio::net::TcpListener,
-    limits: Limits,
+    options: ServeOptions,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> Result<(), ServeError> {
     let incoming = TcpListenerStream::new(listener).map(|s| {
@@ -313,16 +456,32 @@ pub async fn serve_on(
         }
         s
     });
-    let (service, stop) = Service::new(limits);
+    let ServeOptions {
+        limits,
+        tokens,
+        tls,
+        shutdown_grace,
+        metrics_listener,
+        metrics,
+    } = options;
+    if tokens.as_ref().is_some_and(|t| t.is_empty()) {
+        return Err(ServeError::NoTokens);
+    }
+    let (service, stop) = Service::new(limits, metrics.clone());
     // Frees sessions left without a stream past the grace period.
     let registry = service.registry.clone();
-    let sweep = (limits.detach_grace / 4).max(std::time::Duration::from_millis(50));
+    let sweep = (limits.detach_grace / 4).max(Duration::from_millis(50));
     let reaper = tokio::spawn(async move {
         let mut tick = tokio::time::interval(sweep);
         loop {
             tick.tick().await;
-            registry.expire(std::time::Instant::now());
+            registry.expire(Instant::now());
         }
+    });
+    let scraper = metrics_listener.map(|l| {
+        let registry = service.registry.clone();
+        let metrics = metrics.clone();
+        tokio::spawn(metrics::serve_http(l, move || metrics.render(registry.len())))
     });
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<ControlServiceServer<Service>>().await;
@@ -333,8 +492,10 @@ pub async fn serve_on(
     };
     let reflection_v1 = reflection().build_v1()?;
     let reflection_v1alpha = reflection().build_v1alpha()?;
+    let mut stopped = stop.subscribe();
     let stopping = async move {
         shutdown.await;
+        tracing::info!("shutting down: health NOT_SERVING, ending streams");
         health
             .set_not_serving::<ControlServiceServer<Service>>()
             .await;
@@ -344,22 +505,45 @@ pub async fn serve_on(
         // Streams would otherwise keep the graceful shutdown waiting for ever.
         let _ = stop.send(true);
     };
-    let served = tonic::transport::Server::builder()
-        .http2_keepalive_interval(Some(std::time::Duration::from_secs(10)))
+    let authenticated = tonic::service::interceptor::InterceptedService::new(
+        service.into_server(),
+        Authenticator::new(tokens.map(Arc::new), metrics),
+    );
+    let mut builder = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(Duration::from_secs(10)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(20)));
+    if let Some(tls) = tls {
+        builder = builder.tls_config(tls)?;
+    }
+    let served = builder
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
-        .add_service(service.into_server())
-        .serve_with_incoming_shutdown(incoming, stopping)
-        .await;
+        .add_service(authenticated)
+        .serve_with_incoming_shutdown(incoming, stopping);
+    let gave_up = async {
+        let _ = stopped.wait_for(|s| *s).await;
+        tokio::time::sleep(shutdown_grace).await;
+    };
+    let result = tokio::select! {
+        r = served => r.map_err(ServeError::from),
+        _ = gave_up => {
+            tracing::warn!(?shutdown_grace, "shutdown: calls still open after the grace period; stopping anyway");
+            Ok(())
+        }
+    };
     reaper.abort();
-    served?;
-    Ok(())
+    if let Some(s) = scraper {
+        s.abort();
+    }
+    result
 }
 
 /// The server could not be set up or failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
+    #[error("authentication is on but no token is configured: nobody could call")]
+    NoTokens,
     #[error("reflection: {0}")]
     Reflection(#[from] tonic_reflection::server::Error),
     #[error("transport: {0}")]

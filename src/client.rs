@@ -1,0 +1,321 @@
+//! A typed Rust client of `torqued.v1.ControlService`: connect (plaintext, TLS or mTLS, with or
+//! without a bearer token), manage sessions, and drive one over a Control stream. The edge agent,
+//! `torqued loadgen` and the tests use it.
+//!
+//! ```no_run
+//! # async fn demo() -> Result<(), Box<dyn std::error::Error>> {
+//! use torqued::client::{Client, ClientConfig, Reply};
+//! use torqued::proto::v1 as pb;
+//! let mut client = Client::connect(&ClientConfig::plaintext("http://127.0.0.1:50051")).await?;
+//! let created = client.create_session(torqued::client::preset_request("paper-sim")).await?;
+//! let mut stream = client.open(&created.session.unwrap().id).await?;
+//! let reply = stream.step(0, 0.0, &[0.0; 4], &[0.0; 4]).await?;
+//! if let Reply::Torque(t) = reply {
+//!     println!("tau = {:?} N·m", t.tau_nm);
+//! }
+//! # Ok(()) }
+//! ```
+
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
+use tonic::{Request, Status, Streaming};
+
+use crate::proto::v1 as pb;
+use crate::proto::v1::control_service_client::ControlServiceClient;
+
+/// Client-side TLS: the CA that signed the server's certificate, the name to check it against,
+/// and, for mTLS, the client's own certificate and key (all PEM).
+#[derive(Debug, Clone)]
+pub struct ClientTls {
+    pub ca_pem: Vec<u8>,
+    pub domain: String,
+    pub identity_pem: Option<(Vec<u8>, Vec<u8>)>,
+}
+
+/// Where and how to connect.
+#[derive(Debug, Clone)]
+pub struct ClientConfig {
+    /// `http://host:port`, or `https://host:port` with [`ClientConfig::tls`].
+    pub url: String,
+    /// Sent as `authorization: Bearer <token>` on every call.
+    pub token: Option<String>,
+    pub tls: Option<ClientTls>,
+}
+
+impl ClientConfig {
+    pub fn plaintext(url: impl Into<String>) -> Self {
+        Self {
+            url: url.into(),
+            token: None,
+            tls: None,
+        }
+    }
+
+    pub fn with_token(mut self, token: impl Into<String>) -> Self {
+        self.token = Some(token.into());
+        self
+    }
+
+    pub fn with_tls(mut self, tls: ClientTls) -> Self {
+        self.tls = Some(tls);
+        self
+    }
+}
+
+/// Adds the bearer token to every call.
+#[derive(Clone)]
+pub struct BearerToken(Option<MetadataValue<Ascii>>);
+
+impl tonic::service::Interceptor for BearerToken {
+    fn call(&mut self, mut request: Request<()>) -> Result<Request<()>, Status> {
+        if let Some(v) = &self.0 {
+            request.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(request)
+    }
+}
+
+/// The generated client with the token interceptor, for calls this module does not wrap.
+pub type RawClient = ControlServiceClient<InterceptedService<Channel, BearerToken>>;
+
+/// A connection could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    #[error("url '{url}': {source}")]
+    Url {
+        url: String,
+        source: tonic::transport::Error,
+    },
+    #[error("token: not a valid header value (printable ASCII only)")]
+    Token,
+    #[error("TLS: {0}")]
+    Tls(tonic::transport::Error),
+    #[error("connecting to {url}: {source}")]
+    Connect {
+        url: String,
+        source: tonic::transport::Error,
+    },
+    #[error("{0}")]
+    Status(#[from] Status),
+    #[error("the stream ended")]
+    StreamEnded,
+    #[error("the server sent {0} where an attach answer was due")]
+    Unexpected(String),
+}
+
+/// A connected client.
+#[derive(Clone)]
+pub struct Client {
+    inner: RawClient,
+}
+
+impl Client {
+    pub async fn connect(cfg: &ClientConfig) -> Result<Self, ClientError> {
+        let mut endpoint = Endpoint::from_shared(cfg.url.clone())
+            .map_err(|source| ClientError::Url {
+                url: cfg.url.clone(),
+                source,
+            })?
+            .tcp_nodelay(true)
+            .http2_keep_alive_interval(std::time::Duration::from_secs(10));
+        if let Some(tls) = &cfg.tls {
+            let mut t = ClientTlsConfig::new()
+                .ca_certificate(Certificate::from_pem(&tls.ca_pem))
+                .domain_name(tls.domain.clone());
+            if let Some((cert, key)) = &tls.identity_pem {
+                t = t.identity(Identity::from_pem(cert, key));
+            }
+            endpoint = endpoint.tls_config(t).map_err(ClientError::Tls)?;
+        }
+        let channel = endpoint
+            .connect()
+            .await
+            .map_err(|source| ClientError::Connect {
+                url: cfg.url.clone(),
+                source,
+            })?;
+        let token = cfg
+            .token
+            .as_ref()
+            .map(|t| format!("Bearer {t}").parse().map_err(|_| ClientError::Token))
+            .transpose()?;
+        let inner = ControlServiceClient::with_interceptor(channel, BearerToken(token))
+            .max_decoding_message_size(crate::service::MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(crate::service::MAX_MESSAGE_BYTES);
+        Ok(Self { inner })
+    }
+
+    /// The generated client underneath.
+    pub fn raw(&mut self) -> &mut RawClient {
+        &mut self.inner
+    }
+
+    pub async fn create_session(
+        &mut self,
+        req: pb::CreateSessionRequest,
+    ) -> Result<pb::CreateSessionResponse, Status> {
+        Ok(self.inner.create_session(req).await?.into_inner())
+    }
+
+    pub async fn get_session(&mut self, id: &str) -> Result<pb::Session, Status> {
+        let req = pb::GetSessionRequest {
+            session_id: id.to_string(),
+        };
+        Ok(self.inner.get_session(req).await?.into_inner())
+    }
+
+    /// The caller's own sessions.
+    pub async fn list_sessions(&mut self) -> Result<Vec<pb::Session>, Status> {
+        let req = pb::ListSessionsRequest {};
+        Ok(self.inner.list_sessions(req).await?.into_inner().sessions)
+    }
+
+    pub async fn close_session(&mut self, id: &str) -> Result<(), Status> {
+        let req = pb::CloseSessionRequest {
+            session_id: id.to_string(),
+        };
+        self.inner.close_session(req).await?;
+        Ok(())
+    }
+
+    /// Opens a Control stream on a session: sends the attach and waits for its answer.
+    pub async fn open(&mut self, session_id: &str) -> Result<ControlStream, ClientError> {
+        let (tx, rx) = mpsc::channel(256);
+        let attach = pb::ControlRequest {
+            msg: Some(pb::control_request::Msg::Attach(pb::Attach {
+                session_id: session_id.to_string(),
+            })),
+        };
+        tx.send(attach)
+            .await
+            .map_err(|_| ClientError::StreamEnded)?;
+        let mut inbound = self
+            .inner
+            .control(ReceiverStream::new(rx))
+            .await?
+            .into_inner();
+        match inbound.message().await?.and_then(|m| m.msg) {
+            Some(pb::control_response::Msg::Attached(a)) => Ok(ControlStream {
+                tx,
+                inbound,
+                session: a.session.unwrap_or_default(),
+            }),
+            Some(other) => Err(ClientError::Unexpected(format!("{other:?}"))),
+            None => Err(ClientError::StreamEnded),
+        }
+    }
+}
+
+/// The server's answer to one state sample.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Reply {
+    Torque(pb::TorqueCommand),
+    /// The sample was refused; the session is unchanged.
+    Rejected(pb::Event),
+}
+
+/// An attached Control stream.
+pub struct ControlStream {
+    tx: mpsc::Sender<pb::ControlRequest>,
+    inbound: Streaming<pb::ControlResponse>,
+    /// The session as it was at the attach.
+    pub session: pb::Session,
+}
+
+impl ControlStream {
+    /// Sends any client message.
+    pub async fn send(&self, msg: pb::control_request::Msg) -> Result<(), ClientError> {
+        self.tx
+            .send(pb::ControlRequest { msg: Some(msg) })
+            .await
+            .map_err(|_| ClientError::StreamEnded)
+    }
+
+    /// Sends one state sample (empty `qd_rad_s` when the server estimates velocities).
+    pub async fn send_state(
+        &self,
+        seq: u64,
+        t_s: f64,
+        q_rad: &[f64],
+        qd_rad_s: &[f64],
+    ) -> Result<(), ClientError> {
+        self.send(pb::control_request::Msg::State(pb::StateSample {
+            seq,
+            t_s,
+            q_rad: q_rad.to_vec(),
+            qd_rad_s: qd_rad_s.to_vec(),
+        }))
+        .await
+    }
+
+    /// Replaces or splices the reference trajectory.
+    pub async fn update_trajectory(&self, update: pb::TrajectoryUpdate) -> Result<(), ClientError> {
+        self.send(pb::control_request::Msg::Trajectory(update)).await
+    }
+
+    /// The next server message; `None` when the server ended the stream.
+    pub async fn next(&mut self) -> Result<Option<pb::control_response::Msg>, Status> {
+        Ok(self.inbound.message().await?.and_then(|m| m.msg))
+    }
+
+    /// Sends a sample and waits for its answer, skipping events that are not about it (warnings,
+    /// trajectory ends, rejected updates).
+    pub async fn step(
+        &mut self,
+        seq: u64,
+        t_s: f64,
+        q_rad: &[f64],
+        qd_rad_s: &[f64],
+    ) -> Result<Reply, ClientError> {
+        self.send_state(seq, t_s, q_rad, qd_rad_s).await?;
+        loop {
+            match self.next().await?.ok_or(ClientError::StreamEnded)? {
+                pb::control_response::Msg::Torque(t) => return Ok(Reply::Torque(t)),
+                pb::control_response::Msg::Event(e)
+                    if e.kind == pb::EventKind::SampleRejected as i32 && e.seq == seq =>
+                {
+                    return Ok(Reply::Rejected(e))
+                }
+                _ => continue,
+            }
+        }
+    }
+
+    /// Ends the client's side; the server keeps the session for a re-attach.
+    pub fn finish(self) -> Streaming<pb::ControlResponse> {
+        self.inbound
+    }
+}
+
+/// A request for a session on the `paper-arm` preset with DFONTSM-STA and a gain preset
+/// (`paper-sim` or `paper-experiment`), client velocities, 1 ms, the paper's benchmark sinusoid.
+pub fn preset_request(gains: &str) -> pb::CreateSessionRequest {
+    pb::CreateSessionRequest {
+        model: Some(pb::ArmModelSpec {
+            source: Some(pb::arm_model_spec::Source::Preset("paper-arm".into())),
+        }),
+        controller: Some(pb::ControllerSpec {
+            kind: pb::ControllerKind::DfontsmSta as i32,
+            gains: Some(pb::controller_spec::Gains::Preset(gains.into())),
+        }),
+        control_period_s: 1e-3,
+        velocity_source: pb::VelocitySource::Client as i32,
+        initial_trajectory: Some(pb::Trajectory {
+            kind: Some(pb::trajectory::Kind::Sinusoid(pb::Sinusoid {
+                joints: [0.5, 0.4, 0.6, 0.8]
+                    .iter()
+                    .map(|&a| pb::SineJoint {
+                        amplitude_rad: a,
+                        frequency_hz: 0.25,
+                        phase_rad: 0.0,
+                        offset_rad: 0.0,
+                    })
+                    .collect(),
+            })),
+        }),
+        ..Default::default()
+    }
+}
