@@ -140,7 +140,11 @@ impl Client {
         let token = cfg
             .token
             .as_ref()
-            .map(|t| format!("Bearer {t}").parse().map_err(|_| ClientError::Token))
+            .map(|t| {
+                format!("Bearer {t}")
+                    .parse()
+                    .map_err(|_| ClientError::Token)
+            })
             .transpose()?;
         let inner = ControlServiceClient::with_interceptor(channel, BearerToken(token))
             .max_decoding_message_size(crate::service::MAX_MESSAGE_BYTES)
@@ -199,7 +203,7 @@ impl Client {
             .into_inner();
         match inbound.message().await?.and_then(|m| m.msg) {
             Some(pb::control_response::Msg::Attached(a)) => Ok(ControlStream {
-                tx,
+                sender: ControlSender { tx },
                 inbound,
                 session: a.session.unwrap_or_default(),
             }),
@@ -219,13 +223,20 @@ pub enum Reply {
 
 /// An attached Control stream.
 pub struct ControlStream {
-    tx: mpsc::Sender<pb::ControlRequest>,
+    sender: ControlSender,
     inbound: Streaming<pb::ControlResponse>,
     /// The session as it was at the attach.
     pub session: pb::Session,
 }
 
-impl ControlStream {
+/// The sending half of a Control stream (cheap to clone); dropping every copy ends the client's
+/// side.
+#[derive(Clone)]
+pub struct ControlSender {
+    tx: mpsc::Sender<pb::ControlRequest>,
+}
+
+impl ControlSender {
     /// Sends any client message.
     pub async fn send(&self, msg: pb::control_request::Msg) -> Result<(), ClientError> {
         self.tx
@@ -250,10 +261,34 @@ impl ControlStream {
         }))
         .await
     }
+}
+
+impl ControlStream {
+    /// Sends any client message.
+    pub async fn send(&self, msg: pb::control_request::Msg) -> Result<(), ClientError> {
+        self.sender.send(msg).await
+    }
+
+    /// The two halves, for a sender and a reader that run apart.
+    pub fn split(self) -> (ControlSender, Streaming<pb::ControlResponse>) {
+        (self.sender, self.inbound)
+    }
+
+    /// Sends one state sample (empty `qd_rad_s` when the server estimates velocities).
+    pub async fn send_state(
+        &self,
+        seq: u64,
+        t_s: f64,
+        q_rad: &[f64],
+        qd_rad_s: &[f64],
+    ) -> Result<(), ClientError> {
+        self.sender.send_state(seq, t_s, q_rad, qd_rad_s).await
+    }
 
     /// Replaces or splices the reference trajectory.
     pub async fn update_trajectory(&self, update: pb::TrajectoryUpdate) -> Result<(), ClientError> {
-        self.send(pb::control_request::Msg::Trajectory(update)).await
+        self.send(pb::control_request::Msg::Trajectory(update))
+            .await
     }
 
     /// The next server message; `None` when the server ended the stream.

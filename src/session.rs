@@ -490,11 +490,17 @@ impl Session {
         }
         self.controller.hold(missed);
         let mut qd = [0.0; MAX_JOINTS];
-        for j in 0..n {
-            // The estimator runs on every sample so it is warm when a sample lacks q̇; over a
-            // gap it sees the new q as if one period had passed (its error then settles).
-            let estimate = self.estimators[j].update(s.q_rad[j]);
-            qd[j] = if has_qd { s.qd_rad_s[j] } else { estimate };
+        if self.velocity == VelocitySource::Client {
+            // Every sample carries q̇ (checked above): the estimator is never needed, and it
+            // would cost as much as the controller (ten cube roots per joint).
+            qd[..n].copy_from_slice(s.qd_rad_s);
+        } else {
+            for j in 0..n {
+                // The estimator runs on every sample so it is warm when a sample lacks q̇; over
+                // a gap it sees the new q as if one period had passed (its error then settles).
+                let estimate = self.estimators[j].update(s.q_rad[j]);
+                qd[j] = if has_qd { s.qd_rad_s[j] } else { estimate };
+            }
         }
         let mut r = RefSample::default();
         self.sample_reference(s.t_s, &mut r);

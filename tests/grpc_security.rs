@@ -219,9 +219,13 @@ async fn mtls_needs_a_client_certificate_from_the_client_ca() {
         ..Default::default()
     })
     .await;
-    tls_client(addr, &server_pki, Some(client_pki.leaf("arm1-agent", false)))
-        .await
-        .unwrap();
+    tls_client(
+        addr,
+        &server_pki,
+        Some(client_pki.leaf("arm1-agent", false)),
+    )
+    .await
+    .unwrap();
     assert!(
         tls_client(addr, &server_pki, None).await.is_err(),
         "no client certificate"

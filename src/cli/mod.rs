@@ -1,6 +1,7 @@
 //! Command-line front end: parses arguments, loads inputs, calls the library, prints results.
 //! Errors get their context here, once, and are printed by [`run`].
 
+mod loadgen_cmd;
 mod model_cmd;
 mod plots;
 mod reproduce_cmd;
@@ -27,9 +28,11 @@ enum Command {
     Model(model_cmd::ModelArgs),
     /// Run the paper's comparison (DFONTSM-STA, FONTSM-STA, FONTSM) on the simulated arm.
     Reproduce(reproduce_cmd::ReproduceArgs),
-    /// Host controller sessions over gRPC (torqued.v1.ControlService). First part of issue 4:
-    /// no TLS, authentication, health or reflection yet.
+    /// Host controller sessions over gRPC (torqued.v1.ControlService).
     Serve(serve_cmd::ServeArgs),
+    /// Drive N sessions with paced state samples; report round-trip latency against the echo
+    /// floor, late and lost replies, achieved rate and server CPU.
+    Loadgen(loadgen_cmd::LoadgenArgs),
 }
 
 /// Parses the command line and runs it; prints any error with its causes.
@@ -39,6 +42,7 @@ pub fn run() -> ExitCode {
         Command::Model(args) => model_cmd::run(&args),
         Command::Reproduce(args) => reproduce_cmd::run(&args),
         Command::Serve(args) => serve_cmd::run(&args),
+        Command::Loadgen(args) => loadgen_cmd::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

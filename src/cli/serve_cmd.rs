@@ -84,11 +84,7 @@ fn init_logging(format: LogFormat, filter: &str) -> Result<()> {
 }
 
 pub fn settings(args: &ServeArgs) -> Result<Settings> {
-    let file = args
-        .config
-        .as_deref()
-        .map(ConfigFile::load)
-        .transpose()?;
+    let file = args.config.as_deref().map(ConfigFile::load).transpose()?;
     let over = Overrides {
         listen: args.listen,
         metrics_listen: args.metrics_listen,

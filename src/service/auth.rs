@@ -75,7 +75,10 @@ impl std::fmt::Debug for Tokens {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         // Never print a token.
         f.debug_struct("Tokens")
-            .field("principals", &self.entries.iter().map(|e| &e.1).collect::<Vec<_>>())
+            .field(
+                "principals",
+                &self.entries.iter().map(|e| &e.1).collect::<Vec<_>>(),
+            )
             .finish()
     }
 }
@@ -109,7 +112,10 @@ impl Tokens {
             if let Some(first) = entries.iter().position(|e| &*e.0 == token.as_bytes()) {
                 return Err(TokenError::Duplicate { index, first });
             }
-            entries.push((token.into_bytes().into(), Principal::from(principal.as_str())));
+            entries.push((
+                token.into_bytes().into(),
+                Principal::from(principal.as_str()),
+            ));
         }
         Ok(Self { entries })
     }
@@ -126,7 +132,9 @@ impl Tokens {
         let token = header
             .strip_prefix("Bearer ")
             .or_else(|| header.strip_prefix("bearer "))
-            .ok_or_else(|| Status::unauthenticated("authorization: not of the form 'Bearer <token>'"))?;
+            .ok_or_else(|| {
+                Status::unauthenticated("authorization: not of the form 'Bearer <token>'")
+            })?;
         let mut found: Option<&Principal> = None;
         for (known, principal) in &self.entries {
             // Every entry is compared, whatever matched before.
@@ -180,7 +188,9 @@ pub fn principal_of<T>(request: &Request<T>) -> Result<Principal, Status> {
         .extensions()
         .get::<Principal>()
         .cloned()
-        .ok_or_else(|| Status::internal("no principal: the service was built without its interceptor"))
+        .ok_or_else(|| {
+            Status::internal("no principal: the service was built without its interceptor")
+        })
 }
 
 #[cfg(test)]
@@ -199,9 +209,24 @@ mod tests {
     #[test]
     fn each_token_names_its_principal() {
         let t = tokens();
-        assert_eq!(t.authenticate(Some("Bearer aaaaaaaaaaaaaaaa-1")).unwrap().as_str(), "lab-a");
-        assert_eq!(t.authenticate(Some("Bearer bbbbbbbbbbbbbbbb-2")).unwrap().as_str(), "lab-b");
-        assert_eq!(t.authenticate(Some("Bearer aaaaaaaaaaaaaaaa-3")).unwrap().as_str(), "lab-a");
+        assert_eq!(
+            t.authenticate(Some("Bearer aaaaaaaaaaaaaaaa-1"))
+                .unwrap()
+                .as_str(),
+            "lab-a"
+        );
+        assert_eq!(
+            t.authenticate(Some("Bearer bbbbbbbbbbbbbbbb-2"))
+                .unwrap()
+                .as_str(),
+            "lab-b"
+        );
+        assert_eq!(
+            t.authenticate(Some("Bearer aaaaaaaaaaaaaaaa-3"))
+                .unwrap()
+                .as_str(),
+            "lab-a"
+        );
     }
 
     #[test]

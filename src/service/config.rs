@@ -432,7 +432,10 @@ mod tests {
             ..Default::default()
         };
         let e = Settings::resolve(None, &over).unwrap_err().to_string();
-        assert!(e.starts_with("--detach-grace-s (TORQUED_DETACH_GRACE_S): "), "{e}");
+        assert!(
+            e.starts_with("--detach-grace-s (TORQUED_DETACH_GRACE_S): "),
+            "{e}"
+        );
         let e = ConfigFile::parse("[server]\nlisten = \"nowhere\"\n", Path::new("c.toml"))
             .unwrap_err()
             .to_string();
@@ -446,7 +449,10 @@ mod tests {
         let e = Settings::resolve(Some(&parse(text)), &Overrides::default())
             .unwrap_err()
             .to_string();
-        assert!(e.starts_with("/etc/torqued/torqued.toml:5: tokens: tokens[1].token: shorter"), "{e}");
+        assert!(
+            e.starts_with("/etc/torqued/torqued.toml:5: tokens: tokens[1].token: shorter"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -458,7 +464,9 @@ mod tests {
         let e = Settings::resolve(None, &public).unwrap_err().to_string();
         assert!(e.contains("TLS ([tls]) and tokens"), "{e}");
         let tokens_only = parse("[[tokens]]\nprincipal = \"a\"\ntoken = \"0123456789abcdef\"\n");
-        let e = Settings::resolve(Some(&tokens_only), &public).unwrap_err().to_string();
+        let e = Settings::resolve(Some(&tokens_only), &public)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("no TLS ([tls])"), "{e}");
         let both = parse(
             "[tls]\ncert = \"s.pem\"\nkey = \"s.key\"\n\

@@ -43,7 +43,10 @@ impl Default for Histogram {
 impl Histogram {
     pub fn observe(&self, d: Duration) {
         let s = d.as_secs_f64();
-        let i = BOUNDS_S.iter().position(|&b| s <= b).unwrap_or(BOUNDS_S.len());
+        let i = BOUNDS_S
+            .iter()
+            .position(|&b| s <= b)
+            .unwrap_or(BOUNDS_S.len());
         self.counts[i].fetch_add(1, Ordering::Relaxed);
         self.sum_ns
             .fetch_add(d.as_nanos().min(u64::MAX as u128) as u64, Ordering::Relaxed);
@@ -210,7 +213,10 @@ pub async fn serve_http(
             let (status, body) = if buf[..len].starts_with(b"GET /metrics ") {
                 ("200 OK", render())
             } else {
-                ("404 Not Found", "only GET /metrics is served here\n".to_string())
+                (
+                    "404 Not Found",
+                    "only GET /metrics is served here\n".to_string(),
+                )
             };
             let head = format!(
                 "HTTP/1.1 {status}\r\ncontent-type: text/plain; version=0.0.4\r\n\
@@ -242,7 +248,10 @@ mod tests {
         assert!(out.contains("x_bucket{le=\"5e-6\"} 3\n"), "{out}");
         assert!(out.contains("x_bucket{le=\"1e-3\"} 4\n"), "{out}");
         assert!(out.contains("x_bucket{le=\"1e-1\"} 4\n"), "{out}");
-        assert!(out.contains("x_bucket{le=\"+Inf\"} 5\nx_sum 1.000705e0\nx_count 5\n"), "{out}");
+        assert!(
+            out.contains("x_bucket{le=\"+Inf\"} 5\nx_sum 1.000705e0\nx_count 5\n"),
+            "{out}"
+        );
     }
 
     #[test]

@@ -17,29 +17,26 @@ pub mod config;
 pub mod convert;
 pub mod metrics;
 pub mod registry;
+mod stream;
 
 use std::net::SocketAddr;
 use std::pin::Pin;
-use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use tokio::sync::mpsc;
-use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tokio_stream::wrappers::TcpListenerStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::proto::v1 as pb;
 use crate::proto::v1::control_service_server::{ControlService, ControlServiceServer};
-use crate::session::{Command, Session, StateSample};
+use crate::session::Session;
 use auth::{principal_of, Authenticator, Tokens};
 use metrics::Metrics;
 use registry::{Registry, SessionInfo};
 
 /// Largest message a client may send (a TOML model or a long waypoint list fits easily).
 pub const MAX_MESSAGE_BYTES: usize = 1 << 20;
-/// Replies buffered per stream before the server waits for the client to read.
-const STREAM_BUFFER: usize = 256;
 
 /// How many sessions a server hosts and how long an unattached one is kept.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -199,7 +196,12 @@ impl ControlService for Service {
         request: Request<pb::ListSessionsRequest>,
     ) -> Result<Response<pb::ListSessionsResponse>, Status> {
         let result = principal_of(&request).map(|caller| {
-            let sessions = self.registry.list(&caller).iter().map(session_message).collect();
+            let sessions = self
+                .registry
+                .list(&caller)
+                .iter()
+                .map(session_message)
+                .collect();
             Response::new(pb::ListSessionsResponse { sessions })
         });
         self.counted(result)
@@ -228,29 +230,27 @@ impl ControlService for Service {
         self.counted(result)
     }
 
-    type EchoStreamStream =
-        Pin<Box<dyn Stream<Item = Result<pb::EchoResponse, Status>> + Send>>;
+    type EchoStreamStream = Pin<Box<dyn Stream<Item = Result<pb::EchoResponse, Status>> + Send>>;
 
     async fn echo_stream(
         &self,
         request: Request<Streaming<pb::EchoRequest>>,
     ) -> Result<Response<Self::EchoStreamStream>, Status> {
-        let mut inbound = request.into_inner();
-        let (tx, rx) = mpsc::channel(STREAM_BUFFER);
-        let mut stopping = self.stopping.clone();
-        tokio::spawn(async move {
-            loop {
+        // Built like the Control stream (the transport polls the loop), minus the controller.
+        let state = (request.into_inner(), self.stopping.clone());
+        let replies =
+            futures_util::stream::unfold(state, |(mut inbound, mut stopping)| async move {
                 let next = tokio::select! {
                     m = inbound.message() => m,
-                    _ = stopping.wait_for(|stop| *stop) => return,
+                    _ = stopping.wait_for(|stop| *stop) => return None,
                 };
-                let Ok(Some(m)) = next else { return };
-                if tx.send(Ok(pb::EchoResponse { payload: m.payload })).await.is_err() {
-                    return;
-                }
-            }
-        });
-        Ok(Response::new(Box::pin(ReceiverStream::new(rx)) as Self::EchoStreamStream))
+                let m = next.ok().flatten()?;
+                Some((
+                    Ok(pb::EchoResponse { payload: m.payload }),
+                    (inbound, stopping),
+                ))
+            });
+        Ok(Response::new(Box::pin(replies) as Self::EchoStreamStream))
     }
 
     async fn echo(
@@ -264,7 +264,7 @@ impl ControlService for Service {
 }
 
 impl Service {
-    /// Reads the attach, takes the session's core and spawns the stream's task.
+    /// Reads the attach, takes the session's core, and returns the reply stream that serves it.
     async fn attach(
         &self,
         request: Request<Streaming<pb::ControlRequest>>,
@@ -280,164 +280,21 @@ impl Service {
                 "attach: the first message of a Control stream must be an attach",
             ));
         };
-        let id = attach.session_id;
-        let (core, info, closed) = self.registry.attach(&id, &caller)?;
-        tracing::info!(session = %id, owner = %caller, "stream attached");
-        let (tx, rx) = mpsc::channel(STREAM_BUFFER);
-        let registry = self.registry.clone();
-        let metrics = self.metrics.clone();
-        let mut stopping = self.stopping.clone();
-        tokio::spawn(async move {
-            metrics.streams_attached.fetch_add(1, Ordering::Relaxed);
-            let stream = AttachedStream {
-                info,
-                tx: &tx,
-                closed: &closed,
-                metrics: &metrics,
-            };
-            let core = stream.run(core, &mut inbound, &mut stopping).await;
-            metrics.streams_attached.fetch_sub(1, Ordering::Relaxed);
-            tracing::info!(session = %id, samples = core.samples(), "stream ended; session kept for a re-attach");
-            registry.detach(&id, core);
-        });
+        let (core, info, closed) = self.registry.attach(&attach.session_id, &caller)?;
+        tracing::info!(session = %info.id, owner = %caller, "stream attached");
+        let attached = stream::Attached::new(
+            core,
+            info,
+            closed,
+            self.registry.clone(),
+            self.metrics.clone(),
+            self.stopping.clone(),
+            inbound,
+        );
         Ok(Response::new(
-            Box::pin(ReceiverStream::new(rx)) as ControlStream
+            Box::pin(attached.into_stream()) as ControlStream
         ))
     }
-}
-
-/// What one attached stream works with.
-struct AttachedStream<'a> {
-    info: SessionInfo,
-    tx: &'a mpsc::Sender<Result<pb::ControlResponse, Status>>,
-    closed: &'a std::sync::atomic::AtomicBool,
-    metrics: &'a Metrics,
-}
-
-impl AttachedStream<'_> {
-    /// Sends an error that ends the stream, counting it.
-    async fn end_with(&self, status: Status) {
-        self.metrics.count_error(status.code());
-        let _ = self.tx.send(Err(status)).await;
-    }
-
-/// Serves the stream until the client ends it, the session is closed, or the reply
-/// channel is gone; returns the session's core.
-async fn run(
-    &self,
-    mut core: Box<Session>,
-    inbound: &mut Streaming<pb::ControlRequest>,
-    stopping: &mut tokio::sync::watch::Receiver<bool>,
-) -> Box<Session> {
-    let (info, tx, closed, metrics) = (&self.info, self.tx, self.closed, self.metrics);
-    let n = core.dof();
-    // `Registry::attach` has already marked the info attached.
-    let hello = pb::ControlResponse {
-        msg: Some(pb::control_response::Msg::Attached(pb::Attached {
-            session: Some(session_message(info)),
-        })),
-    };
-    if tx.send(Ok(hello)).await.is_err() {
-        return core;
-    }
-    let mut cmd = Command::default();
-    loop {
-        let next = tokio::select! {
-            m = inbound.message() => Some(m),
-            _ = stopping.wait_for(|stop| *stop) => None,
-        };
-        let Some(next) = next else {
-            self.end_with(Status::unavailable("the server is shutting down"))
-                .await;
-            return core;
-        };
-        let received = Instant::now();
-        let msg = match next {
-            Ok(Some(m)) => m,
-            // The client finished or the connection broke: keep the session for a re-attach.
-            Ok(None) | Err(_) => return core,
-        };
-        if closed.load(Ordering::Acquire) {
-            self.end_with(Status::not_found("the session was closed")).await;
-            return core;
-        }
-        let reply = match msg.msg {
-            Some(pb::control_request::Msg::State(s)) => {
-                let sample = StateSample {
-                    seq: s.seq,
-                    t_s: s.t_s,
-                    q_rad: &s.q_rad,
-                    qd_rad_s: &s.qd_rad_s,
-                };
-                let stepped = core.step(&sample, &mut cmd);
-                metrics.step.observe(received.elapsed());
-                match stepped {
-                    Ok(()) => {
-                        metrics.samples.fetch_add(1, Ordering::Relaxed);
-                        let torque = pb::ControlResponse {
-                            msg: Some(pb::control_response::Msg::Torque(convert::torque(&cmd, n))),
-                        };
-                        if cmd.trajectory_ended {
-                            if tx.send(Ok(torque)).await.is_err() {
-                                return core;
-                            }
-                            event(
-                                pb::EventKind::TrajectoryEnd,
-                                "the trajectory ended; holding its last point".into(),
-                                String::new(),
-                                s.seq,
-                            )
-                        } else {
-                            torque
-                        }
-                    }
-                    Err(r) => {
-                        metrics.samples_rejected.fetch_add(1, Ordering::Relaxed);
-                        tracing::debug!(session = %info.id, seq = s.seq, field = %r.field, reason = %r.reason, "sample rejected");
-                        event(pb::EventKind::SampleRejected, r.reason, r.field, s.seq)
-                    }
-                }
-            }
-            Some(pb::control_request::Msg::Trajectory(u)) => {
-                let result = convert::trajectory(u.trajectory.as_ref(), "trajectory")
-                    .and_then(|t| convert::update_mode(&u).map(|m| (t, m)))
-                    .map_err(|s| (String::new(), s.message().to_string()))
-                    .and_then(|(t, m)| {
-                        core.update_trajectory(t, m)
-                            .map_err(|r| (r.field, r.reason))
-                    });
-                match result {
-                    Ok(()) => {
-                        metrics.updates_accepted.fetch_add(1, Ordering::Relaxed);
-                        tracing::debug!(session = %info.id, "trajectory updated");
-                        continue;
-                    }
-                    Err((field, reason)) => {
-                        metrics.updates_rejected.fetch_add(1, Ordering::Relaxed);
-                        tracing::debug!(session = %info.id, field = %field, reason = %reason, "trajectory update rejected");
-                        event(pb::EventKind::UpdateRejected, reason, field, 0)
-                    }
-                }
-            }
-            Some(pb::control_request::Msg::Attach(_)) => event(
-                pb::EventKind::UpdateRejected,
-                "already attached; a stream attaches once".into(),
-                "attach".into(),
-                0,
-            ),
-            None => event(
-                pb::EventKind::UpdateRejected,
-                "empty message".into(),
-                "msg".into(),
-                0,
-            ),
-        };
-        if tx.send(Ok(reply)).await.is_err() {
-            return core;
-        }
-        metrics.reply.observe(received.elapsed());
-    }
-}
 }
 
 /// Serves on an already bound listener until `shutdown` resolves; then health turns
@@ -481,7 +338,9 @@ pub async fn serve_on(
     let scraper = metrics_listener.map(|l| {
         let registry = service.registry.clone();
         let metrics = metrics.clone();
-        tokio::spawn(metrics::serve_http(l, move || metrics.render(registry.len())))
+        tokio::spawn(metrics::serve_http(l, move || {
+            metrics.render(registry.len())
+        }))
     });
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<ControlServiceServer<Service>>().await;

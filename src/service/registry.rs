@@ -248,8 +248,14 @@ mod tests {
         let t0 = Instant::now();
         assert_eq!(reg.expire(t0 + Duration::from_secs(5)), 0);
         assert_eq!(reg.expire(t0 + Duration::from_secs(11)), 1);
-        assert_eq!(reg.get(&idle, &me).unwrap_err().code(), tonic::Code::NotFound);
-        assert!(reg.get(&busy, &me).is_ok(), "an attached session never expires");
+        assert_eq!(
+            reg.get(&idle, &me).unwrap_err().code(),
+            tonic::Code::NotFound
+        );
+        assert!(
+            reg.get(&busy, &me).is_ok(),
+            "an attached session never expires"
+        );
         // Once its stream ends, the clock starts for it too.
         reg.detach(&busy, core);
         let t1 = Instant::now();
@@ -277,7 +283,11 @@ mod tests {
         assert!(e.message().contains("a already has 2"), "{}", e.message());
         reg.insert(session(), "paper-arm", &b).unwrap();
         let e = reg.insert(session(), "paper-arm", &b).unwrap_err();
-        assert!(e.message().contains("at most 3 sessions"), "{}", e.message());
+        assert!(
+            e.message().contains("at most 3 sessions"),
+            "{}",
+            e.message()
+        );
         for code in [
             reg.get(&id, &b).unwrap_err().code(),
             reg.attach(&id, &b).map(|_| ()).unwrap_err().code(),
