@@ -140,6 +140,9 @@ pub enum RejectionKind {
     /// Well formed but not acceptable now: time not advancing, a gap too long
     /// (FAILED_PRECONDITION / OUT_OF_RANGE).
     OutOfOrder,
+    /// The controller produced a non-finite torque, so the session stopped: this sample and
+    /// every later one are refused (the one rejection that changes the session). Close it.
+    Faulted,
 }
 
 fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Rejection {
@@ -203,9 +206,17 @@ pub struct Session {
     last_t_s: Option<f64>,
     samples: u64,
     ended_reported: bool,
+    /// The seq of the sample whose torque came out non-finite; the session refuses all after it.
+    faulted_at: Option<u64>,
 }
 
-fn check_values(field: &str, v: &[f64], n: usize) -> Result<(), Rejection> {
+/// The largest |q| a sample may carry, rad (about 160 turns).
+pub const SAMPLE_MAX_RAD: f64 = 1e3;
+/// The largest |q̇| a sample may carry, rad/s.
+pub const SAMPLE_MAX_RAD_S: f64 = 1e3;
+
+/// `n` finite values within ±`max`.
+fn check_values(field: &str, v: &[f64], n: usize, max: f64) -> Result<(), Rejection> {
     if v.len() != n {
         return Err(invalid(
             field,
@@ -216,6 +227,12 @@ fn check_values(field: &str, v: &[f64], n: usize) -> Result<(), Rejection> {
         return Err(invalid(
             format!("{field}[{j}]"),
             format!("must be finite, got {}", v[j]),
+        ));
+    }
+    if let Some(j) = v.iter().position(|x| x.abs() > max) {
+        return Err(invalid(
+            format!("{field}[{j}]"),
+            format!("must be within ±{max:e}, got {:e}", v[j]),
         ));
     }
     Ok(())
@@ -263,6 +280,7 @@ impl Session {
                 last_t_s: None,
                 samples: 0,
                 ended_reported: false,
+                faulted_at: None,
             },
             warnings.iter().map(ToString::to_string).collect(),
         ))
@@ -298,6 +316,9 @@ impl Session {
                 format!("has {} joints, the session {}", trajectory.dof(), self.n),
             ));
         }
+        trajectory
+            .check_limits(self.controller.model())
+            .map_err(|e| invalid(format!("trajectory.{}", e.field), e.reason))?;
         match mode {
             UpdateMode::Replace => {
                 self.reference = Reference::Follow(trajectory);
@@ -431,19 +452,31 @@ impl Session {
     }
 
     /// Validates a sample and, if it is acceptable, steps the controller. On `Err` nothing in the
-    /// session has changed.
+    /// session has changed, except for [`RejectionKind::Faulted`]: a torque that came out
+    /// non-finite stops the session for good (sending NaN to a drive is never right, and the
+    /// controller's memory is then spoilt).
     pub fn step(&mut self, s: &StateSample, out: &mut Command) -> Result<(), Rejection> {
         let n = self.n;
+        if let Some(seq) = self.faulted_at {
+            return Err(Rejection {
+                kind: RejectionKind::Faulted,
+                field: "state".into(),
+                reason: format!(
+                    "the session faulted at sample seq {seq} (non-finite torque); close it and \
+                     open a new one"
+                ),
+            });
+        }
         if !s.t_s.is_finite() {
             return Err(invalid(
                 "state.t_s",
                 format!("must be finite, got {}", s.t_s),
             ));
         }
-        check_values("state.q_rad", s.q_rad, n)?;
+        check_values("state.q_rad", s.q_rad, n, SAMPLE_MAX_RAD)?;
         let has_qd = !s.qd_rad_s.is_empty();
         if has_qd {
-            check_values("state.qd_rad_s", s.qd_rad_s, n)?;
+            check_values("state.qd_rad_s", s.qd_rad_s, n, SAMPLE_MAX_RAD_S)?;
         } else if self.velocity == VelocitySource::Client {
             return Err(invalid(
                 "state.qd_rad_s",
@@ -506,6 +539,17 @@ impl Session {
         self.sample_reference(s.t_s, &mut r);
         self.controller
             .step(&r, s.q_rad, &qd[..n], &mut out.control);
+        if let Some(j) = out.control.tau_nm[..n].iter().position(|t| !t.is_finite()) {
+            self.faulted_at = Some(s.seq);
+            return Err(Rejection {
+                kind: RejectionKind::Faulted,
+                field: "state".into(),
+                reason: format!(
+                    "the controller produced a non-finite torque for joint {j}; the session is \
+                     faulted: close it and open a new one"
+                ),
+            });
+        }
         out.seq = s.seq;
         out.t_s = s.t_s;
         out.deadline_s = s.t_s + self.deadline_offset_s;
@@ -548,6 +592,61 @@ mod tests {
             q_rad: q,
             qd_rad_s: &[0.0; 4],
         }
+    }
+
+    #[test]
+    fn a_non_finite_torque_faults_the_session_for_good() {
+        use crate::trajectory::{Waypoint, Waypoints};
+        // Waypoints 1e-300 s apart: finite inputs whose quintic overflows.
+        let wp = |t: f64, q: f64| Waypoint {
+            t_s: t,
+            q_rad: vec![q; 4],
+            qd_rad_s: None,
+            qdd_rad_s2: None,
+        };
+        let steep = Waypoints::new(&[wp(0.0, 0.0), wp(1e-300, 0.5)]).unwrap();
+        let mut s = session(VelocitySource::Client, Some(Trajectory::Waypoints(steep)));
+        let mut cmd = Command::default();
+        let r = s.step(&sample(7, 5e-301, &[0.0; 4]), &mut cmd);
+        let e = r.map(|()| cmd.control.tau_nm).unwrap_err();
+        assert_eq!(e.kind, RejectionKind::Faulted, "{e}");
+        // Every later sample is refused, naming the one that faulted.
+        let e = s.step(&sample(8, 0.001, &[0.0; 4]), &mut cmd).unwrap_err();
+        assert_eq!(e.kind, RejectionKind::Faulted);
+        assert!(e.reason.contains("seq 7"), "{e}");
+    }
+
+    #[test]
+    fn absurd_but_finite_samples_and_references_are_refused() {
+        let mut s = session(VelocitySource::Client, None);
+        let mut cmd = Command::default();
+        let e = s
+            .step(
+                &StateSample {
+                    seq: 0,
+                    t_s: 0.0,
+                    q_rad: &[0.0; 4],
+                    qd_rad_s: &[0.0, 1e300, 0.0, 0.0],
+                },
+                &mut cmd,
+            )
+            .unwrap_err();
+        assert_eq!(e.field, "state.qd_rad_s[1]");
+        let fast = Trajectory::Sinusoid(
+            crate::trajectory::Sinusoid::new(vec![
+                crate::trajectory::SineJoint {
+                    amplitude_rad: 0.1,
+                    frequency_hz: 1e6,
+                    phase_rad: 0.0,
+                    offset_rad: 0.0,
+                };
+                4
+            ])
+            .unwrap(),
+        );
+        let e = s.update_trajectory(fast, UpdateMode::Replace).unwrap_err();
+        assert_eq!(e.field, "trajectory.sinusoid.joint[0]", "{e}");
+        s.step(&sample(1, 0.0, &[0.0; 4]), &mut cmd).unwrap();
     }
 
     #[test]

@@ -37,6 +37,13 @@ pub struct TrajectoryError {
     pub reason: String,
 }
 
+/// The largest |q_d| any reference may reach, rad (about 160 turns).
+pub const REFERENCE_MAX_RAD: f64 = 1e3;
+/// The largest peak |q̇_d| of a sinusoid, rad/s.
+pub const REFERENCE_MAX_RAD_S: f64 = 1e4;
+/// The largest peak |q̈_d| of a sinusoid, rad/s².
+pub const REFERENCE_MAX_RAD_S2: f64 = 1e6;
+
 fn err(field: impl Into<String>, reason: impl Into<String>) -> TrajectoryError {
     TrajectoryError {
         field: field.into(),
@@ -361,6 +368,9 @@ impl Trajectory {
 
     /// Checks the joint count against the model and the positions (and, for sinusoids, the peak
     /// velocities) against the model's limits. Waypoint paths are checked at the waypoints.
+    /// Whatever the model says, positions beyond ±[`REFERENCE_MAX_RAD`] and sinusoids faster than
+    /// [`REFERENCE_MAX_RAD_S`] or [`REFERENCE_MAX_RAD_S2`] are refused: finite but absurd
+    /// references would drive the controller to non-finite torques.
     pub fn check_limits(&self, model: &ArmModel) -> Result<(), TrajectoryError> {
         if self.dof() != model.dof() {
             return Err(err(
@@ -374,6 +384,12 @@ impl Trajectory {
             ));
         }
         let within = |field: String, j: usize, lo: f64, hi: f64| -> Result<(), TrajectoryError> {
+            if lo < -REFERENCE_MAX_RAD || hi > REFERENCE_MAX_RAD {
+                return Err(err(
+                    field,
+                    format!("reaches [{lo:e}, {hi:e}] rad, beyond ±{REFERENCE_MAX_RAD:e} rad"),
+                ));
+            }
             if let Some((min, max)) = model.joints()[j].limits.position_rad {
                 if lo < min || hi > max {
                     return Err(err(
@@ -394,8 +410,17 @@ impl Trajectory {
                         p.offset_rad - a,
                         p.offset_rad + a,
                     )?;
+                    let (v, acc) = (a * TAU * p.frequency_hz, a * (TAU * p.frequency_hz).powi(2));
+                    if v > REFERENCE_MAX_RAD_S || acc > REFERENCE_MAX_RAD_S2 {
+                        return Err(err(
+                            format!("sinusoid.joint[{j}]"),
+                            format!(
+                                "peak velocity {v:e} rad/s or acceleration {acc:e} rad/s² beyond \
+                                 {REFERENCE_MAX_RAD_S:e} rad/s / {REFERENCE_MAX_RAD_S2:e} rad/s²"
+                            ),
+                        ));
+                    }
                     if let Some(vmax) = model.joints()[j].limits.velocity_rad_s {
-                        let v = a * TAU * p.frequency_hz;
                         if v > vmax {
                             return Err(err(
                                 format!("sinusoid.joint[{j}]"),

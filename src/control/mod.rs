@@ -141,6 +141,11 @@ pub struct Controller {
 }
 
 impl Controller {
+    /// The nominal model the controller computes with.
+    pub fn model(&self) -> &ArmModel {
+        &self.model
+    }
+
     /// Validates the configuration against the model and builds the controller. Returns the
     /// stability warnings of Section 4 (never a refusal: NOTES item 5).
     pub fn new(
