@@ -1,19 +1,20 @@
 //! A typed Rust client of `torqued.v1.ControlService`: connect (plaintext, TLS or mTLS, with or
-//! without a bearer token), manage sessions, and drive one over a Control stream. The edge agent,
-//! `torqued loadgen` and the tests use it.
+//! without a bearer token), manage sessions, and drive one over a Control stream. `torqued
+//! loadgen` and the tests use it; it is meant for the edge agent too (issue 5, not built yet).
 //!
 //! ```no_run
-//! # async fn demo() -> Result<(), Box<dyn std::error::Error>> {
-//! use torqued::client::{Client, ClientConfig, Reply};
-//! use torqued::proto::v1 as pb;
-//! let mut client = Client::connect(&ClientConfig::plaintext("http://127.0.0.1:50051")).await?;
-//! let created = client.create_session(torqued::client::preset_request("paper-sim")).await?;
-//! let mut stream = client.open(&created.session.unwrap().id).await?;
-//! let reply = stream.step(0, 0.0, &[0.0; 4], &[0.0; 4]).await?;
-//! if let Reply::Torque(t) = reply {
-//!     println!("tau = {:?} N·m", t.tau_nm);
+//! use torqued::client::{preset_request, Client, ClientConfig, Reply};
+//!
+//! async fn demo() -> Result<(), Box<dyn std::error::Error>> {
+//!     let cfg = ClientConfig::plaintext("http://127.0.0.1:50051"); // .with_token(..), .with_tls(..)
+//!     let mut client = Client::connect(&cfg).await?;
+//!     let id = client.create_session(preset_request("paper-sim")).await?.session.unwrap().id;
+//!     let mut stream = client.open(&id).await?;
+//!     if let Reply::Torque(t) = stream.step(0, 0.0, &[0.0; 4], &[0.0; 4]).await? {
+//!         println!("{:?} N·m, apply before t = {} s", t.tau_nm, t.deadline_s);
+//!     }
+//!     Ok(())
 //! }
-//! # Ok(()) }
 //! ```
 
 use tokio::sync::mpsc;

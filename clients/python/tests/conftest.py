@@ -29,10 +29,10 @@ def torqued_bin() -> Path:
     return path
 
 
-@pytest.fixture()
-def server(torqued_bin):
-    """The address of a fresh server; stopped with SIGTERM afterwards."""
-    proc = subprocess.Popen([str(torqued_bin), "serve", "--listen", "127.0.0.1:0"],
+def _serve(torqued_bin, *args):
+    """Starts `torqued serve` on an ephemeral loopback port; yields its address, then stops it
+    with SIGTERM and checks it exited cleanly."""
+    proc = subprocess.Popen([str(torqued_bin), "serve", "--listen", "127.0.0.1:0", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = proc.stdout.readline()
     prefix = "torqued serve: listening on "
@@ -42,6 +42,23 @@ def server(torqued_bin):
     yield line[len(prefix):].strip()
     proc.terminate()
     assert proc.wait(timeout=10) == 0, proc.stderr.read()
+
+
+@pytest.fixture()
+def server(torqued_bin):
+    """The address of a fresh server without authentication."""
+    yield from _serve(torqued_bin)
+
+
+TOKENS = {"lab-a": "python-test-token-a-0123456789", "lab-b": "python-test-token-b-0123456789"}
+
+
+@pytest.fixture()
+def token_server(torqued_bin, tmp_path):
+    """The address of a fresh server that requires the bearer tokens in TOKENS."""
+    config = tmp_path / "torqued.toml"
+    config.write_text("".join(f'[[tokens]]\nprincipal = "{p}"\ntoken = "{t}"\n\n' for p, t in TOKENS.items()))
+    yield from _serve(torqued_bin, "--config", str(config))
 
 
 @pytest.fixture(scope="session")

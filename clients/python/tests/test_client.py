@@ -61,3 +61,20 @@ def test_bad_sessions_are_refused_with_the_field(server):
             client.create_session(model="no-such-arm")
         with pytest.raises(ValueError):
             client.create_session(controller="pid")
+
+
+def test_tokens_are_required_and_sessions_belong_to_their_principal(token_server):
+    from conftest import TOKENS
+
+    with torqued.Client(token_server) as anonymous:
+        with pytest.raises(torqued.TorquedError, match="UNAUTHENTICATED"):
+            anonymous.create_session()
+    with torqued.Client(token_server, token=TOKENS["lab-a"]) as a, \
+            torqued.Client(token_server, token=TOKENS["lab-b"]) as b:
+        session = a.create_session(trajectory=torqued.sinusoid([0.5, 0.4, 0.6, 0.8], 0.25))
+        assert [s.id for s in a.list_sessions()] == [session.id]
+        assert b.list_sessions() == []
+        with pytest.raises(torqued.TorquedError, match="PERMISSION_DENIED"):
+            b.close_session(session.id)
+        with a.control(session.id) as stream:
+            assert len(stream.step(0, 0.0, [0.0] * 4, [0.0] * 4).tau_nm) == 4

@@ -83,11 +83,12 @@ class ControlStream:
     """One attached Control stream, driven in lockstep: each ``step`` sends a sample and waits
     for its answer. Trajectory-end and warning events are collected in ``events``."""
 
-    def __init__(self, stub: pb_grpc.ControlServiceStub, session_id: str, timeout_s: float):
+    def __init__(self, stub: pb_grpc.ControlServiceStub, session_id: str, timeout_s: float,
+                 metadata: tuple = ()):
         self._requests: "queue.Queue[Optional[pb.ControlRequest]]" = queue.Queue()
         self._requests.put(pb.ControlRequest(attach=pb.Attach(session_id=session_id)))
         self._timeout_s = timeout_s
-        self._responses = stub.Control(self._request_iter())
+        self._responses = stub.Control(self._request_iter(), metadata=metadata)
         self.events: list = []
         first = self._next()
         if not first.HasField("attached"):
@@ -151,12 +152,34 @@ class ControlStream:
 
 
 class Client:
-    """A connection to ``torqued serve``."""
+    """A connection to ``torqued serve``.
 
-    def __init__(self, address: str = "127.0.0.1:50051", timeout_s: float = 10.0):
-        self._channel = grpc.insecure_channel(address)
+    ``token``: the bearer token, when the server has ``[[tokens]]`` configured. TLS: pass
+    ``root_certificates`` (PEM bytes of the CA that signed the server's certificate), and for
+    mTLS also ``private_key`` and ``certificate_chain`` (PEM bytes); ``server_name`` overrides
+    the name checked against the certificate."""
+
+    def __init__(self, address: str = "127.0.0.1:50051", timeout_s: float = 10.0, *,
+                 token: Optional[str] = None, root_certificates: Optional[bytes] = None,
+                 private_key: Optional[bytes] = None, certificate_chain: Optional[bytes] = None,
+                 server_name: Optional[str] = None):
+        if root_certificates is None:
+            if private_key is not None or certificate_chain is not None:
+                raise ValueError("a client certificate needs TLS: pass root_certificates too")
+            self._channel = grpc.insecure_channel(address)
+        else:
+            creds = grpc.ssl_channel_credentials(root_certificates, private_key, certificate_chain)
+            options = [("grpc.ssl_target_name_override", server_name)] if server_name else []
+            self._channel = grpc.secure_channel(address, creds, options=options)
         self._stub = pb_grpc.ControlServiceStub(self._channel)
         self._timeout_s = timeout_s
+        self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
+
+    def _call(self, method, request):
+        try:
+            return method(request, timeout=self._timeout_s, metadata=self._metadata)
+        except grpc.RpcError as e:
+            raise TorquedError(f"{e.code().name}: {e.details()}") from e
 
     def create_session(self, *, model: str = "paper-arm", model_toml: Optional[str] = None,
                        controller: str = "dfontsm_sta", gains: str = "paper-sim",
@@ -179,19 +202,20 @@ class Client:
         )
         if trajectory is not None:
             req.initial_trajectory.CopyFrom(trajectory)
-        try:
-            r = self._stub.CreateSession(req, timeout=self._timeout_s)
-        except grpc.RpcError as e:
-            raise TorquedError(f"{e.code().name}: {e.details()}") from e
+        r = self._call(self._stub.CreateSession, req)
         s = r.session
         return SessionInfo(s.id, s.model_name, s.dof, s.control_period_s, tuple(r.warnings))
 
+    def list_sessions(self) -> list:
+        """The caller's own sessions (``torqued.v1.Session`` messages)."""
+        return list(self._call(self._stub.ListSessions, pb.ListSessionsRequest()).sessions)
+
     def close_session(self, session_id: str) -> None:
-        self._stub.CloseSession(pb.CloseSessionRequest(session_id=session_id), timeout=self._timeout_s)
+        self._call(self._stub.CloseSession, pb.CloseSessionRequest(session_id=session_id))
 
     def control(self, session_id: str) -> ControlStream:
         """Attaches a Control stream to a session."""
-        return ControlStream(self._stub, session_id, self._timeout_s)
+        return ControlStream(self._stub, session_id, self._timeout_s, self._metadata)
 
     def close(self) -> None:
         self._channel.close()

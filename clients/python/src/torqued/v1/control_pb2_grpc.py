@@ -64,6 +64,11 @@ class ControlServiceStub:
                 request_serializer=torqued_dot_v1_dot_control__pb2.EchoRequest.SerializeToString,
                 response_deserializer=torqued_dot_v1_dot_control__pb2.EchoResponse.FromString,
                 _registered_method=True)
+        self.EchoStream = channel.stream_stream(
+                '/torqued.v1.ControlService/EchoStream',
+                request_serializer=torqued_dot_v1_dot_control__pb2.EchoRequest.SerializeToString,
+                response_deserializer=torqued_dot_v1_dot_control__pb2.EchoResponse.FromString,
+                _registered_method=True)
 
 
 class ControlServiceServicer:
@@ -109,6 +114,14 @@ class ControlServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def EchoStream(self, request_iterator, context):
+        """Answers every message with its payload, in order: the floor of a Control stream (same
+        connection handling, no controller). `torqued loadgen` compares the two.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_ControlServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -139,6 +152,11 @@ def add_ControlServiceServicer_to_server(servicer, server):
             ),
             'Echo': grpc.unary_unary_rpc_method_handler(
                     servicer.Echo,
+                    request_deserializer=torqued_dot_v1_dot_control__pb2.EchoRequest.FromString,
+                    response_serializer=torqued_dot_v1_dot_control__pb2.EchoResponse.SerializeToString,
+            ),
+            'EchoStream': grpc.stream_stream_rpc_method_handler(
+                    servicer.EchoStream,
                     request_deserializer=torqued_dot_v1_dot_control__pb2.EchoRequest.FromString,
                     response_serializer=torqued_dot_v1_dot_control__pb2.EchoResponse.SerializeToString,
             ),
@@ -303,6 +321,33 @@ class ControlService:
             request,
             target,
             '/torqued.v1.ControlService/Echo',
+            torqued_dot_v1_dot_control__pb2.EchoRequest.SerializeToString,
+            torqued_dot_v1_dot_control__pb2.EchoResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def EchoStream(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/torqued.v1.ControlService/EchoStream',
             torqued_dot_v1_dot_control__pb2.EchoRequest.SerializeToString,
             torqued_dot_v1_dot_control__pb2.EchoResponse.FromString,
             options,
