@@ -8,11 +8,14 @@
 // Index loops mirror the equations (M_ij, q_i) and read better than zipped iterators here.
 #![allow(clippy::needless_range_loop)]
 
+pub mod canopen;
+pub mod cia402;
 pub mod client;
 pub mod closed_loop;
 pub mod control;
 pub mod differentiator;
 pub mod dynamics;
+pub mod epos4;
 pub mod fractional;
 pub mod kinematics;
 pub mod linalg;
