@@ -1,6 +1,7 @@
 //! Command-line front end: parses arguments, loads inputs, calls the library, prints results.
 //! Errors get their context here, once, and are printed by [`run`].
 
+mod edge_cmd;
 mod loadgen_cmd;
 mod model_cmd;
 mod plots;
@@ -33,6 +34,9 @@ enum Command {
     /// Drive N sessions with paced state samples; report round-trip latency against the echo
     /// floor, late and lost replies, achieved rate and server CPU.
     Loadgen(loadgen_cmd::LoadgenArgs),
+    /// The edge agent's tools (the agent itself is not built yet: issue 5).
+    #[command(subcommand)]
+    Edge(edge_cmd::EdgeCommand),
 }
 
 /// Parses the command line and runs it; prints any error with its causes.
@@ -43,6 +47,7 @@ pub fn run() -> ExitCode {
         Command::Reproduce(args) => reproduce_cmd::run(&args),
         Command::Serve(args) => serve_cmd::run(&args),
         Command::Loadgen(args) => loadgen_cmd::run(&args),
+        Command::Edge(cmd) => edge_cmd::run(&cmd),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
