@@ -24,21 +24,7 @@ fn refuses_a_non_loopback_address_without_insecure() {
 
 #[test]
 fn serves_on_an_ephemeral_port_and_stops_on_sigterm() {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_torqued"))
-        .args(["serve", "--listen", "127.0.0.1:0"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line
-        .trim()
-        .strip_prefix("torqued serve: listening on ")
-        .expect(&line)
-        .to_string();
+    let (mut child, addr) = spawn_server(&["--listen", "127.0.0.1:0"]);
     let rt = tokio::runtime::Runtime::new().unwrap();
     let echoed = rt.block_on(async {
         let mut client = ControlServiceClient::connect(format!("http://{addr}"))

@@ -55,36 +55,10 @@ async fn channel(addr: std::net::SocketAddr) -> tonic::transport::Channel {
         .unwrap()
 }
 
-fn paper_benchmark() -> pb::Trajectory {
-    pb::Trajectory {
-        kind: Some(pb::trajectory::Kind::Sinusoid(pb::Sinusoid {
-            joints: [0.5, 0.4, 0.6, 0.8]
-                .iter()
-                .map(|&a| pb::SineJoint {
-                    amplitude_rad: a,
-                    frequency_hz: 0.25,
-                    phase_rad: 0.0,
-                    offset_rad: 0.0,
-                })
-                .collect(),
-        })),
-    }
-}
-
+/// DFONTSM-STA with the paper-sim gains on paper-arm, client velocities, 1 ms, the benchmark
+/// sinusoid.
 fn create_request() -> pb::CreateSessionRequest {
-    pb::CreateSessionRequest {
-        model: Some(pb::ArmModelSpec {
-            source: Some(pb::arm_model_spec::Source::Preset("paper-arm".into())),
-        }),
-        controller: Some(pb::ControllerSpec {
-            kind: pb::ControllerKind::DfontsmSta as i32,
-            gains: Some(pb::controller_spec::Gains::Preset("paper-sim".into())),
-        }),
-        control_period_s: 1e-3,
-        velocity_source: pb::VelocitySource::Client as i32,
-        initial_trajectory: Some(paper_benchmark()),
-        ..Default::default()
-    }
+    torqued::client::preset_request("paper-sim")
 }
 
 /// The same session, locally.
