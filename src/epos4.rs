@@ -93,6 +93,117 @@ pub fn emcy_name(code: u16) -> &'static str {
     }
 }
 
+/// What the agent writes to every drive before enabling it (then reads each value back).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveSetup {
+    /// The agent's own node id: the drive watches its heartbeat.
+    pub master_node: crate::canopen::NodeId,
+    /// The drive stops (0x6007) when the master's heartbeat is missing this long, ms.
+    pub heartbeat_timeout_ms: u16,
+    /// The drive's own heartbeat period, ms (the agent watches it).
+    pub heartbeat_period_ms: u16,
+    /// The SYNC period = the interpolation period, ms (whole ms: the EPOS4's steps).
+    pub cycle_ms: u8,
+}
+
+/// Abort connection option code 3: quick stop, then disable voltage.
+pub const ABORT_CONNECTION_QUICK_STOP: i16 = 3;
+/// Communication error behaviour 0: switch to NMT pre-operational (PDOs stop).
+pub const ERROR_BEHAVIOUR_PRE_OPERATIONAL: u8 = 0;
+/// 0x6502 bit 9: cyclic synchronous torque supported.
+pub const SUPPORTS_CST: u32 = 1 << 9;
+
+impl DriveSetup {
+    /// The writes, in order: watchdogs first (so a drive left alone stops), then the cycle, a
+    /// zero target torque, and the CST mode.
+    pub fn writes(&self) -> Vec<crate::canopen::sdo::SdoWrite> {
+        use crate::canopen::sdo::SdoWrite;
+        let hb = (u32::from(self.master_node.get()) << 16) | u32::from(self.heartbeat_timeout_ms);
+        let ((hc, hcs), (hp, hps)) = (object::HEARTBEAT_CONSUMER_1, object::HEARTBEAT_PRODUCER);
+        let ((ac, acs), (eb, ebs)) = (object::ABORT_CONNECTION, object::ERROR_BEHAVIOUR);
+        let ((ip, ips), (tt, tts)) = (object::INTERPOLATION_PERIOD, object::TARGET_TORQUE);
+        let (mo, mos) = object::MODES_OF_OPERATION;
+        vec![
+            SdoWrite::u32(hc, hcs, hb),
+            SdoWrite::u16(hp, hps, self.heartbeat_period_ms),
+            SdoWrite::i16(ac, acs, ABORT_CONNECTION_QUICK_STOP),
+            SdoWrite::u8(eb, ebs, ERROR_BEHAVIOUR_PRE_OPERATIONAL),
+            SdoWrite::u8(ip, ips, self.cycle_ms),
+            SdoWrite::i16(tt, tts, 0),
+            SdoWrite::i8(mo, mos, crate::cia402::Mode::CyclicSynchronousTorque.code()),
+        ]
+    }
+}
+
+/// Checks of what a drive reported before it is enabled; each error names the node and object.
+pub mod check {
+    use crate::canopen::NodeId;
+
+    fn u32_of(bytes: &[u8]) -> Option<u32> {
+        let mut b = [0u8; 4];
+        if bytes.is_empty() || bytes.len() > 4 {
+            return None;
+        }
+        b[..bytes.len()].copy_from_slice(bytes);
+        Some(u32::from_le_bytes(b))
+    }
+
+    /// 0x1018.1 is maxon's vendor id.
+    pub fn vendor(node: NodeId, read: &[u8]) -> Result<(), String> {
+        match u32_of(read) {
+            Some(super::MAXON_VENDOR_ID) => Ok(()),
+            other => Err(format!(
+                "{node}: 0x1018.1 vendor id is {other:?}, not maxon's {:#x}: not an EPOS4?",
+                super::MAXON_VENDOR_ID
+            )),
+        }
+    }
+
+    /// 0x6502 has the CST bit.
+    pub fn supports_cst(node: NodeId, read: &[u8]) -> Result<(), String> {
+        match u32_of(read) {
+            Some(m) if m & super::SUPPORTS_CST != 0 => Ok(()),
+            other => Err(format!(
+                "{node}: 0x6502 supported modes {other:?} lack cyclic synchronous torque (bit 9)"
+            )),
+        }
+    }
+
+    /// A value read back equals what was written.
+    pub fn read_back(
+        node: NodeId,
+        index: u16,
+        sub: u8,
+        wrote: &[u8],
+        read: &[u8],
+    ) -> Result<(), String> {
+        if wrote == read {
+            Ok(())
+        } else {
+            Err(format!(
+                "{node}: {index:#06x}.{sub} reads back {read:02X?} after writing {wrote:02X?}"
+            ))
+        }
+    }
+
+    /// 0x6076 (motor rated torque) against the configured value. Sources disagree on its unit
+    /// (mN·m or µN·m), so both are accepted, within 1 %.
+    pub fn rated_torque(node: NodeId, read: &[u8], configured_nm: f64) -> Result<(), String> {
+        let v = u32_of(read).map(f64::from);
+        let close = |scale: f64| {
+            v.is_some_and(|v| (v / scale - configured_nm).abs() <= 0.01 * configured_nm)
+        };
+        if close(1e3) || close(1e6) {
+            Ok(())
+        } else {
+            Err(format!(
+                "{node}: 0x6076 motor rated torque reads {v:?}, which is neither \
+                 {configured_nm} N·m in mN·m nor in µN·m: check motor_rated_torque_nm"
+            ))
+        }
+    }
+}
+
 /// One joint's drive-side units.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct JointUnits {
@@ -312,6 +423,49 @@ mod tests {
         u.gear_ratio = f64::NAN;
         assert_eq!(u.validate("j").unwrap_err().field, "j.gear_ratio");
         assert!(joint(-1.0).validate("j").is_ok());
+    }
+
+    #[test]
+    fn setup_writes_the_watchdogs_first_then_the_cycle_zero_torque_and_cst() {
+        use crate::canopen::{sdo::SdoWrite, NodeId};
+        let setup = DriveSetup {
+            master_node: NodeId::new(0x7F).unwrap(),
+            heartbeat_timeout_ms: 100,
+            heartbeat_period_ms: 50,
+            cycle_ms: 2,
+        };
+        assert_eq!(
+            setup.writes(),
+            vec![
+                SdoWrite::u32(0x1016, 1, 0x007F_0064),
+                SdoWrite::u16(0x1017, 0, 50),
+                SdoWrite::u16(0x6007, 0, 3),
+                SdoWrite::u8(0x1029, 1, 0),
+                SdoWrite::u8(0x60C2, 1, 2),
+                SdoWrite::u16(0x6071, 0, 0),
+                SdoWrite::u8(0x6060, 0, 10),
+            ]
+        );
+    }
+
+    #[test]
+    fn checks_name_the_node_and_the_object() {
+        use crate::canopen::NodeId;
+        let n = NodeId::new(2).unwrap();
+        assert!(check::vendor(n, &[0xFB, 0, 0, 0]).is_ok());
+        assert!(check::vendor(n, &[0x01, 0, 0, 0])
+            .unwrap_err()
+            .starts_with("node 2: 0x1018.1"));
+        assert!(check::supports_cst(n, &[0x00, 0x02, 0, 0]).is_ok());
+        assert!(check::supports_cst(n, &[0xFF, 0x01, 0, 0]).is_err());
+        assert!(check::read_back(n, 0x60C2, 1, &[2], &[2]).is_ok());
+        assert!(check::read_back(n, 0x60C2, 1, &[2], &[1])
+            .unwrap_err()
+            .contains("0x60c2.1"));
+        // 0.128 N·m as mN·m (128) or µN·m (128000); 150 is neither.
+        assert!(check::rated_torque(n, &128u32.to_le_bytes(), 0.128).is_ok());
+        assert!(check::rated_torque(n, &128_000u32.to_le_bytes(), 0.128).is_ok());
+        assert!(check::rated_torque(n, &150u32.to_le_bytes(), 0.128).is_err());
     }
 
     #[test]

@@ -13,7 +13,9 @@
 //! ```
 
 pub mod busload;
+pub mod pdo;
 pub mod sdo;
+pub mod slcan;
 
 /// A CANopen node id, 1..=127.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]

@@ -51,6 +51,45 @@ pub fn abort_name(code: u32) -> &'static str {
     }
 }
 
+/// One SDO write of a configuration sequence (PDO mapping, drive setup).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SdoWrite {
+    pub index: u16,
+    pub sub: u8,
+    /// Little-endian, as many bytes as the object's type.
+    pub data: Vec<u8>,
+}
+
+impl SdoWrite {
+    pub fn u8(index: u16, sub: u8, v: u8) -> Self {
+        Self {
+            index,
+            sub,
+            data: vec![v],
+        }
+    }
+    pub fn u16(index: u16, sub: u8, v: u16) -> Self {
+        Self {
+            index,
+            sub,
+            data: v.to_le_bytes().to_vec(),
+        }
+    }
+    pub fn i8(index: u16, sub: u8, v: i8) -> Self {
+        Self::u8(index, sub, v as u8)
+    }
+    pub fn i16(index: u16, sub: u8, v: i16) -> Self {
+        Self::u16(index, sub, v as u16)
+    }
+    pub fn u32(index: u16, sub: u8, v: u32) -> Self {
+        Self {
+            index,
+            sub,
+            data: v.to_le_bytes().to_vec(),
+        }
+    }
+}
+
 /// A transfer that failed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum SdoError {
