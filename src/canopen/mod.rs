@@ -1,5 +1,7 @@
 //! CANopen (CiA 301) master-side protocol, without I/O: frames, COB-IDs, NMT, heartbeat, EMCY,
-//! the SDO client ([`sdo`]) and the bus-load arithmetic ([`busload`]). Transports (SocketCAN,
+//! the SDO client ([`sdo`]), PDO configuration ([`pdo`]), the slcan codec ([`slcan`]) and the
+//! bus-load arithmetic ([`busload`]). Nothing here knows a particular drive: the EPOS4's objects,
+//! error names and PDO layout are in [`crate::epos4`], which builds on this. Transports (SocketCAN,
 //! slcan, the simulator) move [`CanFrame`]s; everything here is a pure function of frames and an
 //! injected time, so it is tested without a bus.
 //!
@@ -88,7 +90,7 @@ impl CanFrame {
     }
 
     /// For callers that built `id` and `data` from constants and node ids (always valid).
-    fn build(id: u16, data: &[u8]) -> Self {
+    pub(crate) fn build(id: u16, data: &[u8]) -> Self {
         debug_assert!(id <= 0x7FF && data.len() <= 8);
         let mut d = [0u8; 8];
         let n = data.len().min(8);
@@ -201,11 +203,6 @@ impl Emcy {
             cob::EMCY + u16::from(node.get()),
             &[c[0], c[1], self.register, v[0], v[1], v[2], v[3], v[4]],
         )
-    }
-
-    /// The name of the error code (EPOS4 names where known, the CiA 301 class otherwise).
-    pub fn name(&self) -> &'static str {
-        crate::epos4::emcy_name(self.code)
     }
 }
 
@@ -366,7 +363,6 @@ mod tests {
             panic!("{f:?}");
         };
         assert_eq!((n, emcy), (node(2), e));
-        assert_eq!(emcy.name(), "following error");
     }
 
     #[test]

@@ -1,19 +1,26 @@
-//! PDO configuration by SDO, and the cyclic payloads the agent exchanges with an EPOS4 in CST.
+//! PDO configuration by SDO (CiA 301); the EPOS4 CST layout is in [`crate::epos4::cst`].
 //!
 //! Configuring one PDO (CiA 301): disable it (COB-ID bit 31 set), clear its mapping (sub 0 = 0),
 //! write the entries, set the entry count, set the transmission type, enable it. Every PDO the
 //! agent does not use is disabled, so that a drive's defaults cannot put frames on the bus.
 //!
 //! ```
-//! use torqued::canopen::{busload::Feedback, pdo::cst_layout, NodeId};
-//! let writes = cst_layout(NodeId::new(1).unwrap(), Feedback::Full).sdo_writes();
-//! // RPDO1 is disabled first: 0x1400.1 = 0x8000_0201.
-//! assert_eq!((writes[0].index, writes[0].sub, writes[0].data.clone()), (0x1400, 1, vec![0x01, 0x02, 0x00, 0x80]));
+//! use torqued::canopen::{NodeId, pdo::{Direction, MapEntry, PdoConfig, SdoWrite}};
+//! let p = PdoConfig { direction: Direction::Rpdo, n: 1, node: NodeId::new(1).unwrap(),
+//!                     entries: vec![MapEntry::of((0x6040, 0), 16)], transmission_type: 1 };
+//! let w = p.sdo_writes();
+//! assert_eq!(w[0], SdoWrite::u32(0x1400, 1, 0x8000_0201)); // disabled first
+//! assert_eq!(w.last(), Some(&SdoWrite::u32(0x1400, 1, 0x0000_0201))); // enabled last
 //! ```
 
-use super::busload::Feedback;
-use super::{cob, CanFrame, NodeId};
-use crate::epos4::object;
+use super::{cob, NodeId};
+
+/// CiA 301 communication and mapping parameters: RPDO n at 0x1400 / 0x1600 + n − 1, TPDO n at
+/// 0x1800 / 0x1A00 + n − 1.
+pub const RPDO_COMM_BASE: u16 = 0x1400;
+pub const RPDO_MAP_BASE: u16 = 0x1600;
+pub const TPDO_COMM_BASE: u16 = 0x1800;
+pub const TPDO_MAP_BASE: u16 = 0x1A00;
 
 /// One object mapped into a PDO.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -24,7 +31,8 @@ pub struct MapEntry {
 }
 
 impl MapEntry {
-    const fn of(o: (u16, u8), bits: u8) -> Self {
+    /// `o` is an (index, sub-index) pair.
+    pub const fn of(o: (u16, u8), bits: u8) -> Self {
         Self {
             index: o.0,
             sub: o.1,
@@ -72,18 +80,18 @@ impl PdoConfig {
         base + u16::from(self.node.get())
     }
 
-    fn comm_index(&self) -> u16 {
+    pub fn comm_index(&self) -> u16 {
         let base = match self.direction {
-            Direction::Rpdo => object::RPDO_COMM_BASE,
-            Direction::Tpdo => object::TPDO_COMM_BASE,
+            Direction::Rpdo => RPDO_COMM_BASE,
+            Direction::Tpdo => TPDO_COMM_BASE,
         };
         base + u16::from(self.n - 1)
     }
 
     fn map_index(&self) -> u16 {
         let base = match self.direction {
-            Direction::Rpdo => object::RPDO_MAP_BASE,
-            Direction::Tpdo => object::TPDO_MAP_BASE,
+            Direction::Rpdo => RPDO_MAP_BASE,
+            Direction::Tpdo => TPDO_MAP_BASE,
         };
         base + u16::from(self.n - 1)
     }
@@ -121,155 +129,5 @@ pub struct Layout {
 impl Layout {
     pub fn sdo_writes(&self) -> Vec<SdoWrite> {
         self.pdos.iter().flat_map(PdoConfig::sdo_writes).collect()
-    }
-}
-
-/// The agent's layout for CST: RPDO1 = controlword + target torque; TPDO1 = statusword +
-/// position actual; with full feedback TPDO2 = velocity actual + torque actual. All others
-/// disabled.
-pub fn cst_layout(node: NodeId, feedback: Feedback) -> Layout {
-    let pdo = |direction, n, entries: Vec<MapEntry>| PdoConfig {
-        direction,
-        n,
-        node,
-        entries,
-        transmission_type: 1,
-    };
-    let tpdo2 = match feedback {
-        Feedback::Full => vec![
-            MapEntry::of(object::VELOCITY_ACTUAL, 32),
-            MapEntry::of(object::TORQUE_ACTUAL, 16),
-        ],
-        Feedback::Minimal => vec![],
-    };
-    Layout {
-        pdos: vec![
-            pdo(
-                Direction::Rpdo,
-                1,
-                vec![
-                    MapEntry::of(object::CONTROLWORD, 16),
-                    MapEntry::of(object::TARGET_TORQUE, 16),
-                ],
-            ),
-            pdo(Direction::Rpdo, 2, vec![]),
-            pdo(Direction::Rpdo, 3, vec![]),
-            pdo(Direction::Rpdo, 4, vec![]),
-            pdo(
-                Direction::Tpdo,
-                1,
-                vec![
-                    MapEntry::of(object::STATUSWORD, 16),
-                    MapEntry::of(object::POSITION_ACTUAL, 32),
-                ],
-            ),
-            pdo(Direction::Tpdo, 2, tpdo2),
-            pdo(Direction::Tpdo, 3, vec![]),
-            pdo(Direction::Tpdo, 4, vec![]),
-        ],
-    }
-}
-
-/// The RPDO1 frame: controlword, target torque (per mille).
-pub fn rpdo1(node: NodeId, controlword: u16, target_torque_per_mille: i16) -> CanFrame {
-    let c = controlword.to_le_bytes();
-    let t = target_torque_per_mille.to_le_bytes();
-    CanFrame::build(
-        cob::RPDO[0] + u16::from(node.get()),
-        &[c[0], c[1], t[0], t[1]],
-    )
-}
-
-/// TPDO1: statusword and position actual (increments); `None` if the length is wrong.
-pub fn decode_tpdo1(f: &CanFrame) -> Option<(u16, i32)> {
-    let d: [u8; 6] = f.data().try_into().ok()?;
-    Some((
-        u16::from_le_bytes([d[0], d[1]]),
-        i32::from_le_bytes([d[2], d[3], d[4], d[5]]),
-    ))
-}
-
-/// TPDO2: velocity actual (rpm) and torque actual (per mille); `None` if the length is wrong.
-pub fn decode_tpdo2(f: &CanFrame) -> Option<(i32, i16)> {
-    let d: [u8; 6] = f.data().try_into().ok()?;
-    Some((
-        i32::from_le_bytes([d[0], d[1], d[2], d[3]]),
-        i16::from_le_bytes([d[4], d[5]]),
-    ))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn node() -> NodeId {
-        NodeId::new(3).unwrap()
-    }
-
-    #[test]
-    fn a_mapped_pdo_is_disabled_mapped_typed_then_enabled() {
-        let layout = cst_layout(node(), Feedback::Full);
-        let rpdo1 = layout.pdos[0].sdo_writes();
-        let expect = [
-            SdoWrite::u32(0x1400, 1, 0x8000_0203),
-            SdoWrite::u8(0x1600, 0, 0),
-            SdoWrite::u32(0x1600, 1, 0x6040_0010),
-            SdoWrite::u32(0x1600, 2, 0x6071_0010),
-            SdoWrite::u8(0x1600, 0, 2),
-            SdoWrite::u8(0x1400, 2, 1),
-            SdoWrite::u32(0x1400, 1, 0x0000_0203),
-        ];
-        assert_eq!(rpdo1, expect);
-        let tpdo2 = layout.pdos[5].sdo_writes();
-        assert_eq!(tpdo2[0], SdoWrite::u32(0x1801, 1, 0x8000_0283));
-        assert_eq!(tpdo2[2], SdoWrite::u32(0x1A01, 1, 0x606C_0020));
-        assert_eq!(tpdo2[3], SdoWrite::u32(0x1A01, 2, 0x6077_0010));
-        assert_eq!(tpdo2.last(), Some(&SdoWrite::u32(0x1801, 1, 0x0000_0283)));
-    }
-
-    #[test]
-    fn unused_pdos_are_only_disabled_and_payloads_match_the_bus_load_model() {
-        for feedback in [Feedback::Full, Feedback::Minimal] {
-            let layout = cst_layout(node(), feedback);
-            assert_eq!(layout.pdos.len(), 8);
-            for p in &layout.pdos {
-                if p.entries.is_empty() {
-                    assert_eq!(
-                        p.sdo_writes(),
-                        vec![SdoWrite::u32(
-                            p.comm_index(),
-                            1,
-                            u32::from(p.cob_id()) | COB_INVALID
-                        )]
-                    );
-                }
-                assert!(p.bytes() <= 8, "a PDO carries at most 64 bits");
-            }
-            // The same frames and sizes as busload::CycleLoad: RPDO 4 bytes, TPDOs 6 bytes.
-            let used: Vec<usize> = layout
-                .pdos
-                .iter()
-                .map(PdoConfig::bytes)
-                .filter(|&b| b > 0)
-                .collect();
-            let want = match feedback {
-                Feedback::Full => vec![4, 6, 6],
-                Feedback::Minimal => vec![4, 6],
-            };
-            assert_eq!(used, want);
-        }
-    }
-
-    #[test]
-    fn cyclic_payloads_round_trip() {
-        let f = rpdo1(node(), 0x000F, -1234);
-        assert_eq!(f.id(), 0x203);
-        assert_eq!(f.data(), &[0x0F, 0x00, 0x2E, 0xFB]);
-        let t1 = CanFrame::new(0x183, &[0x37, 0x12, 0x78, 0x56, 0x34, 0x82]).unwrap();
-        assert_eq!(decode_tpdo1(&t1), Some((0x1237, 0x8234_5678u32 as i32)));
-        let t2 = CanFrame::new(0x283, &[0xFF, 0xFF, 0xFF, 0xFF, 0x10, 0x00]).unwrap();
-        assert_eq!(decode_tpdo2(&t2), Some((-1, 16)));
-        let short = CanFrame::new(0x183, &[0x37, 0x12]).unwrap();
-        assert_eq!(decode_tpdo1(&short), None);
     }
 }

@@ -15,6 +15,8 @@
 
 use std::f64::consts::TAU;
 
+pub mod cst;
+
 /// Object dictionary indices (and sub-indices) the agent reads or writes.
 pub mod object {
     pub const DEVICE_TYPE: (u16, u8) = (0x1000, 0);
@@ -29,12 +31,6 @@ pub mod object {
     pub const IDENTITY_SERIAL: (u16, u8) = (0x1018, 4);
     /// Communication error behaviour.
     pub const ERROR_BEHAVIOUR: (u16, u8) = (0x1029, 1);
-    /// RPDO n communication parameter: 0x1400 + n − 1; mapping: 0x1600 + n − 1.
-    pub const RPDO_COMM_BASE: u16 = 0x1400;
-    pub const RPDO_MAP_BASE: u16 = 0x1600;
-    /// TPDO n communication parameter: 0x1800 + n − 1; mapping: 0x1A00 + n − 1.
-    pub const TPDO_COMM_BASE: u16 = 0x1800;
-    pub const TPDO_MAP_BASE: u16 = 0x1A00;
     /// Abort connection option code (3 = quick stop, then disable voltage).
     pub const ABORT_CONNECTION: (u16, u8) = (0x6007, 0);
     pub const CONTROLWORD: (u16, u8) = (0x6040, 0);
