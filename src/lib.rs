@@ -14,6 +14,7 @@ pub mod client;
 pub mod closed_loop;
 pub mod control;
 pub mod differentiator;
+pub mod drive;
 pub mod dynamics;
 pub mod epos4;
 pub mod fractional;
