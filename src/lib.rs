@@ -26,6 +26,7 @@ pub mod model;
 pub mod model_file;
 pub mod proto;
 pub mod reproduce;
+pub mod safety;
 pub mod service;
 pub mod session;
 pub mod sim;

@@ -200,3 +200,34 @@ fn a_session_step_does_not_allocate_through_a_splice_and_a_gap() {
     });
     assert_eq!(n, 0, "a session step allocated {n} times");
 }
+
+#[test]
+fn a_safety_supervisor_cycle_does_not_allocate_through_misses_and_a_stop() {
+    use torqued::safety::{Command, Envelope, Input, Supervisor};
+    let env = Envelope::uniform(4, 30.0, 3000.0, (-3.0, 3.0), 5.0);
+    let mut s = Supervisor::new(env, 5, 0.002).unwrap();
+    s.arm();
+    let n = allocations_in(|| {
+        for k in 0..2000u32 {
+            let now_s = f64::from(k) * 0.002;
+            // Every 7th cycle has no fresh command; the run ends in a stop (10 misses).
+            let command = (k % 7 != 0 && k < 1990).then_some(Command {
+                deadline_s: now_s + 0.002,
+                tau_nm: [f64::from(k % 50); 7],
+            });
+            let input = Input {
+                now_s,
+                q_rad: [0.1; 7],
+                qd_rad_s: [0.0; 7],
+                command,
+                fault: None,
+            };
+            std::hint::black_box(s.step(&input));
+        }
+    });
+    assert_eq!(n, 0, "a supervisor cycle allocated {n} times");
+    assert!(
+        matches!(s.state(), torqued::safety::State::Stopped(_)),
+        "the run ends stopped"
+    );
+}
