@@ -277,11 +277,11 @@ impl Supervisor {
         for j in 0..n {
             let (lo, hi) = self.env.position_rad[j];
             let q = input.q_rad[j];
-            if !(q >= lo && q <= hi) {
+            if q.is_nan() || q < lo || q > hi {
                 return self.halt(StopReason::PositionLimit { joint: j, q_rad: q });
             }
             let qd = input.qd_rad_s[j];
-            if !(qd.abs() <= self.env.velocity_rad_s[j]) {
+            if qd.is_nan() || qd.abs() > self.env.velocity_rad_s[j] {
                 return self.halt(StopReason::VelocityLimit {
                     joint: j,
                     qd_rad_s: qd,
