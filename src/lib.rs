@@ -16,6 +16,7 @@ pub mod control;
 pub mod differentiator;
 pub mod drive;
 pub mod dynamics;
+pub mod edge_config;
 pub mod epos4;
 pub mod fractional;
 pub mod kinematics;

@@ -38,3 +38,53 @@ fn bad_bus_parameters_name_the_flag() {
         assert!(err.contains(flag), "{args:?}: {err}");
     }
 }
+
+#[test]
+fn the_example_edge_configs_check_and_a_bad_one_names_file_line_and_key() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    for name in ["edge-epos4.toml", "edge-sim.toml"] {
+        let path = format!("{root}/examples/{name}");
+        let out = common::torqued(&["edge", "check", "--config", &path]);
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            stdout.contains(": ok — ") && stdout.contains("4 joints"),
+            "{stdout}"
+        );
+        let out = common::torqued(&["edge", "bus-load", "--config", &path, "--json"]);
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(
+            v["bits_per_cycle"], 1355,
+            "{name}: four drives, full feedback"
+        );
+    }
+    let text = std::fs::read_to_string(format!("{root}/examples/edge-epos4.toml")).unwrap();
+    let bad = text.replacen("direction = -1.0", "direction = 0.5", 1);
+    let dir = std::env::temp_dir().join(format!("torqued-edge-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("bad.toml");
+    std::fs::write(&path, &bad).unwrap();
+    let out = common::torqued(&["edge", "check", "--config", path.to_str().unwrap()]);
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    // The line of the second [[joint]] header (joint[1]).
+    let line = bad
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| *l == "[[joint]]")
+        .nth(1)
+        .unwrap()
+        .0
+        + 1;
+    assert!(
+        err.contains(&format!(
+            "bad.toml:{line}: joint[1].direction: must be 1 or -1"
+        )),
+        "{err}"
+    );
+}

@@ -20,7 +20,8 @@ pub fn frame_bits(data_bytes: usize) -> usize {
 }
 
 /// What each drive reports every cycle.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Feedback {
     /// Statusword + position (one 6-byte TPDO); velocity is estimated by the server.
     Minimal,

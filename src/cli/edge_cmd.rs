@@ -1,17 +1,26 @@
-//! `torqued edge`: the edge agent's commands. Only `bus-load` exists yet; the agent itself
+//! `torqued edge`: the edge agent's commands. `bus-load` and `check` exist; the agent itself
 //! (issue 5) is not built.
 
 use anyhow::{bail, Result};
 use torqued::canopen::busload::{frame_bits, CycleLoad, Feedback, Verdict};
+use torqued::edge_config::EdgeConfig;
 
 #[derive(clap::Subcommand, Debug)]
 pub enum EdgeCommand {
     /// Worst-case CAN bus load of the cyclic exchange (SYNC, one RPDO and the TPDOs per drive).
     BusLoad(BusLoadArgs),
+    /// Check an edge config file (`examples/edge-epos4.toml`) and print what it sets up.
+    Check {
+        #[arg(long)]
+        config: std::path::PathBuf,
+    },
 }
 
 #[derive(clap::Args, Debug)]
 pub struct BusLoadArgs {
+    /// Take drives, rate, bit rate and feedback from an edge config file instead.
+    #[arg(long, conflicts_with_all = ["drives", "rate", "bitrate", "feedback"])]
+    config: Option<std::path::PathBuf>,
     /// Drives on the bus.
     #[arg(long, default_value_t = 4)]
     drives: usize,
@@ -31,8 +40,59 @@ pub struct BusLoadArgs {
 
 pub fn run(cmd: &EdgeCommand) -> Result<()> {
     match cmd {
-        EdgeCommand::BusLoad(args) => bus_load(args),
+        EdgeCommand::BusLoad(args) => match &args.config {
+            Some(path) => {
+                let c = EdgeConfig::load(path)?;
+                let from_file = BusLoadArgs {
+                    config: None,
+                    drives: c.joints.len(),
+                    rate: c.cycle_hz,
+                    bitrate: f64::from(c.bitrate),
+                    feedback: c.feedback,
+                    json: args.json,
+                };
+                bus_load(&from_file)
+            }
+            None => bus_load(args),
+        },
+        EdgeCommand::Check { config } => check(config),
     }
+}
+
+fn check(path: &std::path::Path) -> Result<()> {
+    let c = EdgeConfig::load(path)?;
+    let load = c.bus_load();
+    println!(
+        "{}: ok — agent {} at {} Hz ({} ms), {} joints, {:?} on {} bit/s, {:.1} % bus load{}",
+        path.display(),
+        c.agent_node,
+        c.cycle_hz,
+        c.cycle_ms,
+        c.joints.len(),
+        c.transport,
+        c.bitrate,
+        100.0 * load.fraction(c.cycle_hz, f64::from(c.bitrate)),
+        if load.verdict(c.cycle_hz, f64::from(c.bitrate)) == Verdict::Warn {
+            " (warning: above 60 %)"
+        } else {
+            ""
+        }
+    );
+    for (j, joint) in c.joints.iter().enumerate() {
+        let u = &joint.units;
+        println!(
+            "  joint {j}: {}, gear {} (η {}), {} increments/turn, direction {:+}, ±{} N·m, 1 ‰ = {:.4} N·m",
+            joint.node,
+            u.gear_ratio,
+            u.gearbox_efficiency,
+            u.increments_per_motor_turn,
+            u.direction,
+            u.torque_limit_nm,
+            u.per_mille_to_torque_nm(1).abs()
+        );
+    }
+    println!("  the agent that runs this config is not built yet (issue 5)");
+    Ok(())
 }
 
 fn bus_load(a: &BusLoadArgs) -> Result<()> {
