@@ -1,5 +1,5 @@
-//! `torqued edge`: the edge agent's commands. `bus-load` and `check` exist; the agent itself
-//! (issue 5) is not built.
+//! `torqued edge`: the edge agent's commands. `bus-load`, `check` and `bus-hub` exist; the agent
+//! itself (issue 5) is not built.
 
 use anyhow::{bail, Result};
 use torqued::canopen::busload::{frame_bits, CycleLoad, Feedback, Verdict};
@@ -9,6 +9,12 @@ use torqued::edge_config::EdgeConfig;
 pub enum EdgeCommand {
     /// Worst-case CAN bus load of the cyclic exchange (SYNC, one RPDO and the TPDOs per drive).
     BusLoad(BusLoadArgs),
+    /// A user-space CAN bus: relays slcan frames between TCP clients (the agent, simulated
+    /// drives, python-can's `slcan` on `socket://HOST:PORT`). Runs until killed.
+    BusHub {
+        #[arg(long, default_value = "127.0.0.1:7000")]
+        listen: std::net::SocketAddr,
+    },
     /// Check an edge config file (`examples/edge-epos4.toml`) and print what it sets up.
     Check {
         #[arg(long)]
@@ -56,6 +62,17 @@ pub fn run(cmd: &EdgeCommand) -> Result<()> {
             None => bus_load(args),
         },
         EdgeCommand::Check { config } => check(config),
+        EdgeCommand::BusHub { listen } => {
+            use anyhow::Context;
+            let listener = std::net::TcpListener::bind(listen)
+                .with_context(|| format!("--listen {listen}: cannot bind"))?;
+            let hub = torqued::bus_hub::Hub::start(listener).context("starting the hub")?;
+            // One line on stdout with the address, as `torqued serve` prints.
+            println!("torqued edge bus-hub: listening on {}", hub.addr());
+            loop {
+                std::thread::park();
+            }
+        }
     }
 }
 
