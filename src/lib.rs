@@ -9,6 +9,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod bus_hub;
+pub mod can_bus;
 pub mod canopen;
 pub mod cia402;
 pub mod client;
@@ -20,6 +21,7 @@ pub mod dynamics;
 pub mod edge_config;
 pub mod epos4;
 pub mod fractional;
+pub mod handoff;
 pub mod kinematics;
 pub mod linalg;
 pub mod math;
@@ -32,4 +34,5 @@ pub mod safety;
 pub mod service;
 pub mod session;
 pub mod sim;
+pub mod sim_bus;
 pub mod trajectory;

@@ -16,6 +16,7 @@
 use std::f64::consts::TAU;
 
 pub mod cst;
+pub mod emulator;
 
 /// Object dictionary indices (and sub-indices) the agent reads or writes.
 pub mod object {
