@@ -29,6 +29,26 @@ struct FileAgent {
     heartbeat_timeout_ms: u16,
     #[serde(default = "default_hb_period")]
     heartbeat_period_ms: u16,
+    #[serde(default = "default_enable_timeout")]
+    enable_timeout_ms: u32,
+    #[serde(default = "default_control_listen")]
+    control_listen: String,
+    #[serde(default)]
+    rt_priority: u8,
+    cpu_core: Option<usize>,
+    #[serde(default)]
+    lock_memory: bool,
+    #[serde(default)]
+    lockstep: bool,
+    #[serde(default)]
+    arm_on_start: bool,
+}
+
+fn default_enable_timeout() -> u32 {
+    1000
+}
+fn default_control_listen() -> String {
+    "127.0.0.1:9310".into()
 }
 
 fn default_misses() -> u32 {
@@ -48,6 +68,14 @@ struct FileServer {
     token: Option<String>,
     #[serde(default = "default_gains")]
     gains: String,
+    #[serde(default = "default_trajectory")]
+    trajectory: String,
+    ca_file: Option<String>,
+    domain: Option<String>,
+}
+
+fn default_trajectory() -> String {
+    "hold".into()
 }
 
 fn default_gains() -> String {
@@ -82,6 +110,8 @@ struct FileBus {
     /// Run above 80 % bus load anyway.
     #[serde(default)]
     force: bool,
+    /// sim only: where the simulated arm starts, rad (default all 0).
+    initial_q_rad: Option<Vec<f64>>,
 }
 
 fn default_bitrate() -> u32 {
@@ -124,6 +154,18 @@ pub struct JointConfig {
     pub units: JointUnits,
 }
 
+/// Real-time settings of the cycle thread; each degrades to a logged warning when the host
+/// does not permit it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Realtime {
+    /// SCHED_FIFO priority 1..=99; 0 leaves the thread under the normal scheduler.
+    pub priority: u8,
+    /// Pin the cycle thread to this core.
+    pub cpu_core: Option<usize>,
+    /// mlockall(MCL_CURRENT | MCL_FUTURE): no page faults in the cycle.
+    pub lock_memory: bool,
+}
+
 /// A checked edge config.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EdgeConfig {
@@ -131,7 +173,23 @@ pub struct EdgeConfig {
     pub cycle_hz: f64,
     pub cycle_ms: u8,
     pub max_misses: u32,
+    /// How long an arm may take to bring every drive to Operation enabled.
+    pub enable_timeout_ms: u32,
+    /// The agent's control endpoint (status, arm, stop, metrics): loopback unless you mean it.
+    pub control_listen: String,
+    pub realtime: Realtime,
+    /// sim only: each cycle waits for the server's torque instead of the clock (deterministic).
+    pub lockstep: bool,
+    /// sim only: arm as soon as the drives and the session are ready.
+    pub arm_on_start: bool,
     pub server_url: String,
+    /// TLS: the CA that signed the server's certificate, and the name to check.
+    pub ca_file: Option<String>,
+    pub domain: Option<String>,
+    /// The session's initial reference: `hold` (stay where the arm is) or a benchmark case.
+    pub trajectory: String,
+    /// sim only: the simulated arm's initial angles, rad.
+    pub sim_initial_q_rad: Vec<f64>,
     pub token: Option<String>,
     pub gains: String,
     pub transport: Transport,
@@ -326,8 +384,85 @@ impl EdgeConfig {
                 ),
             ));
         }
+        let sim = transport == Transport::Sim;
+        for (set, key) in [
+            (f.agent.lockstep, "agent.lockstep"),
+            (f.agent.arm_on_start, "agent.arm_on_start"),
+            (bus.initial_q_rad.is_some(), "bus.initial_q_rad"),
+        ] {
+            if set && !sim {
+                let k = key.rsplit('.').next().unwrap_or(key);
+                return Err(err(
+                    line_of_key(k),
+                    key,
+                    "only with transport = \"sim\" (a real arm is armed by an operator, \
+                     on the clock)"
+                        .into(),
+                ));
+            }
+        }
+        let sim_initial_q_rad = bus.initial_q_rad.clone().unwrap_or_else(|| vec![0.0; n]);
+        if sim_initial_q_rad.len() != n || sim_initial_q_rad.iter().any(|q| !q.is_finite()) {
+            return Err(err(
+                line_of_key("initial_q_rad"),
+                "bus.initial_q_rad",
+                format!("{n} finite angles, one per [[joint]]"),
+            ));
+        }
+        if f.agent.rt_priority > 99 {
+            return Err(err(
+                line_of_key("rt_priority"),
+                "agent.rt_priority",
+                format!(
+                    "{}: SCHED_FIFO priorities are 1..=99 (0 = off)",
+                    f.agent.rt_priority
+                ),
+            ));
+        }
+        if f.agent.enable_timeout_ms == 0 {
+            return Err(err(
+                line_of_key("enable_timeout_ms"),
+                "agent.enable_timeout_ms",
+                "must be > 0".into(),
+            ));
+        }
+        if f.agent
+            .control_listen
+            .parse::<std::net::SocketAddr>()
+            .is_err()
+        {
+            return Err(err(
+                line_of_key("control_listen"),
+                "agent.control_listen",
+                format!("'{}' is not HOST:PORT", f.agent.control_listen),
+            ));
+        }
+        let traj = f.server.trajectory.as_str();
+        if traj != "hold" && !crate::trajectory::Case::PRESETS.contains(&traj) {
+            return Err(err(
+                line_of_key("trajectory"),
+                "server.trajectory",
+                format!(
+                    "'{traj}': hold, or one of {}",
+                    crate::trajectory::Case::PRESETS.join(", ")
+                ),
+            ));
+        }
         let cycle_ms = period_ms.round() as u8;
         Ok(Self {
+            enable_timeout_ms: f.agent.enable_timeout_ms,
+            control_listen: f.agent.control_listen,
+            realtime: Realtime {
+                priority: f.agent.rt_priority,
+                cpu_core: f.agent.cpu_core,
+                lock_memory: f.agent.lock_memory,
+            },
+            lockstep: f.agent.lockstep,
+            arm_on_start: f.agent.arm_on_start,
+            ca_file: f.server.ca_file,
+            domain: f.server.domain,
+            trajectory: f.server.trajectory,
+            sim_initial_q_rad,
             agent_node,
             cycle_hz: f.agent.cycle_hz,
             cycle_ms,

@@ -8,6 +8,7 @@
 // Index loops mirror the equations (M_ij, q_i) and read better than zipped iterators here.
 #![allow(clippy::needless_range_loop)]
 
+pub mod agent;
 pub mod bus_hub;
 pub mod can_bus;
 pub mod canopen;

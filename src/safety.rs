@@ -116,9 +116,28 @@ pub enum StopReason {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Fault {
     ServerLost,
-    DriveFault { joint: usize, emcy_code: u16 },
-    HeartbeatLost { joint: usize },
-    LeftOperationEnabled { joint: usize },
+    DriveFault {
+        joint: usize,
+        emcy_code: u16,
+    },
+    HeartbeatLost {
+        joint: usize,
+    },
+    LeftOperationEnabled {
+        joint: usize,
+    },
+    /// The drive's NMT state is no longer operational (a reboot, or its error behaviour).
+    LeftOperational {
+        joint: usize,
+    },
+    /// No TPDO from the drive for several cycles.
+    FeedbackLost {
+        joint: usize,
+    },
+    /// The drive did not reach Operation enabled in time after an arm.
+    EnableTimeout {
+        joint: usize,
+    },
     BusOff,
 }
 
@@ -148,7 +167,19 @@ impl std::fmt::Display for StopReason {
             StopReason::Fault(Fault::LeftOperationEnabled { joint }) => {
                 write!(f, "joint {joint}: drive left Operation enabled")
             }
-            StopReason::Fault(Fault::BusOff) => write!(f, "CAN bus off"),
+            StopReason::Fault(Fault::LeftOperational { joint }) => {
+                write!(f, "joint {joint}: drive left NMT operational (rebooted?)")
+            }
+            StopReason::Fault(Fault::FeedbackLost { joint }) => {
+                write!(f, "joint {joint}: no feedback PDO from the drive")
+            }
+            StopReason::Fault(Fault::EnableTimeout { joint }) => {
+                write!(
+                    f,
+                    "joint {joint}: drive did not reach Operation enabled in time"
+                )
+            }
+            StopReason::Fault(Fault::BusOff) => write!(f, "CAN bus off or transport lost"),
             StopReason::Operator => write!(f, "stopped by the operator"),
         }
     }

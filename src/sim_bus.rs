@@ -81,7 +81,7 @@ impl SimBus {
         let drives = nodes
             .iter()
             .zip(units)
-            .map(|(&node, u)| Emulator::new(node, (u.motor_rated_torque_nm * 1e3).round() as u32))
+            .map(|(&node, u)| Emulator::new(node, (u.motor_rated_torque_nm * 1e6).round() as u32))
             .collect();
         let mut bus = Self {
             drives,

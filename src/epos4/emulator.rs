@@ -15,7 +15,7 @@
 //! use torqued::canopen::{CanFrame, Nmt, NodeId};
 //! use torqued::epos4::emulator::Emulator;
 //! let node = NodeId::new(1).unwrap();
-//! let mut drive = Emulator::new(node, 128);
+//! let mut drive = Emulator::new(node, 128_000);
 //! let mut out = Vec::new();
 //! drive.on_frame(&Nmt::ResetCommunication.frame(Some(node)), Duration::ZERO, &mut out);
 //! assert_eq!(out, vec![CanFrame::new(0x701, &[0]).unwrap()]); // boot-up
@@ -60,7 +60,7 @@ fn statusword_bits(s: State) -> u16 {
 #[derive(Debug, Clone)]
 pub struct Emulator {
     node: NodeId,
-    rated_torque_mnm: u32,
+    rated_torque_unm: u32,
     od: BTreeMap<(u16, u8), Value>,
     nmt: NmtState,
     state: State,
@@ -79,11 +79,12 @@ pub struct Emulator {
 }
 
 impl Emulator {
-    /// A powered-up drive (send it an NMT reset to boot it), with a motor of this rated torque.
-    pub fn new(node: NodeId, rated_torque_mnm: u32) -> Self {
+    /// A powered-up drive (send it an NMT reset to boot it), with a motor of this rated torque
+    /// (µN·m, the unit of 0x6076 on the EPOS4).
+    pub fn new(node: NodeId, rated_torque_unm: u32) -> Self {
         let mut e = Self {
             node,
-            rated_torque_mnm,
+            rated_torque_unm,
             od: BTreeMap::new(),
             nmt: NmtState::Stopped,
             state: State::NotReadyToSwitchOn,
@@ -161,7 +162,7 @@ impl Emulator {
         self.set(object::ABORT_CONNECTION, 1, 2);
         self.set(object::MODES_OF_OPERATION, 0, 1);
         self.set(object::MODES_DISPLAY, 0, 1);
-        self.set(object::MOTOR_RATED_TORQUE, self.rated_torque_mnm, 4);
+        self.set(object::MOTOR_RATED_TORQUE, self.rated_torque_unm, 4);
         self.set((0x60C2, 0), 2, 1);
         self.set(object::INTERPOLATION_PERIOD, 1, 1);
         self.set((0x60C2, 2), (-3i8) as u8 as u32, 1);
@@ -509,7 +510,7 @@ mod tests {
 
     fn booted() -> (Emulator, Vec<CanFrame>) {
         let node = NodeId::new(2).unwrap();
-        let mut d = Emulator::new(node, 128);
+        let mut d = Emulator::new(node, 128_000);
         let mut out = vec![];
         d.on_frame(
             &crate::canopen::Nmt::ResetCommunication.frame(Some(node)),

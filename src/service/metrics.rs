@@ -57,7 +57,8 @@ impl Histogram {
         self.counts.iter().map(|c| c.load(Ordering::Relaxed)).sum()
     }
 
-    fn render(&self, name: &str, help: &str, out: &mut String) {
+    /// Appends the histogram in the Prometheus text format.
+    pub fn render(&self, name: &str, help: &str, out: &mut String) {
         let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} histogram");
         let mut cumulative = 0u64;
         for (i, c) in self.counts.iter().enumerate() {
@@ -180,18 +181,61 @@ impl Metrics {
 }
 
 /// Serves `GET /metrics` over HTTP/1.1 on `listener` until the task is dropped. Every other
-/// request gets 404. One short-lived connection per scrape, read with a 5 s limit.
+/// request gets 404.
 pub async fn serve_http(
     listener: tokio::net::TcpListener,
     render: impl Fn() -> String + Send + Sync + 'static,
 ) {
+    serve_routes(listener, move |method, path| match (method, path) {
+        ("GET", "/metrics") => HttpReply::ok(PROMETHEUS_TEXT, render()),
+        _ => HttpReply::not_found("only GET /metrics is served here\n"),
+    })
+    .await
+}
+
+/// The content type of the Prometheus text format.
+pub const PROMETHEUS_TEXT: &str = "text/plain; version=0.0.4";
+
+/// An answer of [`serve_routes`]' handler.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct HttpReply {
+    pub status: &'static str,
+    pub content_type: &'static str,
+    pub body: String,
+}
+
+impl HttpReply {
+    pub fn ok(content_type: &'static str, body: String) -> Self {
+        Self {
+            status: "200 OK",
+            content_type,
+            body,
+        }
+    }
+
+    pub fn not_found(body: &str) -> Self {
+        Self {
+            status: "404 Not Found",
+            content_type: "text/plain",
+            body: body.to_string(),
+        }
+    }
+}
+
+/// A tiny HTTP/1.1 server for operators' endpoints: `handler(method, path)` answers each
+/// request (bodies are not read). One short-lived connection per request, the request head
+/// read with a 5 s limit.
+pub async fn serve_routes(
+    listener: tokio::net::TcpListener,
+    handler: impl Fn(&str, &str) -> HttpReply + Send + Sync + 'static,
+) {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let render = std::sync::Arc::new(render);
+    let handler = std::sync::Arc::new(handler);
     loop {
         let Ok((mut conn, _)) = listener.accept().await else {
             continue;
         };
-        let render = render.clone();
+        let handler = handler.clone();
         tokio::spawn(async move {
             let mut buf = [0u8; 2048];
             let mut len = 0;
@@ -210,21 +254,18 @@ pub async fn serve_http(
             if read.is_err() {
                 return;
             }
-            let (status, body) = if buf[..len].starts_with(b"GET /metrics ") {
-                ("200 OK", render())
-            } else {
-                (
-                    "404 Not Found",
-                    "only GET /metrics is served here\n".to_string(),
-                )
-            };
+            let head = String::from_utf8_lossy(&buf[..len]);
+            let mut words = head.split_whitespace();
+            let (method, path) = (words.next().unwrap_or(""), words.next().unwrap_or(""));
+            let reply = handler(method, path);
             let head = format!(
-                "HTTP/1.1 {status}\r\ncontent-type: text/plain; version=0.0.4\r\n\
-                 content-length: {}\r\nconnection: close\r\n\r\n",
-                body.len()
+                "HTTP/1.1 {}\r\ncontent-type: {}\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
+                reply.status,
+                reply.content_type,
+                reply.body.len()
             );
             let _ = conn.write_all(head.as_bytes()).await;
-            let _ = conn.write_all(body.as_bytes()).await;
+            let _ = conn.write_all(reply.body.as_bytes()).await;
             let _ = conn.shutdown().await;
         });
     }
