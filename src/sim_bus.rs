@@ -10,6 +10,10 @@
 //! that ends at SYNC k + 1, as in [`crate::closed_loop`]; a real drive applies it one period
 //! later, at the SYNC after it arrives.
 //!
+//! Brakes: while any drive's power stage is off (not Operation enabled), every joint's holding
+//! brake is engaged and the arm does not move ([`crate::sim::Plant::hold`]), so a disarmed or
+//! stopped arm stays where it is, as a braked arm does, instead of falling.
+//!
 //! Time: [`SimClock::Real`] is the wall clock since the bus was made; [`SimClock::Virtual`]
 //! counts SYNCs (k · period), for a lockstep agent whose cycle waits for the server. Drive
 //! heartbeats and watchdogs run on that time.
@@ -140,8 +144,14 @@ impl SimBus {
     }
 
     fn on_sync(&mut self) {
+        let powered = self
+            .drives
+            .iter()
+            .all(|d| d.state() == crate::cia402::State::OperationEnabled);
         if self.syncs > 0 && self.broken.is_none() {
-            if let Err(e) = self.plant.step(&self.tau_nm, &Disturbance::None) {
+            if !powered {
+                self.plant.hold();
+            } else if let Err(e) = self.plant.step(&self.tau_nm, &Disturbance::None) {
                 self.broken = Some(e);
             }
         }

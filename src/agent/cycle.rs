@@ -616,6 +616,12 @@ impl<B: CanBus> Cycle<B> {
                 if late > period / 2 {
                     self.shared.stats.overruns.fetch_add(1, Ordering::Relaxed);
                 }
+                // Woke a whole period or more late: skip the cycles that are gone rather than
+                // run them back to back (their commands could never be fresh).
+                let behind = (late.as_nanos() / period.as_nanos().max(1)) as u64;
+                if behind > 0 {
+                    self.k += behind;
+                }
             }
             let now_s = self.k as f64 * self.period_s;
             self.step(now_s);

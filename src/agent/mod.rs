@@ -151,7 +151,7 @@ impl Shared {
     }
 
     /// The newest command and its version.
-    pub(crate) fn latest_command(&self) -> Option<(u64, TorqueCommand)> {
+    pub fn latest_command(&self) -> Option<(u64, TorqueCommand)> {
         self.command
             .read()
             .map(|(v, w)| (v, TorqueCommand::from_words(&w)))

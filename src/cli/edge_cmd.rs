@@ -1,5 +1,5 @@
-//! `torqued edge`: the edge agent's commands. `bus-load`, `check` and `bus-hub` exist; the agent
-//! itself (issue 5) is not built.
+//! `torqued edge`: the edge agent (`run`), its operator's commands (`status`, `arm`, `stop`),
+//! and the bus tools (`bus-load`, `check`, `bus-hub`).
 
 use anyhow::{bail, Result};
 use torqued::canopen::busload::{frame_bits, CycleLoad, Feedback, Verdict};
@@ -7,6 +7,34 @@ use torqued::edge_config::EdgeConfig;
 
 #[derive(clap::Subcommand, Debug)]
 pub enum EdgeCommand {
+    /// Run the agent: bring the drives up, attach a session on the server, cycle. Disarmed
+    /// (no torque) until `torqued edge arm`. Stops every drive on Ctrl-C / SIGTERM.
+    Run {
+        #[arg(long, env = "TORQUED_EDGE_CONFIG")]
+        config: std::path::PathBuf,
+        /// Log format on stderr.
+        #[arg(long, value_enum, default_value = "text", env = "TORQUED_LOG_FORMAT")]
+        log_format: torqued::service::config::LogFormat,
+        /// Log filter (tracing-subscriber EnvFilter syntax).
+        #[arg(long, default_value = "info", env = "TORQUED_LOG")]
+        log: String,
+    },
+    /// Print a running agent's status (JSON).
+    Status {
+        /// The agent's control endpoint ([agent] control_listen).
+        #[arg(long, default_value = "127.0.0.1:9310")]
+        agent: String,
+    },
+    /// Ask a running agent to arm: enable every drive and apply the server's torques.
+    Arm {
+        #[arg(long, default_value = "127.0.0.1:9310")]
+        agent: String,
+    },
+    /// Quick-stop a running agent's drives now.
+    Stop {
+        #[arg(long, default_value = "127.0.0.1:9310")]
+        agent: String,
+    },
     /// Worst-case CAN bus load of the cyclic exchange (SYNC, one RPDO and the TPDOs per drive).
     BusLoad(BusLoadArgs),
     /// A user-space CAN bus: relays slcan frames between TCP clients (the agent, simulated
@@ -62,6 +90,14 @@ pub fn run(cmd: &EdgeCommand) -> Result<()> {
             None => bus_load(args),
         },
         EdgeCommand::Check { config } => check(config),
+        EdgeCommand::Run {
+            config,
+            log_format,
+            log,
+        } => run_agent(config, *log_format, log),
+        EdgeCommand::Status { agent } => operator(agent, "GET", "/status"),
+        EdgeCommand::Arm { agent } => operator(agent, "POST", "/arm"),
+        EdgeCommand::Stop { agent } => operator(agent, "POST", "/stop"),
         EdgeCommand::BusHub { listen } => {
             use anyhow::Context;
             let listener = std::net::TcpListener::bind(listen)
@@ -108,7 +144,49 @@ fn check(path: &std::path::Path) -> Result<()> {
             u.per_mille_to_torque_nm(1).abs()
         );
     }
-    println!("  the agent that runs this config is not built yet (issue 5)");
+    Ok(())
+}
+
+fn run_agent(
+    path: &std::path::Path,
+    log_format: torqued::service::config::LogFormat,
+    log: &str,
+) -> Result<()> {
+    use anyhow::Context;
+    let c = EdgeConfig::load(path)?;
+    super::serve_cmd::init_logging(log_format, log)?;
+    let load = c.bus_load();
+    if load.verdict(c.cycle_hz, f64::from(c.bitrate)) == Verdict::Warn {
+        tracing::warn!(
+            load_percent = 100.0 * load.fraction(c.cycle_hz, f64::from(c.bitrate)),
+            "bus load above 60 %: little room for SDO, EMCY and retransmissions"
+        );
+    }
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    println!(
+        "torqued edge: {} drives on {:?}, control endpoint {}",
+        c.joints.len(),
+        c.transport,
+        c.control_listen
+    );
+    rt.block_on(torqued::agent::run(c, super::serve_cmd::shutdown_signal()))
+        .with_context(|| format!("{}", path.display()))?;
+    Ok(())
+}
+
+/// One request to a running agent's endpoint; prints the body.
+fn operator(agent: &str, method: &str, path: &str) -> Result<()> {
+    use anyhow::Context;
+    let (status, body) = torqued::agent::control::request(agent, method, path)
+        .with_context(|| format!("--agent {agent}: is `torqued edge run` running there?"))?;
+    if !status.contains(" 200 ") {
+        bail!("{agent}{path}: {status}: {}", body.trim());
+    }
+    println!("{}", body.trim());
     Ok(())
 }
 

@@ -48,7 +48,7 @@ pub struct ServeArgs {
     log: Option<String>,
 }
 
-async fn shutdown_signal() {
+pub(crate) async fn shutdown_signal() {
     let ctrl_c = async {
         let _ = tokio::signal::ctrl_c().await;
     };
@@ -70,7 +70,7 @@ async fn shutdown_signal() {
 }
 
 /// Logs to stderr (stdout carries only the "listening on" line).
-fn init_logging(format: LogFormat, filter: &str) -> Result<()> {
+pub(crate) fn init_logging(format: LogFormat, filter: &str) -> Result<()> {
     let filter = tracing_subscriber::EnvFilter::try_new(filter)
         .with_context(|| format!("log filter '{filter}'"))?;
     let builder = tracing_subscriber::fmt()

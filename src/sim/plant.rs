@@ -271,6 +271,15 @@ impl Plant {
         Ok(())
     }
 
+    /// Advances one control period with every holding brake engaged: the arm does not move
+    /// (its velocities are zero), time goes on. The `sim` transport uses it while a drive's
+    /// power stage is off, as an EPOS4 with a brake output does.
+    pub fn hold(&mut self) {
+        self.qd = [0.0; MAX_JOINTS];
+        self.steps += 1;
+        self.t_s = self.steps as f64 * self.cfg.control_period_s;
+    }
+
     /// Kinetic plus potential energy (potential zero at the base origin), J.
     pub fn energy_j(&mut self) -> f64 {
         let n = self.n;
