@@ -303,10 +303,12 @@ fn start_thread<B: crate::can_bus::CanBus + 'static>(
 }
 
 /// The whole agent: the cycle thread, the link and the control endpoint, until `shutdown`
-/// resolves; then a quick stop of every drive.
+/// resolves; then a quick stop of every drive. `ready` hears the control endpoint's address
+/// once every drive is up.
 pub async fn run(
     cfg: crate::edge_config::EdgeConfig,
     shutdown: impl std::future::Future<Output = ()>,
+    ready: impl FnOnce(std::net::SocketAddr),
 ) -> Result<(), AgentError> {
     let shared = Shared::new();
     let client = client_config(&cfg)?;
@@ -316,7 +318,13 @@ pub async fn run(
             addr: cfg.control_listen.clone(),
             source,
         })?;
-    tracing::info!(control = %cfg.control_listen, "operator endpoint: GET /status, POST /arm, POST /stop, GET /metrics");
+    let control_addr = listener
+        .local_addr()
+        .map_err(|source| AgentError::Control {
+            addr: cfg.control_listen.clone(),
+            source,
+        })?;
+    tracing::info!(control = %control_addr, "operator endpoint: GET /status, POST /arm, POST /stop, GET /metrics");
     // The bring-up blocks its thread until every drive is ready or one failed.
     let thread = {
         let (cfg, shared) = (cfg.clone(), shared.clone());
@@ -328,6 +336,7 @@ pub async fn run(
         drives = cfg.joints.len(),
         "every drive ready; disarmed until an arm"
     );
+    ready(control_addr);
     let link = tokio::spawn(link::run(
         link::LinkConfig::from_edge(&cfg, client),
         shared.clone(),

@@ -167,14 +167,19 @@ fn run_agent(
         .enable_all()
         .build()
         .context("starting the async runtime")?;
-    println!(
-        "torqued edge: {} drives on {:?}, control endpoint {}",
-        c.joints.len(),
-        c.transport,
-        c.control_listen
-    );
-    rt.block_on(torqued::agent::run(c, super::serve_cmd::shutdown_signal()))
-        .with_context(|| format!("{}", path.display()))?;
+    let drives = c.joints.len();
+    let transport = format!("{:?}", c.transport);
+    rt.block_on(torqued::agent::run(
+        c,
+        super::serve_cmd::shutdown_signal(),
+        |addr| {
+            // One line on stdout, as `torqued serve` prints, for scripts and tests.
+            println!(
+                "torqued edge: {drives} drives ready on {transport}, control endpoint on {addr}"
+            );
+        },
+    ))
+    .with_context(|| format!("{}", path.display()))?;
     Ok(())
 }
 
