@@ -60,22 +60,41 @@ pub trait ByteStream: Read + Write + Send {
     fn read_timeout(&mut self, buf: &mut [u8], timeout: Duration) -> std::io::Result<usize>;
 }
 
+/// Waits until `fd` is readable or `timeout` passes (`ppoll(2)`: nanosecond timeouts, where
+/// SO_RCVTIMEO and `poll` round up to a jiffy or a millisecond). `Ok(false)` on timeout.
+fn wait_readable(fd: std::os::fd::RawFd, timeout: Duration) -> std::io::Result<bool> {
+    let mut pfd = libc::pollfd {
+        fd,
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    let ts = libc::timespec {
+        tv_sec: timeout.as_secs().min(i32::MAX as u64) as libc::time_t,
+        tv_nsec: libc::c_long::from(timeout.subsec_nanos() as i32),
+    };
+    loop {
+        // SAFETY: one valid pollfd and timespec for the duration of the call; no signal mask.
+        let ready = unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
+        if ready < 0 {
+            let e = std::io::Error::last_os_error();
+            if e.kind() == std::io::ErrorKind::Interrupted {
+                continue;
+            }
+            return Err(e);
+        }
+        return Ok(ready > 0);
+    }
+}
+
 impl ByteStream for TcpStream {
     fn read_timeout(&mut self, buf: &mut [u8], timeout: Duration) -> std::io::Result<usize> {
-        // SO_RCVTIMEO refuses zero; a microsecond is "what is already there".
-        self.set_read_timeout(Some(timeout.max(Duration::from_micros(1))))?;
+        use std::os::fd::AsRawFd;
+        if !wait_readable(self.as_raw_fd(), timeout)? {
+            return Ok(0);
+        }
         match self.read(buf) {
             Ok(0) => Err(std::io::ErrorKind::UnexpectedEof.into()),
-            Ok(n) => Ok(n),
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) =>
-            {
-                Ok(0)
-            }
-            Err(e) => Err(e),
+            r => r,
         }
     }
 }
@@ -132,24 +151,13 @@ impl Write for SerialPort {
 impl ByteStream for SerialPort {
     fn read_timeout(&mut self, buf: &mut [u8], timeout: Duration) -> std::io::Result<usize> {
         use std::os::fd::AsRawFd;
-        let mut pfd = libc::pollfd {
-            fd: self.file.as_raw_fd(),
-            events: libc::POLLIN,
-            revents: 0,
-        };
-        let ms = timeout.as_micros().div_ceil(1000).min(i32::MAX as u128) as i32;
-        // SAFETY: one valid pollfd for the duration of the call.
-        let ready = unsafe { libc::poll(&mut pfd, 1, ms) };
-        if ready < 0 {
-            return Err(std::io::Error::last_os_error());
-        }
-        if ready == 0 {
+        if !wait_readable(self.file.as_raw_fd(), timeout)? {
             return Ok(0);
         }
-        if pfd.revents & (libc::POLLHUP | libc::POLLERR) != 0 && pfd.revents & libc::POLLIN == 0 {
-            return Err(std::io::ErrorKind::UnexpectedEof.into());
+        match self.file.read(buf) {
+            Ok(0) => Err(std::io::ErrorKind::UnexpectedEof.into()),
+            r => r,
         }
-        self.file.read(buf)
     }
 }
 

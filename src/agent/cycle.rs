@@ -154,7 +154,9 @@ struct Drive {
     /// TPDOs of the current SYNC received.
     got_tpdo1: bool,
     got_tpdo2: bool,
-    /// Consecutive cycles without TPDO1.
+    /// A TPDO1 arrived since the last liveness check (late ones count: the drive is alive).
+    heard: bool,
+    /// Consecutive cycles without any TPDO1.
     silent_cycles: u32,
     last_heartbeat_s: f64,
     nmt: Option<NmtState>,
@@ -247,7 +249,8 @@ impl<B: CanBus> Cycle<B> {
                 match n {
                     1 => {
                         if let Some((sw, pos)) = cst::decode_tpdo1(&frame) {
-                            (d.statusword, d.position_inc, d.got_tpdo1) = (sw, pos, true);
+                            (d.statusword, d.position_inc) = (sw, pos);
+                            (d.got_tpdo1, d.heard) = (true, true);
                         }
                     }
                     2 => {
@@ -523,7 +526,8 @@ impl<B: CanBus> Cycle<B> {
         }
         for j in 0..self.n {
             let d = &mut self.drives[j];
-            d.silent_cycles = if d.got_tpdo1 { 0 } else { d.silent_cycles + 1 };
+            d.silent_cycles = if d.heard { 0 } else { d.silent_cycles + 1 };
+            d.heard = false;
             let u = &self.cfg.joints[j].units;
             self.q_rad[j] = u.increments_to_rad(d.position_inc);
             self.qd_rad_s[j] = match (want_tpdo2, self.prev_q_rad) {
