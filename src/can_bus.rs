@@ -6,7 +6,9 @@
 //!   serial-to-TCP bridge) or over a serial device ([`SlcanBus::serial`]: a USB adapter such as a
 //!   CANable speaking Lawicel ASCII);
 //! - [`crate::sim_bus::SimBus`]: simulated EPOS4 drives on the plant simulator, in process;
-//! - SocketCAN is not built yet (see `docs/edge.md`).
+//! - [`SocketCanBus`]: Linux SocketCAN (the `socketcan` crate), for real deployments. This
+//!   machine's kernel has no SocketCAN: the frame conversions are unit-tested here, the socket
+//!   itself has not run on a live bus yet (docs/edge.md).
 //!
 //! Sending and receiving do not allocate once a transport is open (the line buffer and the
 //! frame queue are reserved up front).
@@ -290,10 +292,157 @@ impl<S: ByteStream> CanBus for SlcanBus<S> {
     }
 }
 
+/// Linux SocketCAN (`interface = "can0"`): raw CAN frames, error frames on (bus-off is reported
+/// as [`BusError::BusOff`]).
+pub struct SocketCanBus {
+    interface: String,
+    socket: socketcan::CanSocket,
+    errors: u64,
+}
+
+/// What a SocketCAN frame is to the agent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Received {
+    Frame(CanFrame),
+    /// Extended or remote frames: CANopen here uses neither.
+    Ignored,
+    /// An error frame: the controller went bus-off.
+    BusOff,
+    /// Another error frame (arbitration, protocol violation, …): counted.
+    Error,
+}
+
+/// Our frame as a SocketCAN frame.
+pub fn to_socketcan(f: &CanFrame) -> Option<socketcan::CanFrame> {
+    use socketcan::EmbeddedFrame;
+    let id = socketcan::StandardId::new(f.id())?;
+    socketcan::CanFrame::new(id, f.data())
+}
+
+/// A SocketCAN frame as ours.
+pub fn from_socketcan(f: &socketcan::CanFrame) -> Received {
+    use socketcan::{CanError, EmbeddedFrame, Id};
+    match f {
+        socketcan::CanFrame::Data(d) => match d.id() {
+            Id::Standard(id) => {
+                CanFrame::new(id.as_raw(), d.data()).map_or(Received::Ignored, Received::Frame)
+            }
+            Id::Extended(_) => Received::Ignored,
+        },
+        socketcan::CanFrame::Remote(_) => Received::Ignored,
+        socketcan::CanFrame::Error(e) => match CanError::from(*e) {
+            CanError::BusOff => Received::BusOff,
+            _ => Received::Error,
+        },
+    }
+}
+
+impl SocketCanBus {
+    pub fn open(interface: &str) -> Result<Self, BusError> {
+        use socketcan::{Socket, SocketOptions};
+        let io = |e: std::io::Error| BusError::Io {
+            what: format!("SocketCAN {interface}"),
+            reason: format!("{e} (is the interface up? `ip link set {interface} up type can bitrate …`)"),
+        };
+        let socket = socketcan::CanSocket::open(interface).map_err(io)?;
+        socket.set_error_filter_accept_all().map_err(io)?;
+        Ok(Self {
+            interface: interface.to_string(),
+            socket,
+            errors: 0,
+        })
+    }
+}
+
+impl CanBus for SocketCanBus {
+    fn send(&mut self, frame: &CanFrame) -> Result<(), BusError> {
+        use socketcan::Socket;
+        let f = to_socketcan(frame)
+            .ok_or_else(|| BusError::Config(format!("{frame:?}: not a standard frame")))?;
+        self.socket.write_frame(&f).map_err(|e| {
+            if e.raw_os_error() == Some(libc::ENETDOWN) {
+                BusError::BusOff
+            } else {
+                BusError::Io {
+                    what: format!("SocketCAN {}", self.interface),
+                    reason: e.to_string(),
+                }
+            }
+        })
+    }
+
+    fn recv(&mut self, timeout: Duration) -> Result<Option<CanFrame>, BusError> {
+        use socketcan::Socket;
+        use std::os::fd::AsRawFd;
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let io = |e: std::io::Error| BusError::Io {
+                what: format!("SocketCAN {}", self.interface),
+                reason: e.to_string(),
+            };
+            if !wait_readable(self.socket.as_raw_fd(), left).map_err(io)? {
+                return Ok(None);
+            }
+            match from_socketcan(&self.socket.read_frame().map_err(io)?) {
+                Received::Frame(f) => return Ok(Some(f)),
+                Received::BusOff => return Err(BusError::BusOff),
+                Received::Error => self.errors += 1,
+                Received::Ignored => {}
+            }
+            if Instant::now() >= deadline {
+                return Ok(None);
+            }
+        }
+    }
+
+    fn errors(&self) -> u64 {
+        self.errors
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::bus_hub::Hub;
+
+    #[test]
+    fn socketcan_frames_convert_both_ways() {
+        for (id, data) in [
+            (0x000u16, &[0x82u8, 0x01][..]),
+            (0x080, &[][..]),
+            (0x201, &[0x0F, 0x00, 0xD2, 0x04][..]),
+            (0x7FF, &[1, 2, 3, 4, 5, 6, 7, 8][..]),
+        ] {
+            let f = CanFrame::new(id, data).unwrap();
+            let s = to_socketcan(&f).unwrap();
+            assert_eq!(from_socketcan(&s), Received::Frame(f));
+        }
+        use socketcan::EmbeddedFrame;
+        let ext = socketcan::CanFrame::new(socketcan::ExtendedId::new(0x1234).unwrap(), &[1])
+            .unwrap();
+        assert_eq!(from_socketcan(&ext), Received::Ignored);
+        let remote = socketcan::CanFrame::new_remote(socketcan::StandardId::new(0x701).unwrap(), 1)
+            .unwrap();
+        assert_eq!(from_socketcan(&remote), Received::Ignored);
+    }
+
+    #[test]
+    fn socketcan_error_frames_report_bus_off() {
+        let bus_off = socketcan::CanErrorFrame::new_error(0x0040, &[]).unwrap();
+        assert_eq!(from_socketcan(&bus_off.into()), Received::BusOff);
+        let lost_arbitration = socketcan::CanErrorFrame::new_error(0x0002, &[3]).unwrap();
+        assert_eq!(from_socketcan(&lost_arbitration.into()), Received::Error);
+    }
+
+    #[test]
+    fn socketcan_on_a_kernel_without_it_is_a_clear_error() {
+        // No machine has this interface (and this one has no SocketCAN at all): the error
+        // names it and says what to check.
+        let e = SocketCanBus::open("torqued-test0").err().unwrap();
+        assert!(e.to_string().contains("SocketCAN torqued-test0"), "{e}");
+        assert!(e.to_string().contains("is the interface up?"), "{e}");
+    }
 
     #[test]
     fn two_slcan_clients_exchange_frames_through_the_hub() {

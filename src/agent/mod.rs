@@ -255,10 +255,10 @@ pub fn spawn_cycle(
             let bus = crate::can_bus::SlcanBus::serial(device, cfg.bitrate)?;
             start_thread(bus, cycle_cfg, cfg.realtime, shared)
         }
-        Transport::Socketcan { interface } => Err(AgentError::Config(format!(
-            "bus.transport = \"socketcan\" ({interface}) is not built yet: use slcan-serial \
-             with a USB adapter, or slcan-tcp (see docs/edge.md)"
-        ))),
+        Transport::Socketcan { interface } => {
+            let bus = crate::can_bus::SocketCanBus::open(interface)?;
+            start_thread(bus, cycle_cfg, cfg.realtime, shared)
+        }
     }
 }
 
