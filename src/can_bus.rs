@@ -342,7 +342,9 @@ impl SocketCanBus {
         use socketcan::{Socket, SocketOptions};
         let io = |e: std::io::Error| BusError::Io {
             what: format!("SocketCAN {interface}"),
-            reason: format!("{e} (is the interface up? `ip link set {interface} up type can bitrate …`)"),
+            reason: format!(
+                "{e} (is the interface up? `ip link set {interface} up type can bitrate …`)"
+            ),
         };
         let socket = socketcan::CanSocket::open(interface).map_err(io)?;
         socket.set_error_filter_accept_all().map_err(io)?;
@@ -419,11 +421,11 @@ mod tests {
             assert_eq!(from_socketcan(&s), Received::Frame(f));
         }
         use socketcan::EmbeddedFrame;
-        let ext = socketcan::CanFrame::new(socketcan::ExtendedId::new(0x1234).unwrap(), &[1])
-            .unwrap();
+        let ext =
+            socketcan::CanFrame::new(socketcan::ExtendedId::new(0x1234).unwrap(), &[1]).unwrap();
         assert_eq!(from_socketcan(&ext), Received::Ignored);
-        let remote = socketcan::CanFrame::new_remote(socketcan::StandardId::new(0x701).unwrap(), 1)
-            .unwrap();
+        let remote =
+            socketcan::CanFrame::new_remote(socketcan::StandardId::new(0x701).unwrap(), 1).unwrap();
         assert_eq!(from_socketcan(&remote), Received::Ignored);
     }
 

@@ -231,3 +231,56 @@ fn a_safety_supervisor_cycle_does_not_allocate_through_misses_and_a_stop() {
         "the run ends stopped"
     );
 }
+
+#[test]
+fn an_edge_agent_cycle_on_simulated_drives_does_not_allocate() {
+    use std::sync::atomic::Ordering;
+    use torqued::agent::cycle::{answer, bring_up, Cycle, CycleConfig};
+    use torqued::agent::{Phase, Shared};
+    use torqued::sim_bus::{SimBus, SimClock};
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/edge-sim.toml");
+    let c = torqued::edge_config::EdgeConfig::load(std::path::Path::new(path)).unwrap();
+    let cfg = CycleConfig::from_edge(&c);
+    let nodes: Vec<_> = cfg.joints.iter().map(|j| j.node).collect();
+    let units: Vec<_> = cfg.joints.iter().map(|j| j.units).collect();
+    let mut bus = SimBus::new(
+        ArmModel::paper_arm(),
+        &nodes,
+        &units,
+        &[0.0; 4],
+        cfg.period,
+        SimClock::Virtual,
+    )
+    .unwrap();
+    bring_up(&mut bus, &cfg, &mut |_, _| {}).unwrap();
+    let h = cfg.period.as_secs_f64();
+    let shared = Shared::new();
+    shared.link_up.store(true, Ordering::Release);
+    let mut cycle = Cycle::new(bus, cfg, shared.clone()).unwrap();
+    let mut k = 0u64;
+    let mut step = |cycle: &mut Cycle<SimBus>, k: &mut u64| {
+        if let Some(s) = shared.latest_state() {
+            // Holding torques the test plays as the server.
+            answer(
+                &shared,
+                s.seq,
+                s.t_s + 1.5 * h,
+                [0.0, 20.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            );
+        }
+        cycle.step(*k as f64 * h);
+        *k += 1;
+    };
+    shared.request_arm();
+    for _ in 0..20 {
+        step(&mut cycle, &mut k);
+    }
+    assert_eq!(cycle.phase(), Phase::Running);
+    let n = allocations_in(|| {
+        for _ in 0..2000 {
+            step(&mut cycle, &mut k);
+        }
+    });
+    assert_eq!(cycle.phase(), Phase::Running, "the run never stopped");
+    assert_eq!(n, 0, "2000 agent cycles allocated {n} times");
+}

@@ -437,9 +437,15 @@ impl Emulator {
         if cob_id & 0x8000_0000 != 0 {
             return;
         }
-        let entries: Vec<_> = self.mapping(RPDO_MAP_BASE + k).collect();
+        // At most 8 entries: copied out (no allocation) so the writes may borrow self.
+        let mut entries = [((0u16, 0u8), 0u8); 8];
+        let mut count = 0;
+        for e in self.mapping(RPDO_MAP_BASE + k) {
+            entries[count] = e;
+            count += 1;
+        }
         let mut at = 0usize;
-        for (key, bits) in entries {
+        for &(key, bits) in &entries[..count] {
             let size = usize::from(bits / 8);
             let Some(bytes) = data.get(at..at + size) else {
                 return;
