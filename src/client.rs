@@ -1,6 +1,6 @@
 //! A typed Rust client of `torqued.v1.ControlService`: connect (plaintext, TLS or mTLS, with or
 //! without a bearer token), manage sessions, and drive one over a Control stream. `torqued
-//! loadgen` and the tests use it; it is meant for the edge agent too (issue 5, not built yet).
+//! loadgen`, the edge agent's link (`agent::link`) and the tests use it.
 //!
 //! ```no_run
 //! use torqued::client::{preset_request, Client, ClientConfig, Reply};

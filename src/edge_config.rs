@@ -2,9 +2,8 @@
 //! and per joint its drive's node, units and safety envelope. Parsed and checked as a whole
 //! before anything touches a bus; errors name the file, the line and the key.
 //!
-//! The agent that runs on it is not built yet (issue 5); `torqued edge bus-load --config` and
-//! `torqued edge check --config` use it today. Every key is commented in
-//! `examples/edge-epos4.toml` and `examples/edge-sim.toml`.
+//! `torqued edge run`, `check` and `bus-load --config` read it. Every key is commented in
+//! `examples/edge-epos4.toml` and `examples/edge-sim.toml`, and tabulated in `docs/edge.md`.
 
 use std::path::Path;
 

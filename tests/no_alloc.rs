@@ -258,7 +258,7 @@ fn an_edge_agent_cycle_on_simulated_drives_does_not_allocate() {
     shared.link_up.store(true, Ordering::Release);
     let mut cycle = Cycle::new(bus, cfg, shared.clone()).unwrap();
     let mut k = 0u64;
-    let mut step = |cycle: &mut Cycle<SimBus>, k: &mut u64| {
+    let step = |cycle: &mut Cycle<SimBus>, k: &mut u64| {
         if let Some(s) = shared.latest_state() {
             // Holding torques the test plays as the server.
             answer(

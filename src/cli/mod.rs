@@ -34,7 +34,7 @@ enum Command {
     /// Drive N sessions with paced state samples; report round-trip latency against the echo
     /// floor, late and lost replies, achieved rate and server CPU.
     Loadgen(loadgen_cmd::LoadgenArgs),
-    /// The edge agent's tools (the agent itself is not built yet: issue 5).
+    /// The edge agent next to the arm (`run`), its operator's commands, and the CAN bus tools.
     #[command(subcommand)]
     Edge(edge_cmd::EdgeCommand),
 }

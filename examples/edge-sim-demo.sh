@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# The edge agent on simulated EPOS4 drives, end to end, on loopback: a torqued serve, the agent
+# (examples/edge-sim.toml, real time at 500 Hz), an arm, DEMO_SECONDS (default 3) of holding
+# the arm against gravity, the agent's status and metrics, a stop. No hardware.
+#   bash examples/edge-sim-demo.sh [path/to/torqued]
+#   DEMO_SECONDS=10 bash examples/edge-sim-demo.sh   # the figures in docs/edge.md
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bin="${1:-target/release/torqued}"
+[ -x "$bin" ] || cargo build --release --locked
+dir="$(mktemp -d)"
+trap 'kill $(jobs -p) 2>/dev/null || true; rm -rf "$dir"' EXIT
+
+"$bin" serve --listen 127.0.0.1:0 --log warn >"$dir/serve.out" 2>"$dir/serve.err" &
+for _ in $(seq 100); do grep -q "listening on" "$dir/serve.out" && break; sleep 0.1; done
+server="$(sed -n 's/^torqued serve: listening on //p' "$dir/serve.out")"
+sed -e "s|url = \"http://127.0.0.1:50051\"|url = \"http://$server\"|" \
+    -e 's|control_listen = "127.0.0.1:9310"|control_listen = "127.0.0.1:0"|' \
+    examples/edge-sim.toml >"$dir/edge.toml"
+"$bin" edge run --config "$dir/edge.toml" --log warn >"$dir/edge.out" 2>"$dir/edge.err" &
+for _ in $(seq 300); do grep -q "control endpoint on" "$dir/edge.out" && break; sleep 0.1; done
+agent="$(sed -n 's/.*control endpoint on //p' "$dir/edge.out")"
+[ -n "$agent" ] || { cat "$dir/edge.err"; exit 1; }
+echo "agent up at $agent, server at $server"
+for _ in $(seq 100); do "$bin" edge status --agent "$agent" | grep -q '"link_up":true' && break; sleep 0.1; done
+"$bin" edge arm --agent "$agent" >/dev/null
+seconds="${DEMO_SECONDS:-3}"
+sleep "$seconds"
+status="$("$bin" edge status --agent "$agent")"
+echo "status after $seconds s armed: $status"
+curl -s "http://$agent/metrics" 2>/dev/null \
+  | grep -E '^torqued_edge_(cycles|misses|stops|overruns)_total|_seconds_(sum|count)|le="(2e-4|5e-4|1e-3|2e-3)"' || true
+"$bin" edge stop --agent "$agent" >/dev/null
+grep -q '"phase":"running"' <<<"$status" || { echo "not running after the arm"; cat "$dir/edge.err"; exit 1; }
+echo "ok: the simulated arm ran under the server's torques, then stopped"
