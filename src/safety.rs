@@ -6,7 +6,8 @@
 //!   *miss*: for up to `max_misses` consecutive misses the last applied torque is held, ramped
 //!   linearly towards zero; one more and the arm stops.
 //! - Every applied torque is clamped to the joint's limit and rate-limited; a non-finite command
-//!   stops the arm (it is never clamped into something that looks valid).
+//!   stops the arm (it is never clamped into something that looks valid), and so does, with
+//!   [`Supervisor::stop_beyond`], a command too far beyond the limit.
 //! - A joint beyond its position or velocity limit, a drive fault, a lost heartbeat, a drive
 //!   leaving Operation enabled, bus-off, or the server stream lost: stop.
 //! - A stop is a coordinated quick stop of every joint, with zero torque. The supervisor never
@@ -98,6 +99,12 @@ pub enum StopReason {
     BadTorque {
         joint: usize,
     },
+    /// A command beyond the joint's torque limit by more than the supervisor's tolerance
+    /// ([`Supervisor::stop_beyond`]): the server is not honouring the envelope.
+    TorqueBeyondEnvelope {
+        joint: usize,
+        tau_nm: f64,
+    },
     PositionLimit {
         joint: usize,
         q_rad: f64,
@@ -150,6 +157,10 @@ impl std::fmt::Display for StopReason {
             StopReason::BadTorque { joint } => {
                 write!(f, "joint {joint}: non-finite torque command")
             }
+            StopReason::TorqueBeyondEnvelope { joint, tau_nm } => write!(
+                f,
+                "joint {joint}: torque command {tau_nm} N·m beyond the envelope's limit"
+            ),
             StopReason::PositionLimit { joint, q_rad } => {
                 write!(f, "joint {joint}: position {q_rad} rad beyond its limit")
             }
@@ -242,6 +253,8 @@ pub struct Supervisor {
     last: [f64; MAX_JOINTS],
     /// The last fresh torque, ramped down from during misses.
     held: [f64; MAX_JOINTS],
+    /// Commands beyond limit × this stop the arm; below it they are clamped.
+    stop_ratio: f64,
 }
 
 impl Supervisor {
@@ -258,7 +271,16 @@ impl Supervisor {
             misses: 0,
             last: [0.0; MAX_JOINTS],
             held: [0.0; MAX_JOINTS],
+            stop_ratio: f64::INFINITY,
         })
+    }
+
+    /// Stops the arm on a command beyond `ratio` × the joint's torque limit (≥ 1) instead of
+    /// clamping it. By default every finite command is clamped; the edge agent, which gives its
+    /// server session the same limits, stops beyond 1 % over them.
+    pub fn stop_beyond(mut self, ratio: f64) -> Self {
+        self.stop_ratio = ratio.max(1.0);
+        self
     }
 
     pub fn state(&self) -> State {
@@ -325,6 +347,14 @@ impl Supervisor {
             Some(c) => {
                 if let Some(j) = (0..n).find(|&j| !c.tau_nm[j].is_finite()) {
                     return self.halt(StopReason::BadTorque { joint: j });
+                }
+                if let Some(j) = (0..n)
+                    .find(|&j| c.tau_nm[j].abs() > self.env.torque_limit_nm[j] * self.stop_ratio)
+                {
+                    return self.halt(StopReason::TorqueBeyondEnvelope {
+                        joint: j,
+                        tau_nm: c.tau_nm[j],
+                    });
                 }
                 self.misses = 0;
                 target[..n].copy_from_slice(&c.tau_nm[..n]);
@@ -472,6 +502,25 @@ mod tests {
         c.tau_nm[2] = f64::NAN;
         let out = s.step(&input(0.1, Some(c)));
         assert_eq!(out.stopped, Some(StopReason::BadTorque { joint: 2 }));
+    }
+
+    #[test]
+    fn with_stop_beyond_a_command_over_the_limit_stops_instead_of_clamping() {
+        let env = Envelope::uniform(4, 30.0, 1e6, (-3.0, 3.0), 5.0);
+        let mut s = Supervisor::new(env, 5, 0.002).unwrap().stop_beyond(1.01);
+        s.arm();
+        let out = s.step(&input(0.0, Some(cmd(1.0, 30.2))));
+        assert_eq!(out.stopped, None, "within 1 %: clamped");
+        assert_eq!(out.tau_nm[0], 30.0);
+        let out = s.step(&input(0.002, Some(cmd(1.0, -30.4))));
+        assert_eq!(
+            out.stopped,
+            Some(StopReason::TorqueBeyondEnvelope {
+                joint: 0,
+                tau_nm: -30.4
+            })
+        );
+        assert!(out.quick_stop);
     }
 
     #[test]

@@ -196,7 +196,9 @@ impl<B: CanBus> Cycle<B> {
     /// After [`bring_up`]: every drive operational, configured, power stage off.
     pub fn new(bus: B, cfg: CycleConfig, shared: Arc<Shared>) -> Result<Self, String> {
         let period_s = cfg.period.as_secs_f64();
-        let sup = Supervisor::new(cfg.envelope, cfg.max_misses, period_s)?;
+        // The session gets the same torque limits: a command well beyond them is a server that
+        // does not honour the envelope, not rounding.
+        let sup = Supervisor::new(cfg.envelope, cfg.max_misses, period_s)?.stop_beyond(1.01);
         let n = cfg.joints.len();
         let mut drives = [Drive::default(); MAX_JOINTS];
         for d in &mut drives[..n] {
@@ -991,6 +993,31 @@ mod tests {
             other => panic!("{other:?}"),
         }
         assert!(all_quick_stopped(&mut c));
+    }
+
+    #[test]
+    fn a_torque_beyond_the_envelope_stops_the_arm() {
+        let (mut c, shared) = armed();
+        run(
+            &mut c,
+            &shared,
+            3,
+            Some([29.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+        );
+        assert_eq!(c.phase(), Phase::Running, "within the limit");
+        run(
+            &mut c,
+            &shared,
+            2,
+            Some([45.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+        );
+        assert_eq!(
+            stopped_for(&c),
+            StopReason::TorqueBeyondEnvelope {
+                joint: 0,
+                tau_nm: 45.0
+            }
+        );
     }
 
     #[test]

@@ -61,6 +61,7 @@ fn reason_words(r: StopReason) -> [u64; 4] {
     match r {
         StopReason::MissedDeadlines(k) => [1, 0, 0, u64::from(k)],
         StopReason::BadTorque { joint } => [2, j(joint), 0, 0],
+        StopReason::TorqueBeyondEnvelope { joint, tau_nm } => [6, j(joint), f(tau_nm), 0],
         StopReason::PositionLimit { joint, q_rad } => [3, j(joint), f(q_rad), 0],
         StopReason::VelocityLimit { joint, qd_rad_s } => [4, j(joint), f(qd_rad_s), 0],
         StopReason::Operator => [5, 0, 0, 0],
@@ -83,6 +84,10 @@ fn reason_from(w: &[u64]) -> StopReason {
     match w[0] {
         1 => StopReason::MissedDeadlines(w[3] as u32),
         2 => StopReason::BadTorque { joint },
+        6 => StopReason::TorqueBeyondEnvelope {
+            joint,
+            tau_nm: value,
+        },
         3 => StopReason::PositionLimit {
             joint,
             q_rad: value,
@@ -176,6 +181,10 @@ mod tests {
         let reasons = [
             StopReason::MissedDeadlines(6),
             StopReason::BadTorque { joint: 2 },
+            StopReason::TorqueBeyondEnvelope {
+                joint: 1,
+                tau_nm: 99.0,
+            },
             StopReason::PositionLimit {
                 joint: 1,
                 q_rad: -2.5,
