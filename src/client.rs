@@ -99,7 +99,7 @@ pub enum ClientError {
         url: String,
         source: tonic::transport::Error,
     },
-    #[error("{0}")]
+    #[error(transparent)]
     Status(#[from] Status),
     #[error("the stream ended")]
     StreamEnded,
@@ -115,29 +115,7 @@ pub struct Client {
 
 impl Client {
     pub async fn connect(cfg: &ClientConfig) -> Result<Self, ClientError> {
-        let mut endpoint = Endpoint::from_shared(cfg.url.clone())
-            .map_err(|source| ClientError::Url {
-                url: cfg.url.clone(),
-                source,
-            })?
-            .tcp_nodelay(true)
-            .http2_keep_alive_interval(std::time::Duration::from_secs(10));
-        if let Some(tls) = &cfg.tls {
-            let mut t = ClientTlsConfig::new()
-                .ca_certificate(Certificate::from_pem(&tls.ca_pem))
-                .domain_name(tls.domain.clone());
-            if let Some((cert, key)) = &tls.identity_pem {
-                t = t.identity(Identity::from_pem(cert, key));
-            }
-            endpoint = endpoint.tls_config(t).map_err(ClientError::Tls)?;
-        }
-        let channel = endpoint
-            .connect()
-            .await
-            .map_err(|source| ClientError::Connect {
-                url: cfg.url.clone(),
-                source,
-            })?;
+        let channel = channel(cfg).await?;
         let token = cfg
             .token
             .as_ref()
@@ -324,6 +302,48 @@ impl ControlStream {
     pub fn finish(self) -> Streaming<pb::ControlResponse> {
         self.inbound
     }
+}
+
+/// A channel to the server per `cfg` (TLS when configured).
+async fn channel(cfg: &ClientConfig) -> Result<tonic::transport::Channel, ClientError> {
+    let mut endpoint = Endpoint::from_shared(cfg.url.clone())
+        .map_err(|source| ClientError::Url {
+            url: cfg.url.clone(),
+            source,
+        })?
+        .tcp_nodelay(true)
+        .http2_keep_alive_interval(std::time::Duration::from_secs(10));
+    if let Some(tls) = &cfg.tls {
+        let mut t = ClientTlsConfig::new()
+            .ca_certificate(Certificate::from_pem(&tls.ca_pem))
+            .domain_name(tls.domain.clone());
+        if let Some((cert, key)) = &tls.identity_pem {
+            t = t.identity(Identity::from_pem(cert, key));
+        }
+        endpoint = endpoint.tls_config(t).map_err(ClientError::Tls)?;
+    }
+    let channel = endpoint
+        .connect()
+        .await
+        .map_err(|source| ClientError::Connect {
+            url: cfg.url.clone(),
+            source,
+        })?;
+    Ok(channel)
+}
+
+/// The gRPC health status (grpc.health.v1) of `service` on the server (`""`: the server as a
+/// whole): `true` when SERVING. For container health checks (`torqued health`).
+pub async fn is_serving(cfg: &ClientConfig, service: &str) -> Result<bool, ClientError> {
+    use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
+    let mut health = HealthClient::new(channel(cfg).await?);
+    let answer = health
+        .check(HealthCheckRequest {
+            service: service.to_string(),
+        })
+        .await?
+        .into_inner();
+    Ok(answer.status == tonic_health::pb::health_check_response::ServingStatus::Serving as i32)
 }
 
 /// A request for a session on the `paper-arm` preset with DFONTSM-STA and a gain preset

@@ -120,3 +120,24 @@ fn a_config_file_turns_on_tokens_and_its_errors_carry_file_and_line() {
     assert_eq!(refused, tonic::Code::Unauthenticated);
     assert_eq!(listed.unwrap(), 0);
 }
+
+#[test]
+fn health_answers_for_a_serving_server_and_fails_clearly_without_one() {
+    let (mut child, addr) = spawn_server(&["--listen", "127.0.0.1:0"]);
+    let url = format!("http://{addr}");
+    let out = common::torqued(&["health", "--url", &url]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("serving"));
+    let out = common::torqued(&["health", "--url", &url, "--service", "no.such.Service"]);
+    assert!(!out.status.success());
+    let _ = child.kill();
+    let _ = child.wait();
+    let out = common::torqued(&["health", "--url", &url, "--timeout-s", "5"]);
+    assert!(!out.status.success(), "a dead server is not healthy");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(&url), "{err}");
+}

@@ -325,6 +325,9 @@ pub async fn run(
             source,
         })?;
     tracing::info!(control = %control_addr, "operator endpoint: GET /status, POST /arm, POST /stop, GET /metrics");
+    if !control_addr.ip().is_loopback() {
+        tracing::warn!(control = %control_addr, "the operator endpoint is not on loopback: whoever reaches it can arm the arm");
+    }
     // The bring-up blocks its thread until every drive is ready or one failed.
     let thread = {
         let (cfg, shared) = (cfg.clone(), shared.clone());

@@ -2,6 +2,7 @@
 //! Errors get their context here, once, and are printed by [`run`].
 
 mod edge_cmd;
+mod health_cmd;
 mod loadgen_cmd;
 mod model_cmd;
 mod plots;
@@ -37,6 +38,8 @@ enum Command {
     /// The edge agent next to the arm (`run`), its operator's commands, and the CAN bus tools.
     #[command(subcommand)]
     Edge(edge_cmd::EdgeCommand),
+    /// Ask a server's gRPC health service whether it serves (exit status 0 if so).
+    Health(health_cmd::HealthArgs),
 }
 
 /// Parses the command line and runs it; prints any error with its causes.
@@ -48,6 +51,7 @@ pub fn run() -> ExitCode {
         Command::Serve(args) => serve_cmd::run(&args),
         Command::Loadgen(args) => loadgen_cmd::run(&args),
         Command::Edge(cmd) => edge_cmd::run(&cmd),
+        Command::Health(args) => health_cmd::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,101 @@
+# torqued next to the arm: the controller service and the edge agent side by side.
+#
+#   docker compose -p torqued -f docker/compose.yaml --profile arm up -d   # a real EPOS4 arm (SocketCAN)
+#   docker compose -p torqued -f docker/compose.yaml --profile sim up -d   # the same on simulated drives
+#   docker compose -p torqued -f docker/compose.yaml exec edge torqued edge arm       # torque on
+#   docker compose -p torqued -f docker/compose.yaml exec edge-sim torqued edge arm   # (sim)
+#
+# Restarts never re-arm: a restarted agent brings its drives up again and waits, disarmed, for
+# `torqued edge arm`. NOT RUN where it was written (no Docker engine there); CI validates it with
+# `docker-compose config` for both profiles. See docs/operations.md.
+
+x-image: &image
+  image: torqued:latest
+  build:
+    context: ..
+    dockerfile: docker/Dockerfile
+
+services:
+  # ---- profile "arm": a real arm --------------------------------------------------------------
+  torqued:
+    <<: *image
+    profiles: ["arm"]
+    # The agent reaches it on loopback; see config/torqued.toml to open it to the lab with TLS.
+    network_mode: host
+    command: ["serve", "--config", "/etc/torqued/torqued.toml"]
+    volumes:
+      - ./config/torqued.toml:/etc/torqued/torqued.toml:ro
+      - torqued-data:/var/lib/torqued
+    restart: unless-stopped
+    stop_grace_period: 10s
+
+  edge:
+    <<: *image
+    profiles: ["arm"]
+    # SocketCAN interfaces live in the host's network namespace.
+    network_mode: host
+    command: ["edge", "run", "--config", "/etc/torqued/edge.toml"]
+    volumes:
+      - ./config/edge.toml:/etc/torqued/edge.toml:ro
+    # For an slcan USB adapter (transport = "slcan-serial") instead of SocketCAN:
+    # devices:
+    #   - /dev/ttyACM0:/dev/ttyACM0
+    # SCHED_FIFO (rt_priority) and mlockall (lock_memory); without them the agent runs on and
+    # logs a warning for each.
+    cap_add:
+      - SYS_NICE
+      - IPC_LOCK
+    ulimits:
+      rtprio: 99
+      memlock:
+        soft: -1
+        hard: -1
+    depends_on:
+      - torqued
+    # Safe to restart: the agent always starts disarmed.
+    restart: unless-stopped
+    # SIGTERM quick-stops every drive before the agent exits.
+    stop_grace_period: 10s
+    healthcheck:
+      test: ["CMD", "/usr/local/bin/torqued", "edge", "status", "--agent", "127.0.0.1:9310"]
+      interval: 10s
+      timeout: 6s
+      start_period: 30s
+      retries: 3
+
+  # ---- profile "sim": the whole thing on simulated drives, anywhere -------------------------
+  torqued-sim:
+    <<: *image
+    profiles: ["sim"]
+    command: ["serve", "--config", "/etc/torqued/torqued-sim.toml"]
+    volumes:
+      - ./config/torqued-sim.toml:/etc/torqued/torqued-sim.toml:ro
+      - torqued-sim-data:/var/lib/torqued
+    ports:
+      - "127.0.0.1:50051:50051"
+      - "127.0.0.1:9464:9464"
+    restart: unless-stopped
+
+  edge-sim:
+    <<: *image
+    profiles: ["sim"]
+    command: ["edge", "run", "--config", "/etc/torqued/edge-sim.toml"]
+    volumes:
+      - ./config/edge-sim.toml:/etc/torqued/edge-sim.toml:ro
+    ports:
+      - "127.0.0.1:9310:9310"
+    depends_on:
+      torqued-sim:
+        condition: service_healthy
+    restart: unless-stopped
+    stop_grace_period: 10s
+    healthcheck:
+      test: ["CMD", "/usr/local/bin/torqued", "edge", "status", "--agent", "127.0.0.1:9310"]
+      interval: 10s
+      timeout: 6s
+      start_period: 30s
+      retries: 3
+
+volumes:
+  torqued-data: {}
+  torqued-sim-data: {}
