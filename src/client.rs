@@ -36,6 +36,30 @@ pub struct ClientTls {
     pub identity_pem: Option<(Vec<u8>, Vec<u8>)>,
 }
 
+impl ClientTls {
+    /// Server authentication by the CA in `ca_file` (PEM); the certificate's name is `domain`,
+    /// or the host of `url` when not given.
+    pub fn from_ca_file(
+        ca_file: &std::path::Path,
+        domain: Option<String>,
+        url: &str,
+    ) -> std::io::Result<Self> {
+        let ca_pem = std::fs::read(ca_file)?;
+        let domain = domain.unwrap_or_else(|| {
+            url.split("://")
+                .nth(1)
+                .and_then(|h| h.split(['/', ':']).next())
+                .unwrap_or("localhost")
+                .to_string()
+        });
+        Ok(Self {
+            ca_pem,
+            domain,
+            identity_pem: None,
+        })
+    }
+}
+
 /// Where and how to connect.
 #[derive(Debug, Clone)]
 pub struct ClientConfig {

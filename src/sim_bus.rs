@@ -118,6 +118,19 @@ impl SimBus {
         &self.plant
     }
 
+    /// One drive per configured joint (its node and units), in the joints' order.
+    pub fn for_joints(
+        model: ArmModel,
+        joints: &[crate::edge_config::JointConfig],
+        q0_rad: &[f64],
+        period: Duration,
+        clock: SimClock,
+    ) -> Result<Self, SimError> {
+        let nodes: Vec<_> = joints.iter().map(|j| j.node).collect();
+        let units: Vec<_> = joints.iter().map(|j| j.units).collect();
+        Self::new(model, &nodes, &units, q0_rad, period, clock)
+    }
+
     /// Drive `j`, to inject faults or mute its heartbeat.
     pub fn drive_mut(&mut self, j: usize) -> Option<&mut Emulator> {
         self.drives.get_mut(j)

@@ -67,7 +67,10 @@ fn the_dockerfile_and_compose_name_files_and_commands_that_exist() {
     assert!(dockerfile.contains("\"health\", \"--url\", \"http://127.0.0.1:50051\""));
     assert!(dockerfile.contains("USER 65532:65532"), "non-root");
     let ignore = read(".dockerignore");
-    assert!(ignore.lines().any(|l| l == "target/"), "the build context leaves target/ out");
+    assert!(
+        ignore.lines().any(|l| l == "target/"),
+        "the build context leaves target/ out"
+    );
     let compose = read("docker/compose.yaml");
     for mount in [
         "./config/torqued.toml:/etc/torqued/torqued.toml:ro",

@@ -129,12 +129,9 @@ fn the_sim_twin_tracks_the_benchmark_as_well_as_the_closed_loop() {
     let cfg = config(&format!("http://{addr}"));
     let cycle_cfg = CycleConfig::from_edge(&cfg);
     assert_eq!(cycle_cfg.period, Duration::from_secs_f64(PERIOD_S));
-    let nodes: Vec<_> = cfg.joints.iter().map(|j| j.node).collect();
-    let units: Vec<_> = cfg.joints.iter().map(|j| j.units).collect();
-    let mut bus = SimBus::new(
+    let mut bus = SimBus::for_joints(
         ArmModel::paper_arm(),
-        &nodes,
-        &units,
+        &cfg.joints,
         &[0.0; 4],
         cycle_cfg.period,
         SimClock::Virtual,

@@ -241,12 +241,9 @@ fn an_edge_agent_cycle_on_simulated_drives_does_not_allocate() {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/edge-sim.toml");
     let c = torqued::edge_config::EdgeConfig::load(std::path::Path::new(path)).unwrap();
     let cfg = CycleConfig::from_edge(&c);
-    let nodes: Vec<_> = cfg.joints.iter().map(|j| j.node).collect();
-    let units: Vec<_> = cfg.joints.iter().map(|j| j.units).collect();
-    let mut bus = SimBus::new(
+    let mut bus = SimBus::for_joints(
         ArmModel::paper_arm(),
-        &nodes,
-        &units,
+        &cfg.joints,
         &[0.0; 4],
         cfg.period,
         SimClock::Virtual,

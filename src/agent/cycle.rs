@@ -781,12 +781,9 @@ mod tests {
     /// A cycle on simulated drives, brought up, with the link "up" (the test plays the server).
     fn cycle() -> (Cycle<SimBus>, Arc<Shared>) {
         let cfg = config();
-        let nodes: Vec<_> = cfg.joints.iter().map(|j| j.node).collect();
-        let units: Vec<_> = cfg.joints.iter().map(|j| j.units).collect();
-        let mut bus = SimBus::new(
+        let mut bus = SimBus::for_joints(
             crate::model::ArmModel::paper_arm(),
-            &nodes,
-            &units,
+            &cfg.joints,
             &[0.0; 4],
             cfg.period,
             SimClock::Virtual,

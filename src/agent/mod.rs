@@ -199,21 +199,13 @@ pub fn client_config(
         client = client.with_token(t.clone());
     }
     if let Some(ca) = &c.ca_file {
-        let ca_pem = std::fs::read(ca)
-            .map_err(|e| AgentError::Config(format!("server.ca_file '{ca}': {e}")))?;
-        let domain = c.domain.clone().unwrap_or_else(|| {
-            c.server_url
-                .split("://")
-                .nth(1)
-                .and_then(|h| h.split(':').next())
-                .unwrap_or("localhost")
-                .to_string()
-        });
-        client = client.with_tls(crate::client::ClientTls {
-            ca_pem,
-            domain,
-            identity_pem: None,
-        });
+        let tls = crate::client::ClientTls::from_ca_file(
+            std::path::Path::new(ca),
+            c.domain.clone(),
+            &c.server_url,
+        )
+        .map_err(|e| AgentError::Config(format!("server.ca_file '{ca}': {e}")))?;
+        client = client.with_tls(tls);
     }
     Ok(client)
 }
@@ -229,17 +221,14 @@ pub fn spawn_cycle(
     let cycle_cfg = cycle::CycleConfig::from_edge(cfg);
     match &cfg.transport {
         Transport::Sim => {
-            let nodes: Vec<_> = cfg.joints.iter().map(|j| j.node).collect();
-            let units: Vec<_> = cfg.joints.iter().map(|j| j.units).collect();
             let clock = if cfg.lockstep {
                 crate::sim_bus::SimClock::Virtual
             } else {
                 crate::sim_bus::SimClock::Real
             };
-            let bus = crate::sim_bus::SimBus::new(
+            let bus = crate::sim_bus::SimBus::for_joints(
                 crate::model::ArmModel::paper_arm(),
-                &nodes,
-                &units,
+                &cfg.joints,
                 &cfg.sim_initial_q_rad,
                 cycle_cfg.period,
                 clock,

@@ -25,20 +25,9 @@ pub struct HealthArgs {
 pub fn run(a: &HealthArgs) -> Result<()> {
     let mut cfg = torqued::client::ClientConfig::plaintext(a.url.clone());
     if let Some(ca) = &a.ca {
-        let ca_pem = std::fs::read(ca).with_context(|| format!("--ca {}", ca.display()))?;
-        let domain = a.domain.clone().unwrap_or_else(|| {
-            a.url
-                .split("://")
-                .nth(1)
-                .and_then(|h| h.split(':').next())
-                .unwrap_or("localhost")
-                .to_string()
-        });
-        cfg = cfg.with_tls(torqued::client::ClientTls {
-            ca_pem,
-            domain,
-            identity_pem: None,
-        });
+        let tls = torqued::client::ClientTls::from_ca_file(ca, a.domain.clone(), &a.url)
+            .with_context(|| format!("--ca {}", ca.display()))?;
+        cfg = cfg.with_tls(tls);
     }
     if !(a.timeout_s.is_finite() && a.timeout_s > 0.0) {
         bail!("--timeout-s: must be > 0, got {}", a.timeout_s);
