@@ -29,7 +29,7 @@ use crate::drive::{BringUp, BringUpError, DriveConfig, Phase as BringUpPhase};
 use crate::edge_config::{EdgeConfig, JointConfig};
 use crate::epos4::{cst, DriveSetup};
 use crate::model::MAX_JOINTS;
-use crate::safety::{Command, Envelope, Fault, Input, State as SupState, StopReason, Supervisor};
+use crate::safety::{Command, Envelope, Fault, Input, StopReason, Supervisor};
 
 /// What the cycle needs from the config.
 #[derive(Debug, Clone, PartialEq)]
@@ -606,8 +606,7 @@ impl<B: CanBus> Cycle<B> {
     }
 
     /// Runs cycles until the shared shutdown flag; then quick-stops every drive and sends a
-    /// last SYNC so the stop is applied. `setup` runs first on this thread (real-time
-    /// settings).
+    /// last SYNC so the stop is applied.
     pub fn run(mut self) {
         let period = self.cfg.period;
         let mut clock = AbsoluteClock::start();
@@ -750,11 +749,6 @@ pub fn apply_realtime(rt: &crate::edge_config::Realtime) -> Vec<String> {
         }
     }
     warnings
-}
-
-/// The phase of a supervisor (for tests).
-pub fn supervisor_state<B: CanBus>(c: &Cycle<B>) -> SupState {
-    c.sup.state()
 }
 
 /// The command a link publishes for sample `seq` (for tests that play the server).
