@@ -204,6 +204,18 @@ impl<B: CanBus> Cycle<B> {
         for d in &mut drives[..n] {
             d.nmt = Some(NmtState::Operational);
         }
+        shared.report.publish(
+            &Report {
+                phase: Phase::Disarmed,
+                refusal: None,
+                cycle: 0,
+                misses: 0,
+                dof: n,
+                applied_nm: [0.0; MAX_JOINTS],
+                commanded_nm: [0.0; MAX_JOINTS],
+            }
+            .words(),
+        );
         Ok(Self {
             bus,
             n,
@@ -349,8 +361,14 @@ impl<B: CanBus> Cycle<B> {
         if matches!(self.phase, Phase::Running | Phase::Enabling) {
             return;
         }
+        let silent_s = self.cfg.drive_heartbeat_timeout.as_secs_f64();
         if let Some(j) = (0..self.n).find(|&j| self.drives[j].nmt != Some(NmtState::Operational)) {
             self.refusal = Some(Refusal::DriveNotOperational { joint: j });
+        } else if let Some(j) =
+            (0..self.n).find(|&j| now_s - self.drives[j].last_heartbeat_s > silent_s)
+        {
+            // Enabling would stop at once for the same reason: say so instead.
+            self.refusal = Some(Refusal::DriveSilent { joint: j });
         } else if !self.shared.link_up.load(Ordering::Acquire) {
             self.refusal = Some(Refusal::NoServer);
         } else {
@@ -942,6 +960,19 @@ mod tests {
             StopReason::Fault(Fault::HeartbeatLost { joint: 3 })
         );
         assert!(cycles <= limit, "{cycles} cycles > {limit}");
+        // Still silent: the arm is refused, and says why.
+        shared.request_arm();
+        run(&mut c, &shared, 2, Some([0.0; MAX_JOINTS]));
+        assert_eq!(
+            shared.report().unwrap().refusal,
+            Some(Refusal::DriveSilent { joint: 3 })
+        );
+        assert!(matches!(c.phase(), Phase::Stopped(_)));
+        c.bus_mut().drive_mut(3).unwrap().mute_heartbeat(false);
+        run(&mut c, &shared, 60, Some([0.0; MAX_JOINTS]));
+        shared.request_arm();
+        run(&mut c, &shared, 10, Some([0.0; MAX_JOINTS]));
+        assert_eq!(c.phase(), Phase::Running);
     }
 
     #[test]

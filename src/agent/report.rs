@@ -26,6 +26,8 @@ pub enum Refusal {
     NoServer,
     /// This joint's drive is not NMT operational (it rebooted?): restart the agent.
     DriveNotOperational { joint: usize },
+    /// No heartbeat from this joint's drive lately.
+    DriveSilent { joint: usize },
 }
 
 impl std::fmt::Display for Refusal {
@@ -35,6 +37,10 @@ impl std::fmt::Display for Refusal {
             Refusal::DriveNotOperational { joint } => write!(
                 f,
                 "joint {joint}: the drive is not NMT operational (rebooted?): restart the agent"
+            ),
+            Refusal::DriveSilent { joint } => write!(
+                f,
+                "joint {joint}: no heartbeat from the drive lately: check it, then arm again"
             ),
         }
     }
@@ -127,6 +133,7 @@ impl Report {
             None => (0, 0),
             Some(Refusal::NoServer) => (1, 0),
             Some(Refusal::DriveNotOperational { joint }) => (2, joint as u64),
+            Some(Refusal::DriveSilent { joint }) => (3, joint as u64),
         };
         w[7] = self.cycle;
         w[8] = u64::from(self.misses);
@@ -149,6 +156,9 @@ impl Report {
             refusal: match w[5] {
                 1 => Some(Refusal::NoServer),
                 2 => Some(Refusal::DriveNotOperational {
+                    joint: w[6] as usize,
+                }),
+                3 => Some(Refusal::DriveSilent {
                     joint: w[6] as usize,
                 }),
                 _ => None,
@@ -216,7 +226,8 @@ mod tests {
                     None,
                     Some(Refusal::NoServer),
                     Some(Refusal::DriveNotOperational { joint: 2 }),
-                ][k % 3],
+                    Some(Refusal::DriveSilent { joint: 3 }),
+                ][k % 4],
                 cycle: 1000 + k as u64,
                 misses: k as u32,
                 dof: 4,

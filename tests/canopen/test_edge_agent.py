@@ -171,7 +171,7 @@ def stop_after(rig, inject, reason):
 
 
 def test_bring_up_as_the_drives_saw_it(rig):
-    s, _ = wait_for(rig, "linked", lambda s: s["link_up"])
+    s, _ = wait_for(rig, "linked", lambda s: s["link_up"] and s["phase"] != "starting")
     assert s["phase"] == "disarmed", s
     for d in rig["drives"].state():
         assert d["nmt"] == "OPERATIONAL", d
@@ -233,8 +233,22 @@ def test_a_silent_drive_heartbeat_stops_the_arm(rig):
     arm(rig)
     drives = rig["drives"]
     stop_after(rig, lambda: drives.ask("mute 4"), "joint 3: drive heartbeat lost")
+    # Still silent: the arm is refused with the reason, and nothing is enabled.
+    agent(rig, "arm")
+    s, _ = wait_for(rig, "the arm refused", lambda s: s["arm_refused"] is not None)
+    assert "joint 3: no heartbeat" in s["arm_refused"], s
+    assert_stays_stopped(rig)
     drives.ask("unmute 4")
-    arm(rig)
+    # Arm once the agent hears the drive again (the refusal clears on a successful arm).
+    deadline = time.monotonic() + 30
+    while True:
+        agent(rig, "arm")
+        time.sleep(0.2)
+        s = agent(rig, "status")
+        if s["phase"] in ("enabling", "running"):
+            break
+        assert time.monotonic() < deadline, f"never armed after the unmute: {s}"
+    wait_for(rig, "running", lambda s: s["phase"] == "running")
 
 
 def test_a_rebooted_drive_stops_the_arm_and_an_arm_is_refused(rig):
