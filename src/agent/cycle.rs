@@ -506,8 +506,12 @@ impl<B: CanBus> Cycle<B> {
         }
 
         // 4. RPDOs, SYNC, heartbeat.
+        let mut applied = [0.0; MAX_JOINTS];
         for j in 0..self.n {
-            let pm = self.cfg.joints[j].units.torque_to_per_mille(tau[j]).value;
+            let units = &self.cfg.joints[j].units;
+            let pm = units.torque_to_per_mille(tau[j]).value;
+            // What the drive will actually produce, for the report.
+            applied[j] = units.per_mille_to_torque_nm(pm);
             self.drives[j].controlword = controlword[j];
             let f = cst::rpdo1(self.cfg.joints[j].node, controlword[j], pm);
             self.send(&f);
@@ -565,11 +569,6 @@ impl<B: CanBus> Cycle<B> {
             q_rad: self.q_rad,
             qd_rad_s: self.qd_rad_s,
         });
-        let mut applied = [0.0; MAX_JOINTS];
-        for j in 0..self.n {
-            let u = &self.cfg.joints[j].units;
-            applied[j] = u.per_mille_to_torque_nm(u.torque_to_per_mille(tau[j]).value);
-        }
         self.shared.report.publish(
             &Report {
                 phase: self.phase,
