@@ -4,8 +4,13 @@
 //! capability checks (vendor 0x1018.1, CST in 0x6502, rated torque 0x6076 against the config) →
 //! the setup writes ([`crate::epos4::DriveSetup`]) and the CST PDO layout
 //! ([`crate::epos4::cst::layout`]), **each written and read back** → the mode display 0x6061 = CST
-//! → NMT start. Then the drive is [`Phase::Ready`]: operational, configured, its power stage
-//! still off. Enabling torque (the controlword sequence over RPDO1) belongs to the cyclic loop
+//! → NMT start → a heartbeat that says operational. Then the drive is [`Phase::Ready`]:
+//! operational, configured, its power stage still off.
+//!
+//! Why wait for that heartbeat: a heartbeat the drive queued just before it saw the start still
+//! says pre-operational and can arrive after it; believing the start alone, the agent would take
+//! that stale byte as the drive's state and refuse to arm. Heartbeats of one producer arrive in
+//! order, so once one says operational every later one is news. Enabling torque (the controlword sequence over RPDO1) belongs to the cyclic loop
 //! and its safety supervisor, not to this module.
 //!
 //! Any failure ends in [`Phase::Failed`] with an error naming the node and the step; an EMCY
@@ -47,6 +52,12 @@ pub enum BringUpError {
     },
     #[error("{0}")]
     Check(String),
+    #[error("{node}: no operational heartbeat within {timeout:?} of the NMT start (last said: {last})")]
+    NotStarted {
+        node: NodeId,
+        timeout: Duration,
+        last: String,
+    },
     #[error("{node}: EMCY {code:#06x} ({name}) during bring-up")]
     Emcy {
         node: NodeId,
@@ -65,6 +76,8 @@ pub enum Phase {
         step: usize,
         of: usize,
     },
+    /// NMT start sent, waiting for a heartbeat that says operational.
+    Starting,
     /// Operational and configured; the power stage is still off.
     Ready,
     Failed(BringUpError),
@@ -111,6 +124,9 @@ pub struct BringUp {
     plan: Vec<Op>,
     next: usize,
     reset_at: Duration,
+    started_at: Duration,
+    /// The last state a heartbeat reported while starting (for the error).
+    last_state: Option<NmtState>,
 }
 
 fn plan(cfg: &DriveConfig) -> Vec<Op> {
@@ -142,6 +158,8 @@ impl BringUp {
             plan: plan(&cfg),
             next: 0,
             reset_at: now,
+            started_at: now,
+            last_state: None,
             cfg,
         };
         (b, Nmt::ResetCommunication.frame(Some(cfg.node)))
@@ -155,6 +173,12 @@ impl BringUp {
         self.cfg.node
     }
 
+    /// Three heartbeat periods (at least 200 ms): one may be in flight, one lost.
+    fn start_timeout(&self) -> Duration {
+        Duration::from_millis(3 * u64::from(self.cfg.setup.heartbeat_period_ms))
+            .max(Duration::from_millis(200))
+    }
+
     fn fail(&mut self, e: BringUpError) {
         self.phase = Phase::Failed(e);
     }
@@ -163,7 +187,8 @@ impl BringUp {
     fn advance(&mut self, now: Duration, out: &mut Vec<CanFrame>) {
         let Some(op) = self.plan.get(self.next) else {
             out.push(Nmt::Start.frame(Some(self.cfg.node)));
-            self.phase = Phase::Ready;
+            self.phase = Phase::Starting;
+            self.started_at = now;
             return;
         };
         self.phase = Phase::Configuring {
@@ -221,6 +246,13 @@ impl BringUp {
                     state: NmtState::BootUp,
                 },
             ) if n == node => self.advance(now, out),
+            (Phase::Starting, Message::Heartbeat { node: n, state }) if n == node => {
+                if state == NmtState::Operational {
+                    self.phase = Phase::Ready;
+                } else {
+                    self.last_state = Some(state);
+                }
+            }
             (Phase::Configuring { .. }, Message::SdoResponse { node: n, frame }) if n == node => {
                 let op = self.plan[self.next].clone();
                 match self.sdo.on_response(&frame, now) {
@@ -278,6 +310,20 @@ impl BringUp {
                     self.fail(BringUpError::Sdo { step, source });
                 }
             }
+            Phase::Starting => {
+                let timeout = self.start_timeout();
+                if now.saturating_sub(self.started_at) > timeout {
+                    let last = match self.last_state {
+                        Some(s) => format!("{s:?}"),
+                        None => "no heartbeat".to_string(),
+                    };
+                    self.fail(BringUpError::NotStarted {
+                        node: self.cfg.node,
+                        timeout,
+                        last,
+                    });
+                }
+            }
             Phase::Ready | Phase::Failed(_) => {}
         }
     }
@@ -299,6 +345,8 @@ mod tests {
         abort_writes: HashMap<(u16, u8), u32>,
         boots: bool,
         silent: bool,
+        /// Whether the drive reports operational after the NMT start.
+        starts: bool,
     }
 
     impl FakeDrive {
@@ -319,6 +367,7 @@ mod tests {
                 abort_writes: HashMap::new(),
                 boots: true,
                 silent: false,
+                starts: true,
             }
         }
 
@@ -332,6 +381,15 @@ mod tests {
                     vec![CanFrame::new(0x700 + u16::from(me), &[0]).unwrap()]
                 } else {
                     vec![]
+                };
+            }
+            if f.id() == 0 && d == [0x01, me] {
+                // A heartbeat queued before the start still says pre-operational (0x7F).
+                let hb = |state: u8| CanFrame::new(0x700 + u16::from(me), &[state]).unwrap();
+                return if self.starts {
+                    vec![hb(0x7F), hb(0x05)]
+                } else {
+                    vec![hb(0x7F)]
                 };
             }
             if f.id() != 0x600 + u16::from(me) || self.silent {
@@ -448,6 +506,21 @@ mod tests {
         // Reset first, start last, nothing after.
         assert_eq!(sent[0].data(), &[0x82, 3]);
         assert_eq!(sent.last().unwrap().data(), &[0x01, 3]);
+    }
+
+    #[test]
+    fn a_drive_is_ready_only_once_a_heartbeat_says_operational() {
+        let mut fake = FakeDrive::new(NodeId::new(3).unwrap());
+        fake.starts = false;
+        let (phase, _, sent) = run(fake);
+        let Phase::Failed(e @ BringUpError::NotStarted { .. }) = phase else {
+            panic!("{phase:?}")
+        };
+        assert_eq!(
+            e.to_string(),
+            "node 3: no operational heartbeat within 200ms of the NMT start (last said: PreOperational)"
+        );
+        assert_eq!(sent.last().unwrap().data(), &[0x01, 3], "nothing after the start");
     }
 
     #[test]

@@ -323,7 +323,14 @@ impl Emulator {
         let me = self.node.get();
         match Message::parse(f) {
             Message::Nmt { command, node } if node == 0 || node == me => match command {
-                0x01 if self.nmt == NmtState::PreOperational => self.nmt = NmtState::Operational,
+                0x01 if self.nmt == NmtState::PreOperational => {
+                    self.nmt = NmtState::Operational;
+                    // The next heartbeat reports the change at once (on the virtual clock, with
+                    // no SYNC yet, the master would otherwise never hear it).
+                    if self.next_heartbeat.is_some() {
+                        self.next_heartbeat = Some(now);
+                    }
+                }
                 0x02 => self.nmt = NmtState::Stopped,
                 0x80 => self.nmt = NmtState::PreOperational,
                 0x81 => {
