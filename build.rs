@@ -4,7 +4,10 @@
 use std::path::PathBuf;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let protos = ["proto/torqued/v1/control.proto"];
+    let protos = [
+        "proto/torqued/v1/control.proto",
+        "proto/torqued/v1/experiment.proto",
+    ];
     for p in protos {
         println!("cargo:rerun-if-changed={p}");
     }

@@ -137,19 +137,41 @@ pub struct Client {
     inner: RawClient,
 }
 
+fn bearer(cfg: &ClientConfig) -> Result<BearerToken, ClientError> {
+    let token = cfg
+        .token
+        .as_ref()
+        .map(|t| {
+            format!("Bearer {t}")
+                .parse()
+                .map_err(|_| ClientError::Token)
+        })
+        .transpose()?;
+    Ok(BearerToken(token))
+}
+
+/// The generated `ExperimentService` client with the token interceptor.
+pub type ExperimentClient = crate::proto::v1::experiment_service_client::ExperimentServiceClient<
+    InterceptedService<Channel, BearerToken>,
+>;
+
+/// Connects an `ExperimentService` client.
+pub async fn experiments(cfg: &ClientConfig) -> Result<ExperimentClient, ClientError> {
+    let channel = channel(cfg).await?;
+    Ok(
+        crate::proto::v1::experiment_service_client::ExperimentServiceClient::with_interceptor(
+            channel,
+            bearer(cfg)?,
+        )
+        .max_decoding_message_size(crate::service::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(crate::service::MAX_MESSAGE_BYTES),
+    )
+}
+
 impl Client {
     pub async fn connect(cfg: &ClientConfig) -> Result<Self, ClientError> {
         let channel = channel(cfg).await?;
-        let token = cfg
-            .token
-            .as_ref()
-            .map(|t| {
-                format!("Bearer {t}")
-                    .parse()
-                    .map_err(|_| ClientError::Token)
-            })
-            .transpose()?;
-        let inner = ControlServiceClient::with_interceptor(channel, BearerToken(token))
+        let inner = ControlServiceClient::with_interceptor(channel, bearer(cfg)?)
             .max_decoding_message_size(crate::service::MAX_MESSAGE_BYTES)
             .max_encoding_message_size(crate::service::MAX_MESSAGE_BYTES);
         Ok(Self { inner })

@@ -62,6 +62,29 @@ pub fn run(
     controller: &mut Controller,
     cfg: &ClosedLoopConfig,
 ) -> Result<Recording, SimError> {
+    let whole = run_observed(model, controller, cfg, &mut |_| Go::On)?;
+    Ok(whole.unwrap_or_default())
+}
+
+/// What an observer of a long run wants next.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Go {
+    On,
+    /// Stop here (a cancelled experiment): the run returns `None`.
+    Stop,
+}
+
+/// Steps between two calls of the observer in [`run_observed`].
+pub const OBSERVE_EVERY: usize = 500;
+
+/// [`run`], calling `observe(fraction done)` every [`OBSERVE_EVERY`] steps; `Ok(None)` when the
+/// observer said [`Go::Stop`].
+pub fn run_observed(
+    model: &ArmModel,
+    controller: &mut Controller,
+    cfg: &ClosedLoopConfig,
+    observe: &mut dyn FnMut(f64) -> Go,
+) -> Result<Option<Recording>, SimError> {
     let n = model.dof();
     let h = cfg.plant.control_period_s;
     let steps = (cfg.case.duration_s / h).round() as usize + 1;
@@ -94,6 +117,9 @@ pub fn run(
     let mut r = RefSample::default();
     let mut out = ControlOutput::default();
     for k in 0..steps {
+        if k % OBSERVE_EVERY == 0 && k > 0 && observe(k as f64 / steps as f64) == Go::Stop {
+            return Ok(None);
+        }
         let t = k as f64 * h;
         sensor.measure(plant.q(), plant.qd(), &mut q_meas, &mut qd_meas);
         cfg.case.trajectory.sample(t, &mut r);
@@ -116,5 +142,5 @@ pub fn run(
             plant.step(&out.tau_nm[..n], &cfg.disturbance)?;
         }
     }
-    Ok(rec)
+    Ok(Some(rec))
 }

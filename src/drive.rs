@@ -52,7 +52,9 @@ pub enum BringUpError {
     },
     #[error("{0}")]
     Check(String),
-    #[error("{node}: no operational heartbeat within {timeout:?} of the NMT start (last said: {last})")]
+    #[error(
+        "{node}: no operational heartbeat within {timeout:?} of the NMT start (last said: {last})"
+    )]
     NotStarted {
         node: NodeId,
         timeout: Duration,
@@ -520,7 +522,11 @@ mod tests {
             e.to_string(),
             "node 3: no operational heartbeat within 200ms of the NMT start (last said: PreOperational)"
         );
-        assert_eq!(sent.last().unwrap().data(), &[0x01, 3], "nothing after the start");
+        assert_eq!(
+            sent.last().unwrap().data(),
+            &[0x01, 3],
+            "nothing after the start"
+        );
     }
 
     #[test]

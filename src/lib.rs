@@ -21,6 +21,7 @@ pub mod drive;
 pub mod dynamics;
 pub mod edge_config;
 pub mod epos4;
+pub mod experiment;
 pub mod fractional;
 pub mod handoff;
 pub mod kinematics;

@@ -10,7 +10,7 @@
 //!
 //! The error is against the plant's *true* position, not the quantised measurement.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::closed_loop::Recording;
 
@@ -43,7 +43,7 @@ impl MetricsConfig {
 }
 
 /// Terminal RMSE per axis and of the distance, mm.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct TerminalRmse {
     pub x: f64,
     pub y: f64,
@@ -52,7 +52,7 @@ pub struct TerminalRmse {
 }
 
 /// The figures of one run.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Metrics {
     pub convergence_s: Vec<Option<f64>>,
     pub chattering_nm: Vec<f64>,

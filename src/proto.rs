@@ -1,4 +1,4 @@
-//! The generated `torqued.v1` messages and services (from `proto/torqued/v1/control.proto`).
+//! The generated `torqued.v1` messages and services (from `proto/torqued/v1/*.proto`).
 
 #![allow(clippy::all, missing_docs)]
 

@@ -1,7 +1,9 @@
 //! Command-line front end: parses arguments, loads inputs, calls the library, prints results.
 //! Errors get their context here, once, and are printed by [`run`].
 
+mod demo_cmd;
 mod edge_cmd;
+mod experiment_cmd;
 mod health_cmd;
 mod loadgen_cmd;
 mod model_cmd;
@@ -40,6 +42,11 @@ enum Command {
     Edge(edge_cmd::EdgeCommand),
     /// Ask a server's gRPC health service whether it serves (exit status 0 if so).
     Health(health_cmd::HealthArgs),
+    /// Schedule experiments on a server and fetch their results (torqued.v1.ExperimentService).
+    Experiment(experiment_cmd::ExperimentArgs),
+    /// The paper's comparison through the whole service, with no setup: an in-process server,
+    /// a temporary store, the three tables and a report.
+    Demo(demo_cmd::DemoArgs),
 }
 
 /// Parses the command line and runs it; prints any error with its causes.
@@ -52,6 +59,8 @@ pub fn run() -> ExitCode {
         Command::Loadgen(args) => loadgen_cmd::run(&args),
         Command::Edge(cmd) => edge_cmd::run(&cmd),
         Command::Health(args) => health_cmd::run(&args),
+        Command::Experiment(args) => experiment_cmd::run(&args),
+        Command::Demo(args) => demo_cmd::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

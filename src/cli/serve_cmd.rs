@@ -46,6 +46,12 @@ pub struct ServeArgs {
     /// Log filter, as RUST_LOG: e.g. `info`, `torqued=debug` [default: info].
     #[arg(long, env = "TORQUED_LOG")]
     log: Option<String>,
+    /// Where experiments are stored (SQLite + series files); without it, experiments are off.
+    #[arg(long, env = "TORQUED_DATA_DIR")]
+    data_dir: Option<PathBuf>,
+    /// Simulated experiments run at once [default: cores − 1, at least 1].
+    #[arg(long, env = "TORQUED_EXPERIMENT_WORKERS")]
+    experiment_workers: Option<usize>,
 }
 
 pub(crate) async fn shutdown_signal() {
@@ -95,6 +101,8 @@ pub fn settings(args: &ServeArgs) -> Result<Settings> {
         shutdown_grace_s: args.shutdown_grace_s,
         log_format: args.log_format,
         log_filter: args.log.clone(),
+        data_dir: args.data_dir.clone(),
+        experiment_workers: args.experiment_workers,
     };
     Ok(Settings::resolve(file.as_ref(), &over)?)
 }
@@ -147,6 +155,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
             shutdown_grace: settings.shutdown_grace,
             metrics_listener,
             metrics: Arc::default(),
+            experiments: settings.experiments.clone(),
         };
         service::serve_on(listener, options, shutdown_signal())
             .await

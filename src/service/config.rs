@@ -70,9 +70,18 @@ struct FileToken {
 
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields, default)]
+struct FileExperiments {
+    data_dir: Option<PathBuf>,
+    workers: Option<Spanned<i64>>,
+    admins: Vec<String>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 struct FileConfig {
     server: FileServer,
     log: FileLog,
+    experiments: FileExperiments,
     tls: Option<Spanned<FileTls>>,
     tokens: Vec<Spanned<FileToken>>,
 }
@@ -158,6 +167,8 @@ pub struct Overrides {
     pub shutdown_grace_s: Option<f64>,
     pub log_format: Option<LogFormat>,
     pub log_filter: Option<String>,
+    pub data_dir: Option<PathBuf>,
+    pub experiment_workers: Option<usize>,
 }
 
 /// PEM files of the server's TLS identity and, for mTLS, the CA that client certificates must
@@ -201,6 +212,8 @@ pub struct Settings {
     pub log_format: LogFormat,
     /// An `EnvFilter` directive, e.g. `info` or `torqued=debug`.
     pub log_filter: String,
+    /// The experiment queue, when a data directory is given.
+    pub experiments: Option<super::experiments::ExperimentOptions>,
 }
 
 fn invalid(origin: impl Into<String>, reason: impl Into<String>) -> ConfigError {
@@ -307,6 +320,29 @@ impl Settings {
             }
             _ => None,
         };
+        let fe = file.map(|f| &f.file.experiments);
+        let workers = count(
+            over.experiment_workers,
+            "--experiment-workers (TORQUED_EXPERIMENT_WORKERS)",
+            file.zip(fe.and_then(|e| e.workers.as_ref())),
+            "experiments.workers",
+            crate::experiment::scheduler::default_workers(),
+            256,
+        )?;
+        let data_dir = over.data_dir.clone().or_else(|| {
+            file.and_then(|f| {
+                f.file
+                    .experiments
+                    .data_dir
+                    .as_deref()
+                    .map(|p| f.relative(p))
+            })
+        });
+        let experiments = data_dir.map(|data_dir| super::experiments::ExperimentOptions {
+            data_dir,
+            workers,
+            admins: fe.map(|e| e.admins.clone()).unwrap_or_default(),
+        });
         let tls = file.and_then(|f| {
             f.file.tls.as_ref().map(|t| TlsFiles {
                 cert: f.relative(&t.get_ref().cert),
@@ -338,6 +374,7 @@ impl Settings {
                 .clone()
                 .or(file.and_then(|f| f.file.log.filter.clone()))
                 .unwrap_or_else(|| "info".to_string()),
+            experiments,
         };
         settings.check_exposure()?;
         Ok(settings)

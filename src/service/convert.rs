@@ -16,7 +16,7 @@ pub fn invalid(field: &str, reason: impl std::fmt::Display) -> Status {
     Status::invalid_argument(format!("{field}: {reason}"))
 }
 
-fn model(spec: Option<&pb::ArmModelSpec>) -> Result<ArmModel, Status> {
+pub(crate) fn model(spec: Option<&pb::ArmModelSpec>) -> Result<ArmModel, Status> {
     match spec.and_then(|s| s.source.as_ref()) {
         None => Err(invalid("model", "required: a preset name or a TOML model")),
         Some(pb::arm_model_spec::Source::Preset(name)) => ArmModel::preset(name).ok_or_else(|| {
@@ -55,7 +55,7 @@ pub fn kind_to_proto(k: ControllerKind) -> pb::ControllerKind {
     }
 }
 
-fn gains(spec: &pb::ControllerSpec) -> Result<ControllerGains, Status> {
+pub(crate) fn gains(spec: &pb::ControllerSpec) -> Result<ControllerGains, Status> {
     use pb::controller_spec::Gains;
     let k = kind(spec.kind)?;
     let mismatch = |given: &str| {

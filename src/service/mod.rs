@@ -15,6 +15,7 @@
 pub mod auth;
 pub mod config;
 pub mod convert;
+pub mod experiments;
 pub mod metrics;
 pub mod registry;
 mod stream;
@@ -70,6 +71,8 @@ pub struct ServeOptions {
     pub metrics_listener: Option<tokio::net::TcpListener>,
     /// Shared with the caller, who may read them (tests do).
     pub metrics: Arc<Metrics>,
+    /// The experiment queue; `None`: ExperimentService answers FAILED_PRECONDITION.
+    pub experiments: Option<experiments::ExperimentOptions>,
 }
 
 impl Default for ServeOptions {
@@ -81,6 +84,7 @@ impl Default for ServeOptions {
             shutdown_grace: Duration::from_secs(5),
             metrics_listener: None,
             metrics: Arc::new(Metrics::default()),
+            experiments: None,
         }
     }
 }
@@ -320,10 +324,40 @@ pub async fn serve_on(
         shutdown_grace,
         metrics_listener,
         metrics,
+        experiments,
     } = options;
     if tokens.as_ref().is_some_and(|t| t.is_empty()) {
         return Err(ServeError::NoTokens);
     }
+    let (queue, admins, workers) = match experiments {
+        None => (None, Vec::new(), 0),
+        Some(o) => {
+            let dir = o.data_dir.clone();
+            let (store, recovery) =
+                tokio::task::spawn_blocking(move || crate::experiment::store::Store::open(&dir))
+                    .await
+                    .map_err(|e| ServeError::Store(e.to_string()))?
+                    .map_err(|e| ServeError::Store(e.to_string()))?;
+            tracing::info!(
+                data_dir = %o.data_dir.display(),
+                workers = o.workers,
+                requeued = ?recovery.requeued,
+                interrupted = ?recovery.interrupted,
+                cancelled = ?recovery.cancelled,
+                "experiment store open"
+            );
+            (
+                Some(crate::experiment::scheduler::Queue::new(Arc::new(store))),
+                o.admins,
+                o.workers,
+            )
+        }
+    };
+    let (workers_stop, workers_stopping) = tokio::sync::watch::channel(false);
+    let worker_tasks = queue.as_ref().map_or_else(Vec::new, |q| {
+        crate::experiment::scheduler::spawn(q.clone(), workers, workers_stopping)
+    });
+    let experiment_service = experiments::Experiments::new(queue.clone(), admins);
     let (service, stop) = Service::new(limits, metrics.clone());
     // Frees sessions left without a stream past the grace period.
     let registry = service.registry.clone();
@@ -363,10 +397,20 @@ pub async fn serve_on(
             .await;
         // Streams would otherwise keep the graceful shutdown waiting for ever.
         let _ = stop.send(true);
+        // Runs in flight stop where they are; the store re-queues them on the next start.
+        if let Some(q) = &queue {
+            q.stopping.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+        let _ = workers_stop.send(true);
     };
+    let authenticator = Authenticator::new(tokens.map(Arc::new), metrics);
     let authenticated = tonic::service::interceptor::InterceptedService::new(
         service.into_server(),
-        Authenticator::new(tokens.map(Arc::new), metrics),
+        authenticator.clone(),
+    );
+    let experiments_authenticated = tonic::service::interceptor::InterceptedService::new(
+        experiment_service.into_server(),
+        authenticator,
     );
     let mut builder = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(Duration::from_secs(10)))
@@ -379,6 +423,7 @@ pub async fn serve_on(
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(authenticated)
+        .add_service(experiments_authenticated)
         .serve_with_incoming_shutdown(incoming, stopping);
     let gave_up = async {
         let _ = stopped.wait_for(|s| *s).await;
@@ -392,6 +437,9 @@ pub async fn serve_on(
         }
     };
     reaper.abort();
+    for w in worker_tasks {
+        w.abort();
+    }
     if let Some(s) = scraper {
         s.abort();
     }
@@ -407,6 +455,8 @@ pub enum ServeError {
     Reflection(#[from] tonic_reflection::server::Error),
     #[error("transport: {0}")]
     Transport(#[from] tonic::transport::Error),
+    #[error("{0}")]
+    Store(String),
 }
 
 /// Binds `addr` (use port 0 for an ephemeral one) and returns the listener and its address.

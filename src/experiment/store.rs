@@ -1,0 +1,696 @@
+//! The experiment queue and its results in SQLite (WAL, `synchronous = FULL`): an experiment the
+//! server has answered for is on disk, and survives a SIGKILL. Time series live in one file per
+//! run under `DATA_DIR/series/`, named from the database.
+//!
+//! One connection behind a mutex: every call is a short transaction, made from blocking code
+//! (the service calls it through `spawn_blocking`), never held across an await.
+//!
+//! On open, experiments left `running` by a server that died are recovered: simulated ones go
+//! back to the queue (their finished runs are kept and not run again), any other is marked
+//! failed ("interrupted") — a run on hardware is never retried automatically.
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use prost::Message as _;
+use rusqlite::{params, Connection, OptionalExtension};
+
+use crate::proto::v1 as pb;
+
+/// The schema, one script per version; `PRAGMA user_version` says how many were applied.
+const MIGRATIONS: &[&str] = &[
+    // 1: the queue and the runs.
+    "CREATE TABLE experiments (
+        seq INTEGER PRIMARY KEY AUTOINCREMENT,
+        id TEXT NOT NULL UNIQUE,
+        owner TEXT NOT NULL,
+        name TEXT NOT NULL,
+        target TEXT NOT NULL,
+        priority INTEGER NOT NULL,
+        not_before_ms INTEGER NOT NULL,
+        spec BLOB NOT NULL,
+        state TEXT NOT NULL CHECK (state IN ('queued','running','succeeded','failed','cancelled')),
+        reason TEXT NOT NULL DEFAULT '',
+        runs_total INTEGER NOT NULL,
+        runs_done INTEGER NOT NULL DEFAULT 0,
+        progress REAL NOT NULL DEFAULT 0,
+        cancel_requested INTEGER NOT NULL DEFAULT 0,
+        attempts INTEGER NOT NULL DEFAULT 0,
+        submitted_ms INTEGER NOT NULL,
+        started_ms INTEGER NOT NULL DEFAULT 0,
+        finished_ms INTEGER NOT NULL DEFAULT 0
+    );
+    CREATE INDEX experiments_queue ON experiments (state, priority DESC, seq);
+    CREATE TABLE runs (
+        experiment_id TEXT NOT NULL REFERENCES experiments (id),
+        idx INTEGER NOT NULL,
+        controller INTEGER NOT NULL,
+        repetition INTEGER NOT NULL,
+        metrics TEXT NOT NULL,
+        warnings TEXT NOT NULL,
+        series_file TEXT NOT NULL,
+        PRIMARY KEY (experiment_id, idx)
+    );",
+];
+
+/// A store that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("experiment store: {0}")]
+    Sqlite(#[from] rusqlite::Error),
+    #[error("experiment store {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("experiment store: {0}")]
+    Corrupt(String),
+    #[error("experiment store: the database has schema version {found}, this build knows up to {known}: upgrade torqued")]
+    TooNew { found: i64, known: usize },
+}
+
+/// Where an experiment is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum State {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl State {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            State::Queued => "queued",
+            State::Running => "running",
+            State::Succeeded => "succeeded",
+            State::Failed => "failed",
+            State::Cancelled => "cancelled",
+        }
+    }
+
+    fn parse(s: &str) -> Result<Self, StoreError> {
+        Ok(match s {
+            "queued" => State::Queued,
+            "running" => State::Running,
+            "succeeded" => State::Succeeded,
+            "failed" => State::Failed,
+            "cancelled" => State::Cancelled,
+            other => return Err(StoreError::Corrupt(format!("unknown state '{other}'"))),
+        })
+    }
+
+    /// Succeeded, failed or cancelled: nothing changes any more.
+    pub fn is_final(&self) -> bool {
+        matches!(self, State::Succeeded | State::Failed | State::Cancelled)
+    }
+
+    pub fn to_proto(self) -> pb::ExperimentState {
+        match self {
+            State::Queued => pb::ExperimentState::Queued,
+            State::Running => pb::ExperimentState::Running,
+            State::Succeeded => pb::ExperimentState::Succeeded,
+            State::Failed => pb::ExperimentState::Failed,
+            State::Cancelled => pb::ExperimentState::Cancelled,
+        }
+    }
+
+    pub fn from_proto(s: pb::ExperimentState) -> Option<Self> {
+        match s {
+            pb::ExperimentState::Unspecified => None,
+            pb::ExperimentState::Queued => Some(State::Queued),
+            pb::ExperimentState::Running => Some(State::Running),
+            pb::ExperimentState::Succeeded => Some(State::Succeeded),
+            pb::ExperimentState::Failed => Some(State::Failed),
+            pb::ExperimentState::Cancelled => Some(State::Cancelled),
+        }
+    }
+}
+
+/// One experiment as stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Record {
+    pub seq: i64,
+    pub id: String,
+    pub owner: String,
+    pub spec: pb::ExperimentSpec,
+    pub state: State,
+    pub reason: String,
+    pub progress_percent: f64,
+    pub runs_done: u32,
+    pub runs_total: u32,
+    pub cancel_requested: bool,
+    pub attempts: u32,
+    pub submitted_ms: i64,
+    pub started_ms: i64,
+    pub finished_ms: i64,
+}
+
+impl Record {
+    pub fn to_proto(&self) -> pb::Experiment {
+        pb::Experiment {
+            id: self.id.clone(),
+            owner: self.owner.clone(),
+            spec: Some(self.spec.clone()),
+            state: self.state.to_proto() as i32,
+            reason: self.reason.clone(),
+            progress_percent: self.progress_percent,
+            runs_done: self.runs_done,
+            runs_total: self.runs_total,
+            submitted_unix_ms: self.submitted_ms,
+            started_unix_ms: self.started_ms,
+            finished_unix_ms: self.finished_ms,
+            attempts: self.attempts,
+        }
+    }
+}
+
+/// One finished run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunRow {
+    pub index: u32,
+    pub controller: u32,
+    pub repetition: u32,
+    /// [`crate::metrics::Metrics`] as JSON.
+    pub metrics_json: String,
+    pub warnings: Vec<String>,
+    /// Relative to the store's directory.
+    pub series_file: String,
+}
+
+/// What [`Store::list`] returns.
+#[derive(Debug, Clone, Default)]
+pub struct ListFilter {
+    pub state: Option<State>,
+    pub target: Option<String>,
+    pub owner: Option<String>,
+    /// Only experiments submitted before this sequence number (paging, newest first).
+    pub before_seq: Option<i64>,
+    pub limit: u32,
+}
+
+/// What opening the store found left over from a server that stopped mid-run.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Recovery {
+    /// Simulated experiments that were running: queued again.
+    pub requeued: Vec<String>,
+    /// Experiments on hardware that were running: failed ("interrupted").
+    pub interrupted: Vec<String>,
+    /// Running experiments whose cancel had been asked for: cancelled.
+    pub cancelled: Vec<String>,
+}
+
+/// The reason an interrupted hardware run failed with.
+pub const INTERRUPTED: &str = "interrupted: the server stopped during the run (runs on hardware are never retried automatically)";
+
+/// The experiment store.
+pub struct Store {
+    conn: Mutex<Connection>,
+    dir: PathBuf,
+}
+
+const COLUMNS: &str = "seq, id, owner, spec, state, reason, progress, runs_done, runs_total, \
+                       cancel_requested, attempts, submitted_ms, started_ms, finished_ms";
+
+fn record(row: &rusqlite::Row<'_>) -> rusqlite::Result<(Record, Vec<u8>, String)> {
+    let spec: Vec<u8> = row.get(3)?;
+    let state: String = row.get(4)?;
+    Ok((
+        Record {
+            seq: row.get(0)?,
+            id: row.get(1)?,
+            owner: row.get(2)?,
+            spec: pb::ExperimentSpec::default(),
+            state: State::Queued,
+            reason: row.get(5)?,
+            progress_percent: row.get(6)?,
+            runs_done: row.get(7)?,
+            runs_total: row.get(8)?,
+            cancel_requested: row.get::<_, i64>(9)? != 0,
+            attempts: row.get(10)?,
+            submitted_ms: row.get(11)?,
+            started_ms: row.get(12)?,
+            finished_ms: row.get(13)?,
+        },
+        spec,
+        state,
+    ))
+}
+
+fn decode((mut r, spec, state): (Record, Vec<u8>, String)) -> Result<Record, StoreError> {
+    r.spec = pb::ExperimentSpec::decode(spec.as_slice())
+        .map_err(|e| StoreError::Corrupt(format!("experiment {}: spec: {e}", r.id)))?;
+    r.state = State::parse(&state)?;
+    Ok(r)
+}
+
+impl Store {
+    /// Opens (creating) the store in `dir`, migrates it, and recovers what a dead server left.
+    pub fn open(dir: &Path) -> Result<(Self, Recovery), StoreError> {
+        let io = |source| StoreError::Io {
+            path: dir.display().to_string(),
+            source,
+        };
+        std::fs::create_dir_all(dir.join("series")).map_err(io)?;
+        let mut conn = Connection::open(dir.join("experiments.sqlite3"))?;
+        conn.busy_timeout(std::time::Duration::from_secs(5))?;
+        let mode: String = conn.query_row("PRAGMA journal_mode = WAL", [], |r| r.get(0))?;
+        if !mode.eq_ignore_ascii_case("wal") {
+            return Err(StoreError::Corrupt(format!(
+                "journal mode '{mode}' instead of WAL"
+            )));
+        }
+        conn.execute_batch("PRAGMA synchronous = FULL; PRAGMA foreign_keys = ON;")?;
+        migrate(&mut conn)?;
+        let store = Self {
+            conn: Mutex::new(conn),
+            dir: dir.to_path_buf(),
+        };
+        let recovery = store.recover()?;
+        Ok((store, recovery))
+    }
+
+    fn conn(&self) -> std::sync::MutexGuard<'_, Connection> {
+        // A panic while holding the lock cannot leave a transaction half-applied (SQLite rolls it
+        // back), so a poisoned lock is still a usable connection.
+        self.conn.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The directory of the store.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    fn recover(&self) -> Result<Recovery, StoreError> {
+        let mut conn = self.conn();
+        let tx = conn.transaction()?;
+        let ids = |tx: &rusqlite::Transaction<'_>, sql: &str| -> Result<Vec<String>, StoreError> {
+            let mut st = tx.prepare(sql)?;
+            let rows = st.query_map([], |r| r.get::<_, String>(0))?;
+            Ok(rows.collect::<Result<_, _>>()?)
+        };
+        let cancelled = ids(
+            &tx,
+            "SELECT id FROM experiments WHERE state = 'running' AND cancel_requested = 1 ORDER BY seq",
+        )?;
+        let requeued = ids(
+            &tx,
+            "SELECT id FROM experiments WHERE state = 'running' AND cancel_requested = 0 AND target = 'sim' ORDER BY seq",
+        )?;
+        let interrupted = ids(
+            &tx,
+            "SELECT id FROM experiments WHERE state = 'running' AND cancel_requested = 0 AND target != 'sim' ORDER BY seq",
+        )?;
+        let now = now_ms();
+        tx.execute(
+            "UPDATE experiments SET state = 'cancelled', reason = 'cancelled by its owner', finished_ms = ?1
+             WHERE state = 'running' AND cancel_requested = 1",
+            [now],
+        )?;
+        tx.execute(
+            "UPDATE experiments SET state = 'queued' WHERE state = 'running' AND target = 'sim'",
+            [],
+        )?;
+        tx.execute(
+            "UPDATE experiments SET state = 'failed', reason = ?1, finished_ms = ?2 WHERE state = 'running'",
+            params![INTERRUPTED, now],
+        )?;
+        tx.commit()?;
+        Ok(Recovery {
+            requeued,
+            interrupted,
+            cancelled,
+        })
+    }
+
+    /// Stores a new experiment (queued); its id.
+    pub fn submit(
+        &self,
+        owner: &str,
+        spec: &pb::ExperimentSpec,
+        runs_total: u32,
+    ) -> Result<Record, StoreError> {
+        let id = new_id()?;
+        let conn = self.conn();
+        conn.execute(
+            "INSERT INTO experiments (id, owner, name, target, priority, not_before_ms, spec, state, runs_total, submitted_ms)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, 'queued', ?8, ?9)",
+            params![
+                id,
+                owner,
+                spec.name,
+                spec.target,
+                spec.priority,
+                spec.not_before_unix_ms,
+                spec.encode_to_vec(),
+                runs_total,
+                now_ms()
+            ],
+        )?;
+        drop(conn);
+        self.get(&id)?
+            .ok_or_else(|| StoreError::Corrupt(format!("{id} vanished after insert")))
+    }
+
+    pub fn get(&self, id: &str) -> Result<Option<Record>, StoreError> {
+        let conn = self.conn();
+        let row = conn
+            .query_row(
+                &format!("SELECT {COLUMNS} FROM experiments WHERE id = ?1"),
+                [id],
+                record,
+            )
+            .optional()?;
+        row.map(decode).transpose()
+    }
+
+    /// Newest first.
+    pub fn list(&self, f: &ListFilter) -> Result<Vec<Record>, StoreError> {
+        let conn = self.conn();
+        let mut st = conn.prepare(&format!(
+            "SELECT {COLUMNS} FROM experiments
+             WHERE (?1 IS NULL OR state = ?1) AND (?2 IS NULL OR target = ?2)
+               AND (?3 IS NULL OR owner = ?3) AND (?4 IS NULL OR seq < ?4)
+             ORDER BY seq DESC LIMIT ?5"
+        ))?;
+        let rows = st.query_map(
+            params![
+                f.state.map(|s| s.as_str()),
+                f.target,
+                f.owner,
+                f.before_seq,
+                f.limit
+            ],
+            record,
+        )?;
+        rows.map(|r| decode(r?)).collect()
+    }
+
+    /// Takes the next runnable experiment for `target` (highest priority, then the oldest;
+    /// earliest start reached) and marks it running.
+    pub fn claim(&self, target: &str, now_ms: i64) -> Result<Option<Record>, StoreError> {
+        let mut conn = self.conn();
+        let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
+        let id: Option<String> = tx
+            .query_row(
+                "SELECT id FROM experiments WHERE state = 'queued' AND target = ?1 AND not_before_ms <= ?2
+                 ORDER BY priority DESC, seq LIMIT 1",
+                params![target, now_ms],
+                |r| r.get(0),
+            )
+            .optional()?;
+        let Some(id) = id else {
+            return Ok(None);
+        };
+        tx.execute(
+            "UPDATE experiments SET state = 'running', attempts = attempts + 1, started_ms = ?2 WHERE id = ?1",
+            params![id, now_ms],
+        )?;
+        tx.commit()?;
+        drop(conn);
+        self.get(&id)
+    }
+
+    /// The earliest start among queued experiments of `target` that are waiting for it.
+    pub fn next_start_ms(&self, target: &str) -> Result<Option<i64>, StoreError> {
+        let conn = self.conn();
+        Ok(conn.query_row(
+            "SELECT MIN(not_before_ms) FROM experiments WHERE state = 'queued' AND target = ?1",
+            [target],
+            |r| r.get(0),
+        )?)
+    }
+
+    pub fn set_progress(&self, id: &str, percent: f64) -> Result<(), StoreError> {
+        self.conn().execute(
+            "UPDATE experiments SET progress = ?2 WHERE id = ?1 AND state = 'running'",
+            params![id, percent],
+        )?;
+        Ok(())
+    }
+
+    /// Records a finished run and the experiment's progress, in one transaction.
+    pub fn add_run(&self, id: &str, run: &RunRow, percent: f64) -> Result<(), StoreError> {
+        let mut conn = self.conn();
+        let tx = conn.transaction()?;
+        let warnings =
+            serde_json::to_string(&run.warnings).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+        tx.execute(
+            "INSERT OR REPLACE INTO runs (experiment_id, idx, controller, repetition, metrics, warnings, series_file)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+            params![
+                id,
+                run.index,
+                run.controller,
+                run.repetition,
+                run.metrics_json,
+                warnings,
+                run.series_file
+            ],
+        )?;
+        tx.execute(
+            "UPDATE experiments SET runs_done = (SELECT COUNT(*) FROM runs WHERE experiment_id = ?1), progress = ?2
+             WHERE id = ?1",
+            params![id, percent],
+        )?;
+        tx.commit()?;
+        Ok(())
+    }
+
+    pub fn runs(&self, id: &str) -> Result<Vec<RunRow>, StoreError> {
+        let conn = self.conn();
+        let mut st = conn.prepare(
+            "SELECT idx, controller, repetition, metrics, warnings, series_file FROM runs
+             WHERE experiment_id = ?1 ORDER BY idx",
+        )?;
+        let rows = st.query_map([id], |r| {
+            Ok((
+                r.get::<_, u32>(0)?,
+                r.get::<_, u32>(1)?,
+                r.get::<_, u32>(2)?,
+                r.get::<_, String>(3)?,
+                r.get::<_, String>(4)?,
+                r.get::<_, String>(5)?,
+            ))
+        })?;
+        rows.map(|r| {
+            let (index, controller, repetition, metrics_json, warnings, series_file) = r?;
+            let warnings = serde_json::from_str(&warnings)
+                .map_err(|e| StoreError::Corrupt(format!("{id} run {index}: warnings: {e}")))?;
+            Ok(RunRow {
+                index,
+                controller,
+                repetition,
+                metrics_json,
+                warnings,
+                series_file,
+            })
+        })
+        .collect()
+    }
+
+    /// Ends a running experiment.
+    pub fn finish(&self, id: &str, state: State, reason: &str) -> Result<(), StoreError> {
+        let progress = if state == State::Succeeded {
+            "100.0"
+        } else {
+            "progress"
+        };
+        self.conn().execute(
+            &format!(
+                "UPDATE experiments SET state = ?2, reason = ?3, finished_ms = ?4, progress = {progress}
+                 WHERE id = ?1 AND state = 'running'"
+            ),
+            params![id, state.as_str(), reason, now_ms()],
+        )?;
+        Ok(())
+    }
+
+    /// Cancels: a queued experiment at once; a running one is flagged (its runner stops at the
+    /// next progress point and calls [`Store::finish`]). `None` if there is no such experiment.
+    pub fn cancel(&self, id: &str) -> Result<Option<Record>, StoreError> {
+        let mut conn = self.conn();
+        let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
+        tx.execute(
+            "UPDATE experiments SET state = 'cancelled', reason = 'cancelled by its owner', finished_ms = ?2
+             WHERE id = ?1 AND state = 'queued'",
+            params![id, now_ms()],
+        )?;
+        tx.execute(
+            "UPDATE experiments SET cancel_requested = 1 WHERE id = ?1 AND state = 'running'",
+            [id],
+        )?;
+        tx.commit()?;
+        drop(conn);
+        self.get(id)
+    }
+
+    /// Where a run's series file is (or goes).
+    pub fn series_path(&self, file: &str) -> PathBuf {
+        self.dir.join("series").join(file)
+    }
+}
+
+fn migrate(conn: &mut Connection) -> Result<(), StoreError> {
+    let version: i64 = conn.query_row("PRAGMA user_version", [], |r| r.get(0))?;
+    if version > MIGRATIONS.len() as i64 {
+        return Err(StoreError::TooNew {
+            found: version,
+            known: MIGRATIONS.len(),
+        });
+    }
+    for (k, script) in MIGRATIONS.iter().enumerate().skip(version as usize) {
+        let tx = conn.transaction()?;
+        tx.execute_batch(script)?;
+        tx.execute_batch(&format!("PRAGMA user_version = {}", k + 1))?;
+        tx.commit()?;
+    }
+    Ok(())
+}
+
+fn new_id() -> Result<String, StoreError> {
+    let mut b = [0u8; 8];
+    getrandom::fill(&mut b).map_err(|e| StoreError::Corrupt(format!("no randomness: {e}")))?;
+    Ok(format!(
+        "exp-{}",
+        b.iter().map(|x| format!("{x:02x}")).collect::<String>()
+    ))
+}
+
+/// Milliseconds since the Unix epoch.
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tmp(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("torqued-store-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    fn spec(name: &str, priority: i32, target: &str) -> pb::ExperimentSpec {
+        pb::ExperimentSpec {
+            name: name.into(),
+            target: target.into(),
+            priority,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn priority_first_then_submission_order_and_the_earliest_start_is_kept() {
+        let dir = tmp("order");
+        let (s, _) = Store::open(&dir).unwrap();
+        let a = s.submit("alice", &spec("a", 0, "sim"), 1).unwrap();
+        let b = s.submit("alice", &spec("b", 5, "sim"), 1).unwrap();
+        let c = s.submit("bob", &spec("c", 5, "sim"), 1).unwrap();
+        let mut later = spec("d", 9, "sim");
+        later.not_before_unix_ms = now_ms() + 3_600_000;
+        s.submit("bob", &later, 1).unwrap();
+        let order: Vec<String> = (0..3)
+            .map(|_| s.claim("sim", now_ms()).unwrap().unwrap().id)
+            .collect();
+        assert_eq!(order, [b.id, c.id, a.id]);
+        assert!(s.claim("sim", now_ms()).unwrap().is_none(), "d waits");
+        assert_eq!(
+            s.next_start_ms("sim").unwrap(),
+            Some(later.not_before_unix_ms)
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn reopening_recovers_what_was_running() {
+        let dir = tmp("recover");
+        let (s, _) = Store::open(&dir).unwrap();
+        let sim = s.submit("alice", &spec("sim run", 0, "sim"), 2).unwrap();
+        let arm = s.submit("alice", &spec("arm run", 0, "arm-1"), 1).unwrap();
+        let gone = s.submit("alice", &spec("cancelled", 0, "sim"), 1).unwrap();
+        let waiting = s.submit("alice", &spec("waiting", -1, "sim"), 1).unwrap();
+        assert_eq!(s.claim("sim", now_ms()).unwrap().unwrap().id, sim.id);
+        assert_eq!(s.claim("arm-1", now_ms()).unwrap().unwrap().id, arm.id);
+        assert_eq!(s.claim("sim", now_ms()).unwrap().unwrap().id, gone.id);
+        s.cancel(&gone.id).unwrap();
+        let run = RunRow {
+            index: 0,
+            controller: 0,
+            repetition: 0,
+            metrics_json: "{}".into(),
+            warnings: vec!["w".into()],
+            series_file: "x.tqs".into(),
+        };
+        s.add_run(&sim.id, &run, 50.0).unwrap();
+        drop(s);
+        let (s, rec) = Store::open(&dir).unwrap();
+        assert_eq!(rec.requeued, std::slice::from_ref(&sim.id));
+        assert_eq!(rec.interrupted, std::slice::from_ref(&arm.id));
+        assert_eq!(rec.cancelled, std::slice::from_ref(&gone.id));
+        let again = s.get(&sim.id).unwrap().unwrap();
+        assert_eq!((again.state, again.runs_done), (State::Queued, 1));
+        assert_eq!(s.runs(&sim.id).unwrap(), [run]);
+        let failed = s.get(&arm.id).unwrap().unwrap();
+        assert_eq!(
+            (failed.state, failed.reason.as_str()),
+            (State::Failed, INTERRUPTED)
+        );
+        assert_eq!(s.get(&waiting.id).unwrap().unwrap().state, State::Queued);
+        // The re-queued one runs again, and counts the attempt.
+        let next = s.claim("sim", now_ms()).unwrap().unwrap();
+        assert_eq!((next.id, next.attempts), (sim.id, 2));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn list_filters_and_pages_newest_first() {
+        let dir = tmp("list");
+        let (s, _) = Store::open(&dir).unwrap();
+        let ids: Vec<String> = (0..5)
+            .map(|k| {
+                let owner = if k % 2 == 0 { "alice" } else { "bob" };
+                s.submit(owner, &spec(&format!("e{k}"), 0, "sim"), 1)
+                    .unwrap()
+                    .id
+            })
+            .collect();
+        let page = |before, owner: Option<&str>| {
+            s.list(&ListFilter {
+                owner: owner.map(str::to_string),
+                before_seq: before,
+                limit: 2,
+                ..Default::default()
+            })
+            .unwrap()
+        };
+        let first = page(None, None);
+        assert_eq!(
+            first.iter().map(|r| &r.id).collect::<Vec<_>>(),
+            [&ids[4], &ids[3]]
+        );
+        let second = page(Some(first[1].seq), None);
+        assert_eq!(
+            second.iter().map(|r| &r.id).collect::<Vec<_>>(),
+            [&ids[2], &ids[1]]
+        );
+        let alice = page(None, Some("alice"));
+        assert!(alice.iter().all(|r| r.owner == "alice"));
+        s.cancel(&ids[0]).unwrap();
+        let cancelled = s
+            .list(&ListFilter {
+                state: Some(State::Cancelled),
+                limit: 10,
+                ..Default::default()
+            })
+            .unwrap();
+        assert_eq!(cancelled.len(), 1);
+        assert_eq!(cancelled[0].id, ids[0]);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
