@@ -16,7 +16,13 @@ use torqued::proto::v1 as pb;
 /// Starts `torqued serve` on an ephemeral port with this data directory; its address.
 fn serve(dir: &Path, log: &Path) -> (Child, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_torqued"))
-        .args(["serve", "--listen", "127.0.0.1:0", "--experiment-workers", "1"])
+        .args([
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--experiment-workers",
+            "1",
+        ])
         .arg("--data-dir")
         .arg(dir)
         .stdout(Stdio::piped())
@@ -45,14 +51,21 @@ async fn get(c: &mut ExperimentClient, id: &str) -> pb::Experiment {
 }
 
 /// Polls until `done` holds (at most a minute).
-async fn until(c: &mut ExperimentClient, id: &str, done: impl Fn(&pb::Experiment) -> bool) -> pb::Experiment {
+async fn until(
+    c: &mut ExperimentClient,
+    id: &str,
+    done: impl Fn(&pb::Experiment) -> bool,
+) -> pb::Experiment {
     let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
     loop {
         let e = get(c, id).await;
         if done(&e) {
             return e;
         }
-        assert!(tokio::time::Instant::now() < deadline, "gave up waiting: {e:?}");
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "gave up waiting: {e:?}"
+        );
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
 }
@@ -67,7 +80,9 @@ async fn a_sigkilled_server_loses_nothing_it_accepted() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let (mut first, url) = serve(&dir.join("data"), &dir.join("serve1.log"));
-    let mut c = client::experiments(&ClientConfig::plaintext(url)).await.unwrap();
+    let mut c = client::experiments(&ClientConfig::plaintext(url))
+        .await
+        .unwrap();
     let submit = |spec| {
         let mut c = c.clone();
         async move {
@@ -102,12 +117,16 @@ async fn a_sigkilled_server_loses_nothing_it_accepted() {
         let mut spec = short("on the arm");
         spec.target = "arm-1".into();
         let rec = store.submit("anonymous", &spec, 1).unwrap();
-        store.claim("arm-1", torqued::experiment::store::now_ms()).unwrap();
+        store
+            .claim("arm-1", torqued::experiment::store::now_ms())
+            .unwrap();
         rec.id
     };
 
     let (mut second, url) = serve(&dir.join("data"), &dir.join("serve2.log"));
-    let mut c = client::experiments(&ClientConfig::plaintext(url)).await.unwrap();
+    let mut c = client::experiments(&ClientConfig::plaintext(url))
+        .await
+        .unwrap();
     let arm = get(&mut c, &arm).await;
     assert!(is(&arm, pb::ExperimentState::Failed), "{arm:?}");
     assert_eq!(arm.reason, INTERRUPTED);
@@ -118,13 +137,22 @@ async fn a_sigkilled_server_loses_nothing_it_accepted() {
         .join("data")
         .join("series")
         .join(format!("{}-0.tqs", long.id));
-    let written = std::fs::metadata(&first_series).unwrap().modified().unwrap();
-    assert!(written < killed_at, "run 0 was simulated again after the restart");
+    let written = std::fs::metadata(&first_series)
+        .unwrap()
+        .modified()
+        .unwrap();
+    assert!(
+        written < killed_at,
+        "run 0 was simulated again after the restart"
+    );
     for id in [&b.id, &c2.id] {
         let e = until(&mut c, id, |e| is(e, pb::ExperimentState::Succeeded)).await;
         assert_eq!(e.attempts, 1, "{e:?}");
     }
-    assert!(is(&get(&mut c, &later.id).await, pb::ExperimentState::Queued));
+    assert!(is(
+        &get(&mut c, &later.id).await,
+        pb::ExperimentState::Queued
+    ));
     let all = c
         .list(pb::ListExperimentsRequest::default())
         .await
@@ -134,7 +162,10 @@ async fn a_sigkilled_server_loses_nothing_it_accepted() {
     assert_eq!(all.len(), 5, "{all:?}");
     let log = std::fs::read_to_string(dir.join("serve2.log")).unwrap();
     assert!(log.contains("experiment store open"), "{log}");
-    assert!(log.contains(&long.id), "the restart names what it re-queued: {log}");
+    assert!(
+        log.contains(&long.id),
+        "the restart names what it re-queued: {log}"
+    );
     second.kill().unwrap();
     second.wait().unwrap();
     std::fs::remove_dir_all(&dir).unwrap();

@@ -134,10 +134,7 @@ async fn an_experiment_runs_and_its_results_are_the_simulators_own() {
     }
     // Tables 7–9 laid out: joints × controllers, the mean of one repetition = the run's figure.
     assert_eq!(r.tables.len(), 3);
-    assert_eq!(
-        r.tables[1].columns,
-        ["DFONTSM-STA", "FONTSM-STA", "FONTSM"]
-    );
+    assert_eq!(r.tables[1].columns, ["DFONTSM-STA", "FONTSM-STA", "FONTSM"]);
     assert_eq!(r.tables[1].rows[2].name, "Joint 3");
     assert_eq!(
         r.tables[1].rows[2].cells[0],
@@ -168,7 +165,10 @@ async fn an_experiment_runs_and_its_results_are_the_simulators_own() {
     for k in [0, 100, want.t_s.len() - 1] {
         for j in 0..4 {
             let tol = 1e-6 * want.tau_nm[k][j].abs().max(1.0);
-            assert!((rec.tau_nm[k][j] - want.tau_nm[k][j]).abs() <= tol, "k {k} j {j}");
+            assert!(
+                (rec.tau_nm[k][j] - want.tau_nm[k][j]).abs() <= tol,
+                "k {k} j {j}"
+            );
         }
     }
     let missing = c
@@ -273,7 +273,10 @@ async fn a_caller_sees_and_cancels_only_its_own_experiments_unless_admin() {
         .into_inner();
     assert_eq!(all.experiments.len(), 1);
     // Waiting for its start time, it is still queued; the admin may cancel it.
-    assert_eq!(state(&get(&mut a, &e.id).await), pb::ExperimentState::Queued);
+    assert_eq!(
+        state(&get(&mut a, &e.id).await),
+        pb::ExperimentState::Queued
+    );
     let c = admin
         .cancel(pb::CancelExperimentRequest {
             experiment_id: e.id.clone(),
@@ -301,7 +304,10 @@ async fn the_queue_runs_by_priority_then_submission_and_cancels_a_running_experi
     let blocker = submit(&mut c, paper_comparison("paper-sim", 30.0)).await;
     let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
     while state(&get(&mut c, &blocker.id).await) != pb::ExperimentState::Running {
-        assert!(tokio::time::Instant::now() < deadline, "the blocker never started");
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "the blocker never started"
+        );
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
     let with = |priority: i32| {
@@ -323,7 +329,11 @@ async fn the_queue_runs_by_priority_then_submission_and_cancels_a_running_experi
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(state(&cancelled), pb::ExperimentState::Running, "stops at its next progress point");
+    assert_eq!(
+        state(&cancelled),
+        pb::ExperimentState::Running,
+        "stops at its next progress point"
+    );
     let end = watch(&mut c, &blocker.id).await;
     let end = end.last().unwrap();
     assert_eq!(state(end), pb::ExperimentState::Cancelled, "{end:?}");
@@ -341,7 +351,10 @@ async fn the_queue_runs_by_priority_then_submission_and_cancels_a_running_experi
         assert_eq!(e.attempts, 1);
     }
     assert!(order[0].started_unix_ms <= order[1].started_unix_ms);
-    assert!(order[1].finished_unix_ms <= order[2].started_unix_ms, "{order:?}");
+    assert!(
+        order[1].finished_unix_ms <= order[2].started_unix_ms,
+        "{order:?}"
+    );
     assert!(order[0].started_unix_ms >= end.finished_unix_ms);
     // The one waiting for its start time has not run, whatever its priority.
     assert_eq!(

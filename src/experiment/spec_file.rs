@@ -543,6 +543,18 @@ gains = "paper-sim"
     }
 
     #[test]
+    fn the_example_spec_files_are_valid() {
+        for name in ["experiment-paper.toml", "experiment-custom.toml"] {
+            let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("examples")
+                .join(name);
+            let spec = load(&path).unwrap_or_else(|e| panic!("{e}"));
+            let p = plan::plan(&spec).unwrap();
+            assert!(!p.runs.is_empty(), "{name}");
+        }
+    }
+
+    #[test]
     fn explicit_gains_and_start_times_parse() {
         let text = PAPER.replace(
             "kind = \"fontsm-sta\"\ngains = \"paper-sim\"",

@@ -1,0 +1,209 @@
+//! `torqued experiment …` and `torqued demo` as a user runs them: processes, a real server on
+//! 127.0.0.1 with a temporary data directory.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+
+mod common;
+
+struct Server {
+    child: Child,
+    url: String,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn serve(data: &Path) -> Server {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_torqued"))
+        .args(["serve", "--listen", "127.0.0.1:0", "--log", "warn"])
+        .arg("--data-dir")
+        .arg(data)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line.trim().rsplit(' ').next().unwrap().to_string();
+    Server {
+        child,
+        url: format!("http://{addr}"),
+    }
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("torqued-cli-exp-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn experiment(server: &Server, args: &[&str]) -> Output {
+    let mut all = vec!["experiment", "--server", &server.url];
+    all.extend_from_slice(args);
+    common::torqued(&all)
+}
+
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+#[test]
+fn submit_watch_results_and_report_from_a_spec_file() {
+    let dir = tmp("flow");
+    let server = serve(&dir.join("data"));
+    let example = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/examples/experiment-paper.toml"
+    ))
+    .unwrap();
+    let short = example.replace("duration_s = 10.0", "duration_s = 0.5");
+    assert_ne!(short, example);
+    let spec = dir.join("spec.toml");
+    std::fs::write(&spec, short).unwrap();
+    let out = experiment(&server, &["submit", spec.to_str().unwrap(), "--watch"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let id = text(&out.stdout).trim().to_string();
+    assert!(id.starts_with("exp-"), "{id}");
+    // Not a terminal: one line per state and per 10 %.
+    let progress = text(&out.stderr);
+    assert!(
+        progress.contains(&format!("{id} succeeded 100 % (3 of 3 runs done)")),
+        "{progress}"
+    );
+
+    let out = experiment(&server, &["results", &id]);
+    let table = text(&out.stdout);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert!(table.contains("Convergence time (s)"), "{table}");
+    assert!(table.contains("DFONTSM-STA"), "{table}");
+    assert!(table.contains("distance"), "{table}");
+
+    let out = experiment(&server, &["results", &id, "--format", "json"]);
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(json["state"], "succeeded");
+    assert_eq!(json["runs"].as_array().unwrap().len(), 3);
+    assert_eq!(json["runs"][2]["controller"], "FONTSM");
+
+    let out = experiment(&server, &["results", &id, "--format", "csv"]);
+    let csv = text(&out.stdout);
+    let mut lines = csv.lines();
+    assert_eq!(
+        lines.next(),
+        Some("run,controller,repetition,metric,index,value")
+    );
+    // 3 runs × (6 per-joint metrics × 4 joints + 4 terminal values).
+    assert_eq!(lines.count(), 3 * (6 * 4 + 4));
+
+    let report = dir.join("report");
+    let out = experiment(&server, &["report", &id, "--out", report.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    for f in [
+        "report.md",
+        "results.json",
+        "run-0.csv",
+        "joint_tracking.png",
+        "torques.png",
+    ] {
+        let len = std::fs::metadata(report.join(f))
+            .map(|m| m.len())
+            .unwrap_or(0);
+        assert!(len > 100, "{f}: {len} bytes");
+    }
+    let md = std::fs::read_to_string(report.join("report.md")).unwrap();
+    assert!(md.contains("| Joint 1 |"), "{md}");
+    assert!(
+        md.contains("![joint_tracking.png](joint_tracking.png)"),
+        "{md}"
+    );
+
+    let out = experiment(&server, &["list"]);
+    assert!(text(&out.stdout).contains(&id));
+    let out = experiment(&server, &["show", &id]);
+    assert!(
+        text(&out.stdout).contains("state:      succeeded"),
+        "{}",
+        text(&out.stdout)
+    );
+    let out = experiment(&server, &["cancel", &id]);
+    assert!(!out.status.success());
+    assert!(
+        text(&out.stderr).contains("is already succeeded"),
+        "{}",
+        text(&out.stderr)
+    );
+    drop(server);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_bad_spec_file_names_its_line_and_is_not_submitted() {
+    let dir = tmp("bad");
+    let server = serve(&dir.join("data"));
+    let spec = dir.join("bad.toml");
+    std::fs::write(
+        &spec,
+        "name = \"x\"\ntarget = \"sim\"\ncase = \"paper-benchmark\"\n\n[[controllers]]\nkind = \"fontsm\"\ngains = \"quick\"\n",
+    )
+    .unwrap();
+    let out = experiment(&server, &["submit", spec.to_str().unwrap()]);
+    assert!(!out.status.success());
+    let err = text(&out.stderr);
+    assert!(
+        err.contains(&format!(
+            "{}:5: controllers[0].preset: unknown preset 'quick'",
+            spec.display()
+        )),
+        "{err}"
+    );
+    let out = experiment(&server, &["list"]);
+    assert_eq!(
+        text(&out.stdout).lines().count(),
+        1,
+        "only the header: {}",
+        text(&out.stdout)
+    );
+    drop(server);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn the_demo_prints_the_three_tables_and_writes_the_report() {
+    let dir = tmp("demo");
+    let out_dir = dir.join("report");
+    let out = common::torqued(&[
+        "demo",
+        "--duration-s",
+        "0.5",
+        "--out",
+        out_dir.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let stdout = text(&out.stdout);
+    assert!(
+        stdout.starts_with("torqued demo: server on 127.0.0.1:"),
+        "{stdout}"
+    );
+    for t in [
+        "Convergence time (s)",
+        "Chattering index",
+        "Terminal RMSE (mm)",
+    ] {
+        assert!(stdout.contains(t), "{t}: {stdout}");
+    }
+    assert!(
+        stdout.contains("paper-experiment gains, hall sensors"),
+        "{stdout}"
+    );
+    assert!(out_dir.join("report.md").exists());
+    assert!(out_dir.join("terminal_path.png").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
