@@ -61,6 +61,12 @@ def token_server(torqued_bin, tmp_path):
     yield from _serve(torqued_bin, "--config", str(config))
 
 
+@pytest.fixture()
+def experiment_server(torqued_bin, tmp_path):
+    """The address of a fresh server with an experiment store in a temporary directory."""
+    yield from _serve(torqued_bin, "--data-dir", str(tmp_path / "data"), "--experiment-workers", "1")
+
+
 @pytest.fixture(scope="session")
 def rust_golden(tmp_path_factory) -> dict:
     """Torques computed by the Rust library for a fixed sample sequence."""

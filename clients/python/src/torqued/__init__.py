@@ -7,6 +7,13 @@
             torque = stream.step(seq=0, t_s=0.0, q_rad=[0.0] * 4, qd_rad_s=[0.0] * 4)
             print(torque.tau_nm)
 
+Experiments (a server started with ``--data-dir``)::
+
+    e = client.submit_experiment(torqued.experiment_spec("compare", duration_s=2.0))
+    client.wait_experiment(e.id, progress=lambda x: print(f"{x.progress_percent:.0f} %"))
+    for table in client.experiment_results(e.id).tables:
+        print(table.title, [(r.name, list(r.cells)) for r in table.rows])
+
 The generated messages and stubs are in ``torqued.v1.control_pb2`` and
 ``torqued.v1.control_pb2_grpc`` for anything the helper does not cover.
 """
@@ -18,6 +25,7 @@ from .client import (
     SessionInfo,
     Torque,
     TorquedError,
+    experiment_spec,
     minimum_jerk,
     sinusoid,
     waypoints,
@@ -30,6 +38,7 @@ __all__ = [
     "SessionInfo",
     "Torque",
     "TorquedError",
+    "experiment_spec",
     "minimum_jerk",
     "sinusoid",
     "waypoints",

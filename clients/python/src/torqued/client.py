@@ -10,6 +10,8 @@ import grpc
 
 from torqued.v1 import control_pb2 as pb
 from torqued.v1 import control_pb2_grpc as pb_grpc
+from torqued.v1 import experiment_pb2 as xpb
+from torqued.v1 import experiment_pb2_grpc as xpb_grpc
 
 _KINDS = {
     "fontsm": pb.CONTROLLER_KIND_FONTSM,
@@ -17,6 +19,30 @@ _KINDS = {
     "dfontsm_sta": pb.CONTROLLER_KIND_DFONTSM_STA,
 }
 _VELOCITY = {"client": pb.VELOCITY_SOURCE_CLIENT, "estimated": pb.VELOCITY_SOURCE_ESTIMATED}
+_SENSORS = {"ideal": xpb.SENSOR_KIND_IDEAL, "hall": xpb.SENSOR_KIND_HALL}
+_FINAL = {xpb.EXPERIMENT_STATE_SUCCEEDED, xpb.EXPERIMENT_STATE_FAILED, xpb.EXPERIMENT_STATE_CANCELLED}
+
+
+def experiment_spec(name: str, *, controllers: Sequence[str] = ("dfontsm_sta", "fontsm_sta", "fontsm"),
+                    gains: str = "paper-sim", case: str = "paper-benchmark", duration_s: float = 0.0,
+                    sensor: str = "ideal", repetitions: int = 1, priority: int = 0,
+                    model: str = "paper-arm", not_before_unix_ms: int = 0) -> xpb.ExperimentSpec:
+    """A spec for the simulated arm: each controller with the gain preset ``gains``
+    (paper-sim or paper-experiment) on a preset ``case``. For anything else (explicit gains,
+    custom trajectories, mismatch, disturbances) build ``torqued.v1.experiment_pb2.ExperimentSpec``
+    yourself."""
+    for c in controllers:
+        if c not in _KINDS:
+            raise ValueError(f"controller must be one of {sorted(_KINDS)}, got {c!r}")
+    if sensor not in _SENSORS:
+        raise ValueError(f"sensor must be one of {sorted(_SENSORS)}, got {sensor!r}")
+    return xpb.ExperimentSpec(
+        name=name, target="sim", model=pb.ArmModelSpec(preset=model),
+        controllers=[pb.ControllerSpec(kind=_KINDS[c], preset=gains) for c in controllers],
+        case=xpb.CaseSpec(preset=case), duration_s=duration_s,
+        sim=xpb.SimSpec(sensor=_SENSORS[sensor]), repetitions=repetitions, priority=priority,
+        not_before_unix_ms=not_before_unix_ms,
+    )
 
 
 class TorquedError(Exception):
@@ -172,6 +198,7 @@ class Client:
             options = [("grpc.ssl_target_name_override", server_name)] if server_name else []
             self._channel = grpc.secure_channel(address, creds, options=options)
         self._stub = pb_grpc.ControlServiceStub(self._channel)
+        self._experiments = xpb_grpc.ExperimentServiceStub(self._channel)
         self._timeout_s = timeout_s
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
 
@@ -216,6 +243,68 @@ class Client:
     def control(self, session_id: str) -> ControlStream:
         """Attaches a Control stream to a session."""
         return ControlStream(self._stub, session_id, self._timeout_s, self._metadata)
+
+    # -- Experiments (torqued serve --data-dir DIR) -----------------------------------------
+    def submit_experiment(self, spec: xpb.ExperimentSpec) -> xpb.Experiment:
+        """Queues an experiment (see ``experiment_spec``); a bad spec raises TorquedError
+        naming the field, e.g. ``INVALID_ARGUMENT: spec.controllers[1].preset: ...``."""
+        return self._call(self._experiments.Submit, xpb.SubmitExperimentRequest(spec=spec))
+
+    def get_experiment(self, experiment_id: str) -> xpb.Experiment:
+        return self._call(self._experiments.Get, xpb.GetExperimentRequest(experiment_id=experiment_id))
+
+    def list_experiments(self, state: Optional[str] = None, page_size: int = 50) -> list:
+        """The caller's experiments, newest first (all pages). ``state``: queued, running,
+        succeeded, failed or cancelled."""
+        st = xpb.ExperimentState.Value(f"EXPERIMENT_STATE_{state.upper()}") if state else 0
+        out, token = [], ""
+        while True:
+            page = self._call(self._experiments.List, xpb.ListExperimentsRequest(
+                state=st, page_size=page_size, page_token=token))
+            out.extend(page.experiments)
+            token = page.next_page_token
+            if not token:
+                return out
+
+    def cancel_experiment(self, experiment_id: str) -> xpb.Experiment:
+        return self._call(self._experiments.Cancel, xpb.CancelExperimentRequest(experiment_id=experiment_id))
+
+    def watch_experiment(self, experiment_id: str) -> Iterator[xpb.Experiment]:
+        """The experiment now, then on every change, until it is finished."""
+        try:
+            for e in self._experiments.Watch(xpb.WatchExperimentRequest(experiment_id=experiment_id),
+                                             metadata=self._metadata):
+                yield e
+                if e.state in _FINAL:
+                    return
+        except grpc.RpcError as e:
+            raise TorquedError(f"{e.code().name}: {e.details()}") from e
+
+    def wait_experiment(self, experiment_id: str, progress=None) -> xpb.Experiment:
+        """Follows the experiment to its end; ``progress(experiment)`` is called on each change.
+        Raises TorquedError unless it succeeded."""
+        last = None
+        for last in self.watch_experiment(experiment_id):
+            if progress is not None:
+                progress(last)
+        if last is None or last.state != xpb.EXPERIMENT_STATE_SUCCEEDED:
+            state = xpb.ExperimentState.Name(last.state) if last is not None else "no answer"
+            raise TorquedError(f"{experiment_id}: {state} {last.reason if last is not None else ''}")
+        return last
+
+    def experiment_results(self, experiment_id: str) -> xpb.ExperimentResults:
+        """Per run its metrics, and the paper's tables (``results.tables``)."""
+        return self._call(self._experiments.Results, xpb.ResultsRequest(experiment_id=experiment_id))
+
+    def experiment_series(self, experiment_id: str, run_index: int) -> str:
+        """One run's time series as CSV text (header line first)."""
+        try:
+            chunks = self._experiments.Series(
+                xpb.SeriesRequest(experiment_id=experiment_id, run_index=run_index),
+                timeout=self._timeout_s * 6, metadata=self._metadata)
+            return b"".join(c.data for c in chunks).decode()
+        except grpc.RpcError as e:
+            raise TorquedError(f"{e.code().name}: {e.details()}") from e
 
     def close(self) -> None:
         self._channel.close()

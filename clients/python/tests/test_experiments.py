@@ -1,0 +1,42 @@
+"""Experiments from Python against a real `torqued serve --data-dir`: submit, watch, results,
+series, cancel and a field error."""
+
+import csv
+import io
+
+import pytest
+
+import torqued
+from torqued.v1 import experiment_pb2 as xpb
+
+
+def test_an_experiment_runs_and_returns_the_papers_tables(experiment_server):
+    with torqued.Client(experiment_server) as c:
+        e = c.submit_experiment(torqued.experiment_spec("from python", duration_s=0.5))
+        assert e.state == xpb.EXPERIMENT_STATE_QUEUED and e.runs_total == 3
+        seen = []
+        done = c.wait_experiment(e.id, progress=seen.append)
+        assert done.runs_done == 3 and done.progress_percent == 100.0
+        assert [x.progress_percent for x in seen] == sorted(x.progress_percent for x in seen)
+        r = c.experiment_results(e.id)
+        assert [t.title for t in r.tables] == [
+            "Convergence time (s)", "Chattering index |tau|max (N·m)", "Terminal RMSE (mm)"]
+        assert list(r.tables[0].columns) == ["DFONTSM-STA", "FONTSM-STA", "FONTSM"]
+        chattering = r.runs[0].metrics.chattering_nm
+        assert r.tables[1].rows[0].cells[0] == f"{chattering[0]:.4f}"
+        rows = list(csv.DictReader(io.StringIO(c.experiment_series(e.id, 0))))
+        assert len(rows) == 501  # 0.5 s at 1 ms, both ends
+        assert float(rows[-1]["t_s"]) == pytest.approx(0.5)
+        assert [x.id for x in c.list_experiments("succeeded")] == [e.id]
+
+
+def test_a_bad_spec_names_the_field_and_a_queued_experiment_can_be_cancelled(experiment_server):
+    with torqued.Client(experiment_server) as c:
+        bad = torqued.experiment_spec("bad", gains="fastest")
+        with pytest.raises(torqued.TorquedError, match=r"INVALID_ARGUMENT: spec.controllers\[0\].preset"):
+            c.submit_experiment(bad)
+        later = torqued.experiment_spec("later", not_before_unix_ms=2**41)
+        e = c.submit_experiment(later)
+        assert c.cancel_experiment(e.id).state == xpb.EXPERIMENT_STATE_CANCELLED
+        with pytest.raises(torqued.TorquedError, match="CANCELLED"):
+            c.wait_experiment(e.id)
