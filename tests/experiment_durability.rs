@@ -10,7 +10,7 @@ use std::time::{Duration, SystemTime};
 
 use torqued::client::{self, ClientConfig, ExperimentClient};
 use torqued::experiment::plan::paper_comparison;
-use torqued::experiment::store::{Store, INTERRUPTED};
+use torqued::experiment::store::{SqliteStore, Store, INTERRUPTED};
 use torqued::proto::v1 as pb;
 
 /// Starts `torqued serve` on an ephemeral port with this data directory; its address.
@@ -113,7 +113,7 @@ async fn a_sigkilled_server_loses_nothing_it_accepted() {
 
     // Runs on a real arm are not built yet; put one in flight as the server would have.
     let arm = {
-        let (store, _) = Store::open(&dir.join("data")).unwrap();
+        let (store, _) = SqliteStore::open(&dir.join("data")).unwrap();
         let mut spec = short("on the arm");
         spec.target = "arm-1".into();
         let rec = store.submit("anonymous", &spec, 1).unwrap();

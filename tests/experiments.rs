@@ -2,7 +2,7 @@
 //! SQLite store: results against the simulator run directly, validation, ownership, the queue's
 //! order, earliest start and cancellation.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use tonic::Code;
@@ -10,7 +10,7 @@ use torqued::client::{self, ClientConfig, ExperimentClient};
 use torqued::experiment::plan::paper_comparison;
 use torqued::proto::v1 as pb;
 use torqued::reproduce::{self, ReproduceConfig};
-use torqued::service::experiments::ExperimentOptions;
+use torqued::service::experiments::{ExperimentOptions, Storage};
 use torqued::service::{self, auth::Tokens, ServeOptions};
 use torqued::sim::SensorModel;
 use torqued::trajectory::Case;
@@ -25,12 +25,14 @@ fn data_dir(name: &str) -> PathBuf {
     d
 }
 
-async fn serve(dir: &PathBuf, tokens: Option<Tokens>, workers: usize) -> std::net::SocketAddr {
+async fn serve(dir: &Path, tokens: Option<Tokens>, workers: usize) -> std::net::SocketAddr {
     let (listener, addr) = service::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
     let options = ServeOptions {
         tokens,
         experiments: Some(ExperimentOptions {
-            data_dir: dir.clone(),
+            storage: Storage::Sqlite {
+                data_dir: dir.to_path_buf(),
+            },
             workers,
             admins: vec!["admin".into()],
         }),

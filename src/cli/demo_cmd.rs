@@ -11,7 +11,7 @@ use anyhow::{Context, Result};
 use torqued::client::{self, ClientConfig};
 use torqued::experiment::plan::paper_comparison;
 use torqued::experiment::scheduler::default_workers;
-use torqued::service::experiments::ExperimentOptions;
+use torqued::service::experiments::{ExperimentOptions, Storage};
 use torqued::service::{self, ServeOptions};
 
 use super::experiment_cmd;
@@ -54,7 +54,9 @@ async fn demo(a: &DemoArgs, data_dir: &std::path::Path) -> Result<()> {
         .context("binding 127.0.0.1:0")?;
     let options = ServeOptions {
         experiments: Some(ExperimentOptions {
-            data_dir: data_dir.to_path_buf(),
+            storage: Storage::Sqlite {
+                data_dir: data_dir.to_path_buf(),
+            },
             workers: default_workers(),
             admins: Vec::new(),
         }),

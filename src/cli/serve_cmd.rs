@@ -49,6 +49,10 @@ pub struct ServeArgs {
     /// Where experiments are stored (SQLite + series files); without it, experiments are off.
     #[arg(long, env = "TORQUED_DATA_DIR")]
     data_dir: Option<PathBuf>,
+    /// Keep the experiment queue in PostgreSQL instead (postgres://USER@HOST:PORT/DB), shared by
+    /// every replica given the same URL.
+    #[arg(long, env = "TORQUED_DATABASE_URL", hide_env_values = true)]
+    database_url: Option<String>,
     /// Simulated experiments run at once [default: cores − 1, at least 1].
     #[arg(long, env = "TORQUED_EXPERIMENT_WORKERS")]
     experiment_workers: Option<usize>,
@@ -102,6 +106,7 @@ pub fn settings(args: &ServeArgs) -> Result<Settings> {
         log_format: args.log_format,
         log_filter: args.log.clone(),
         data_dir: args.data_dir.clone(),
+        database_url: args.database_url.clone(),
         experiment_workers: args.experiment_workers,
     };
     Ok(Settings::resolve(file.as_ref(), &over)?)

@@ -10,7 +10,6 @@ use crate::control::Controller;
 use crate::metrics::{self, MetricsConfig};
 
 use super::plan::Plan;
-use super::series;
 use super::store::{Record, RunRow, Store, StoreError};
 
 /// How a run of [`run`] ended.
@@ -19,8 +18,9 @@ pub enum Outcome {
     Succeeded,
     Cancelled,
     Failed(String),
-    /// The server is stopping: the experiment stays `running` in the store and is re-queued
-    /// when the store is next opened.
+    /// The server is stopping, or (PostgreSQL) another replica took the experiment over after
+    /// this one's lease ran out: the store is left as it is (re-queued when the SQLite store is
+    /// next opened, or when the lease expires).
     Interrupted,
 }
 
@@ -30,7 +30,7 @@ const PROGRESS_EVERY: Duration = Duration::from_millis(250);
 /// Runs `plan` for `rec`; `changed()` is called after every stored change (progress, a run
 /// done); `stopping` ends the work early without touching the store.
 pub fn run(
-    store: &Store,
+    store: &dyn Store,
     rec: &Record,
     plan: &Plan,
     stopping: &AtomicBool,
@@ -41,6 +41,7 @@ pub fn run(
     let metrics_cfg = MetricsConfig::paper(plan.model.dof());
     let mut last = Instant::now();
     let mut cancelled = false;
+    let mut lost = false;
     let mut store_error = None;
     for run in &plan.runs {
         if done.contains(&run.index) {
@@ -83,9 +84,16 @@ pub fn run(
                     return Go::Stop;
                 }
             }
-            if let Err(e) = store.set_progress(&rec.id, 100.0 * (finished + fraction) / total) {
-                store_error = Some(e);
-                return Go::Stop;
+            match store.set_progress(&rec.id, 100.0 * (finished + fraction) / total) {
+                Ok(true) => {}
+                Ok(false) => {
+                    lost = true;
+                    return Go::Stop;
+                }
+                Err(e) => {
+                    store_error = Some(e);
+                    return Go::Stop;
+                }
             }
             changed();
             Go::On
@@ -98,7 +106,12 @@ pub fn run(
         let recording = match recording {
             Ok(Some(r)) => r,
             Ok(None) if cancelled => return Ok(Outcome::Cancelled),
-            Ok(None) => return Ok(Outcome::Interrupted),
+            Ok(None) => {
+                if lost {
+                    tracing::warn!(id = %rec.id, "another server took this experiment over (lease expired)");
+                }
+                return Ok(Outcome::Interrupted);
+            }
             Err(e) => {
                 return Ok(Outcome::Failed(format!(
                     "run {} ({}): simulation failed: {e}",
@@ -108,10 +121,6 @@ pub fn run(
             }
         };
         let m = metrics::compute(&recording, &metrics_cfg);
-        let file = format!("{}-{}.tqs", rec.id, run.index);
-        if let Err(e) = series::write(&store.series_path(&file), &recording) {
-            return Ok(Outcome::Failed(format!("run {}: {e}", run.index)));
-        }
         let row = RunRow {
             index: run.index,
             controller: run.controller,
@@ -119,9 +128,8 @@ pub fn run(
             metrics_json: serde_json::to_string(&m)
                 .map_err(|e| StoreError::Corrupt(format!("metrics: {e}")))?,
             warnings: warnings.iter().map(ToString::to_string).collect(),
-            series_file: file,
         };
-        store.add_run(&rec.id, &row, 100.0 * (finished + 1.0) / total)?;
+        store.add_run(&rec.id, &row, &recording, 100.0 * (finished + 1.0) / total)?;
         changed();
     }
     Ok(Outcome::Succeeded)

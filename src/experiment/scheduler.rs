@@ -14,7 +14,7 @@ use super::store::{now_ms, State, Store};
 
 /// What the service and the workers share.
 pub struct Queue {
-    pub store: Arc<Store>,
+    pub store: Arc<dyn Store>,
     /// The id of every experiment that changed.
     pub changes: broadcast::Sender<String>,
     /// Woken on every submit (a worker may be waiting).
@@ -24,7 +24,7 @@ pub struct Queue {
 }
 
 impl Queue {
-    pub fn new(store: Arc<Store>) -> Arc<Self> {
+    pub fn new(store: Arc<dyn Store>) -> Arc<Self> {
         let (changes, _) = broadcast::channel(1024);
         Arc::new(Self {
             store,
@@ -75,7 +75,13 @@ async fn worker(queue: Arc<Queue>, w: usize, mut shutdown: tokio::sync::watch::R
                     let result = match plan::plan(&rec.spec) {
                         // Validated on submission; a newer server may be stricter.
                         Err(e) => Ok(Outcome::Failed(format!("the spec is no longer valid: {e}"))),
-                        Ok(p) => runner::run(&q.store, &rec, &p, &q.stopping, &|| q.announce(&rec.id)),
+                        Ok(p) => runner::run(
+                            q.store.as_ref(),
+                            &rec,
+                            &p,
+                            &q.stopping,
+                            &|| q.announce(&rec.id),
+                        ),
                     };
                     let end = match &result {
                         Ok(Outcome::Succeeded) => Some((State::Succeeded, String::new())),

@@ -76,6 +76,16 @@ pub fn write(path: &Path, rec: &Recording) -> Result<(), SeriesError> {
         path: path.display().to_string(),
         source,
     };
+    let buf = encode(rec);
+    let tmp = path.with_extension("tmp");
+    let mut f = std::fs::File::create(&tmp).map_err(io)?;
+    f.write_all(&buf).map_err(io)?;
+    f.sync_all().map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
+/// `rec` in the file layout above.
+pub fn encode(rec: &Recording) -> Vec<u8> {
     let rows = rec.t_s.len();
     let mut buf = Vec::with_capacity(20 + rows * columns(rec.dof) * 4);
     buf.extend_from_slice(MAGIC);
@@ -90,11 +100,7 @@ pub fn write(path: &Path, rec: &Recording) -> Result<(), SeriesError> {
             buf.extend_from_slice(&(*v as f32).to_le_bytes());
         }
     }
-    let tmp = path.with_extension("tmp");
-    let mut f = std::fs::File::create(&tmp).map_err(io)?;
-    f.write_all(&buf).map_err(io)?;
-    f.sync_all().map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
+    buf
 }
 
 /// Reads a series file back (gains-side fields the file does not hold — k*, clipping — are
@@ -108,8 +114,13 @@ pub fn read(path: &Path) -> Result<Recording, SeriesError> {
             path: p.clone(),
             source,
         })?;
+    decode(&bytes, &p)
+}
+
+/// Parses the file layout above; `what` names the bytes in errors.
+pub fn decode(bytes: &[u8], what: &str) -> Result<Recording, SeriesError> {
     let bad = |reason: &str| SeriesError::Format {
-        path: p.clone(),
+        path: what.to_string(),
         reason: reason.into(),
     };
     if bytes.len() < 20 || &bytes[..4] != MAGIC {

@@ -72,6 +72,8 @@ struct FileToken {
 #[serde(deny_unknown_fields, default)]
 struct FileExperiments {
     data_dir: Option<PathBuf>,
+    database_url: Option<Spanned<String>>,
+    lease_s: Option<Spanned<f64>>,
     workers: Option<Spanned<i64>>,
     admins: Vec<String>,
 }
@@ -168,6 +170,7 @@ pub struct Overrides {
     pub log_format: Option<LogFormat>,
     pub log_filter: Option<String>,
     pub data_dir: Option<PathBuf>,
+    pub database_url: Option<String>,
     pub experiment_workers: Option<usize>,
 }
 
@@ -338,8 +341,40 @@ impl Settings {
                     .map(|p| f.relative(p))
             })
         });
-        let experiments = data_dir.map(|data_dir| super::experiments::ExperimentOptions {
-            data_dir,
+        let database_url = over.database_url.clone().or_else(|| {
+            fe.and_then(|e| e.database_url.as_ref())
+                .map(|u| u.get_ref().clone())
+        });
+        let lease = seconds(
+            None,
+            "",
+            file.zip(fe.and_then(|e| e.lease_s.as_ref())),
+            "experiments.lease_s",
+            10.0,
+            3600.0,
+        )?;
+        use super::experiments::Storage;
+        let storage = match (data_dir, database_url) {
+            (Some(_), Some(_)) => {
+                return Err(invalid(
+                    "--database-url (TORQUED_DATABASE_URL) / experiments.database_url",
+                    "give a data directory (SQLite) or a database URL (PostgreSQL), not both",
+                ))
+            }
+            (Some(data_dir), None) => Some(Storage::Sqlite { data_dir }),
+            (None, Some(url)) => {
+                if !(url.starts_with("postgres://") || url.starts_with("postgresql://")) {
+                    return Err(invalid(
+                        "--database-url (TORQUED_DATABASE_URL) / experiments.database_url",
+                        format!("must start with postgres:// or postgresql://, got '{url}'"),
+                    ));
+                }
+                Some(Storage::Postgres { url, lease })
+            }
+            (None, None) => None,
+        };
+        let experiments = storage.map(|storage| super::experiments::ExperimentOptions {
+            storage,
             workers,
             admins: fe.map(|e| e.admins.clone()).unwrap_or_default(),
         });

@@ -6,12 +6,14 @@ use std::collections::HashSet;
 use std::path::PathBuf;
 use std::pin::Pin;
 use std::sync::Arc;
+use std::time::Duration;
 
 use futures_util::Stream;
 use tonic::{Request, Response, Status};
 
 use crate::experiment::scheduler::Queue;
 use crate::experiment::store::{ListFilter, Record, State, StoreError};
+use crate::experiment::store::{PgStore, SqliteStore, Store};
 use crate::experiment::{self, plan, series};
 use crate::proto::v1 as pb;
 use crate::proto::v1::experiment_service_server::{ExperimentService, ExperimentServiceServer};
@@ -19,15 +21,50 @@ use crate::proto::v1::experiment_service_server::{ExperimentService, ExperimentS
 use super::auth::{principal_of, Principal};
 use super::MAX_MESSAGE_BYTES;
 
+/// Where the experiment queue lives.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Storage {
+    /// SQLite and the series files in a directory (one server).
+    Sqlite { data_dir: PathBuf },
+    /// PostgreSQL (several replicas share the queue); `lease`: how long a replica's claim lasts
+    /// without progress before another may take the experiment over.
+    Postgres { url: String, lease: Duration },
+}
+
 /// How `torqued serve` runs experiments.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ExperimentOptions {
-    /// The SQLite database and the series files.
-    pub data_dir: PathBuf,
+    pub storage: Storage,
     /// Simulated experiments run at once.
     pub workers: usize,
     /// Principals that see and cancel every experiment.
     pub admins: Vec<String>,
+}
+
+/// Opens the store the options name (blocking), with what it recovered (SQLite) — a
+/// description for the log.
+pub fn open_store(o: &ExperimentOptions) -> Result<(Arc<dyn Store>, String), StoreError> {
+    match &o.storage {
+        Storage::Sqlite { data_dir } => {
+            let (store, r) = SqliteStore::open(data_dir)?;
+            let what = format!(
+                "SQLite in {}; recovered: requeued {:?}, interrupted {:?}, cancelled {:?}",
+                data_dir.display(),
+                r.requeued,
+                r.interrupted,
+                r.cancelled
+            );
+            Ok((Arc::new(store), what))
+        }
+        Storage::Postgres { url, lease } => {
+            let store = PgStore::connect(url, *lease)?;
+            let what = format!(
+                "PostgreSQL (replica {}, lease {lease:?}); experiments whose lease runs out are taken over",
+                store.replica()
+            );
+            Ok((Arc::new(store), what))
+        }
+    }
 }
 
 /// The service; `queue` is `None` when the server has no data directory.
@@ -38,6 +75,8 @@ pub struct Experiments {
 }
 
 const CHUNK_BYTES: usize = 64 * 1024;
+/// How often a Watch reads the experiment again without an announcement.
+const WATCH_POLL: Duration = Duration::from_secs(1);
 
 fn internal(e: StoreError) -> Status {
     tracing::error!(error = %e, "experiment store");
@@ -234,10 +273,14 @@ impl ExperimentService for Experiments {
                 return;
             }
             while !done {
-                match changes.recv().await {
-                    Ok(changed) if changed != id => continue,
-                    Ok(_) | Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {}
-                    Err(tokio::sync::broadcast::error::RecvError::Closed) => return,
+                // Changes made here are announced; those of another replica (PostgreSQL) are
+                // seen by reading again at least once a second.
+                let changed = tokio::time::timeout(WATCH_POLL, changes.recv()).await;
+                match changed {
+                    Ok(Ok(changed)) if changed != id => continue,
+                    Ok(Ok(_)) | Ok(Err(tokio::sync::broadcast::error::RecvError::Lagged(_))) => {}
+                    Ok(Err(tokio::sync::broadcast::error::RecvError::Closed)) => return,
+                    Err(_elapsed) => {}
                 }
                 let store = q.store.clone();
                 let key = id.clone();
@@ -306,8 +349,13 @@ impl ExperimentService for Experiments {
                     runs.len()
                 ))
             })?;
-            let path = q.store.series_path(&row.series_file);
-            let rec = series::read(&path).map_err(|e| Status::internal(e.to_string()))?;
+            let rec = q
+                .store
+                .series(&id, row.index)
+                .map_err(internal)?
+                .ok_or_else(|| {
+                    Status::not_found(format!("run_index: no series for run {index}"))
+                })?;
             let mut out = Vec::new();
             series::write_csv(&rec, &mut out).map_err(|e| Status::internal(e.to_string()))?;
             Ok(out)

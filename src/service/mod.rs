@@ -332,22 +332,14 @@ pub async fn serve_on(
     let (queue, admins, workers) = match experiments {
         None => (None, Vec::new(), 0),
         Some(o) => {
-            let dir = o.data_dir.clone();
-            let (store, recovery) =
-                tokio::task::spawn_blocking(move || crate::experiment::store::Store::open(&dir))
-                    .await
-                    .map_err(|e| ServeError::Store(e.to_string()))?
-                    .map_err(|e| ServeError::Store(e.to_string()))?;
-            tracing::info!(
-                data_dir = %o.data_dir.display(),
-                workers = o.workers,
-                requeued = ?recovery.requeued,
-                interrupted = ?recovery.interrupted,
-                cancelled = ?recovery.cancelled,
-                "experiment store open"
-            );
+            let opts = o.clone();
+            let (store, what) = tokio::task::spawn_blocking(move || experiments::open_store(&opts))
+                .await
+                .map_err(|e| ServeError::Store(e.to_string()))?
+                .map_err(|e| ServeError::Store(e.to_string()))?;
+            tracing::info!(workers = o.workers, "experiment store open: {what}");
             (
-                Some(crate::experiment::scheduler::Queue::new(Arc::new(store))),
+                Some(crate::experiment::scheduler::Queue::new(store)),
                 o.admins,
                 o.workers,
             )

@@ -1,4 +1,4 @@
-//! The experiment queue and its results in SQLite (WAL, `synchronous = FULL`): an experiment the
+//! The embedded store: the experiment queue and its results in SQLite (WAL, `synchronous = FULL`): an experiment the
 //! server has answered for is on disk, and survives a SIGKILL. Time series live in one file per
 //! run under `DATA_DIR/series/`, named from the database.
 //!
@@ -15,7 +15,13 @@ use std::sync::Mutex;
 use prost::Message as _;
 use rusqlite::{params, Connection, OptionalExtension};
 
+use crate::closed_loop::Recording;
+use crate::experiment::series;
 use crate::proto::v1 as pb;
+
+use super::{
+    new_id, now_ms, ListFilter, Record, Recovery, RunRow, State, Store, StoreError, INTERRUPTED,
+};
 
 /// The schema, one script per version; `PRAGMA user_version` says how many were applied.
 const MIGRATIONS: &[&str] = &[
@@ -53,160 +59,8 @@ const MIGRATIONS: &[&str] = &[
     );",
 ];
 
-/// A store that cannot be used.
-#[derive(Debug, thiserror::Error)]
-pub enum StoreError {
-    #[error("experiment store: {0}")]
-    Sqlite(#[from] rusqlite::Error),
-    #[error("experiment store {path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("experiment store: {0}")]
-    Corrupt(String),
-    #[error("experiment store: the database has schema version {found}, this build knows up to {known}: upgrade torqued")]
-    TooNew { found: i64, known: usize },
-}
-
-/// Where an experiment is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum State {
-    Queued,
-    Running,
-    Succeeded,
-    Failed,
-    Cancelled,
-}
-
-impl State {
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            State::Queued => "queued",
-            State::Running => "running",
-            State::Succeeded => "succeeded",
-            State::Failed => "failed",
-            State::Cancelled => "cancelled",
-        }
-    }
-
-    fn parse(s: &str) -> Result<Self, StoreError> {
-        Ok(match s {
-            "queued" => State::Queued,
-            "running" => State::Running,
-            "succeeded" => State::Succeeded,
-            "failed" => State::Failed,
-            "cancelled" => State::Cancelled,
-            other => return Err(StoreError::Corrupt(format!("unknown state '{other}'"))),
-        })
-    }
-
-    /// Succeeded, failed or cancelled: nothing changes any more.
-    pub fn is_final(&self) -> bool {
-        matches!(self, State::Succeeded | State::Failed | State::Cancelled)
-    }
-
-    pub fn to_proto(self) -> pb::ExperimentState {
-        match self {
-            State::Queued => pb::ExperimentState::Queued,
-            State::Running => pb::ExperimentState::Running,
-            State::Succeeded => pb::ExperimentState::Succeeded,
-            State::Failed => pb::ExperimentState::Failed,
-            State::Cancelled => pb::ExperimentState::Cancelled,
-        }
-    }
-
-    pub fn from_proto(s: pb::ExperimentState) -> Option<Self> {
-        match s {
-            pb::ExperimentState::Unspecified => None,
-            pb::ExperimentState::Queued => Some(State::Queued),
-            pb::ExperimentState::Running => Some(State::Running),
-            pb::ExperimentState::Succeeded => Some(State::Succeeded),
-            pb::ExperimentState::Failed => Some(State::Failed),
-            pb::ExperimentState::Cancelled => Some(State::Cancelled),
-        }
-    }
-}
-
-/// One experiment as stored.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Record {
-    pub seq: i64,
-    pub id: String,
-    pub owner: String,
-    pub spec: pb::ExperimentSpec,
-    pub state: State,
-    pub reason: String,
-    pub progress_percent: f64,
-    pub runs_done: u32,
-    pub runs_total: u32,
-    pub cancel_requested: bool,
-    pub attempts: u32,
-    pub submitted_ms: i64,
-    pub started_ms: i64,
-    pub finished_ms: i64,
-}
-
-impl Record {
-    pub fn to_proto(&self) -> pb::Experiment {
-        pb::Experiment {
-            id: self.id.clone(),
-            owner: self.owner.clone(),
-            spec: Some(self.spec.clone()),
-            state: self.state.to_proto() as i32,
-            reason: self.reason.clone(),
-            progress_percent: self.progress_percent,
-            runs_done: self.runs_done,
-            runs_total: self.runs_total,
-            submitted_unix_ms: self.submitted_ms,
-            started_unix_ms: self.started_ms,
-            finished_unix_ms: self.finished_ms,
-            attempts: self.attempts,
-        }
-    }
-}
-
-/// One finished run.
-#[derive(Debug, Clone, PartialEq)]
-pub struct RunRow {
-    pub index: u32,
-    pub controller: u32,
-    pub repetition: u32,
-    /// [`crate::metrics::Metrics`] as JSON.
-    pub metrics_json: String,
-    pub warnings: Vec<String>,
-    /// Relative to the store's directory.
-    pub series_file: String,
-}
-
-/// What [`Store::list`] returns.
-#[derive(Debug, Clone, Default)]
-pub struct ListFilter {
-    pub state: Option<State>,
-    pub target: Option<String>,
-    pub owner: Option<String>,
-    /// Only experiments submitted before this sequence number (paging, newest first).
-    pub before_seq: Option<i64>,
-    pub limit: u32,
-}
-
-/// What opening the store found left over from a server that stopped mid-run.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct Recovery {
-    /// Simulated experiments that were running: queued again.
-    pub requeued: Vec<String>,
-    /// Experiments on hardware that were running: failed ("interrupted").
-    pub interrupted: Vec<String>,
-    /// Running experiments whose cancel had been asked for: cancelled.
-    pub cancelled: Vec<String>,
-}
-
-/// The reason an interrupted hardware run failed with.
-pub const INTERRUPTED: &str = "interrupted: the server stopped during the run (runs on hardware are never retried automatically)";
-
-/// The experiment store.
-pub struct Store {
+/// The SQLite store (one server).
+pub struct SqliteStore {
     conn: Mutex<Connection>,
     dir: PathBuf,
 }
@@ -246,7 +100,7 @@ fn decode((mut r, spec, state): (Record, Vec<u8>, String)) -> Result<Record, Sto
     Ok(r)
 }
 
-impl Store {
+impl SqliteStore {
     /// Opens (creating) the store in `dir`, migrates it, and recovers what a dead server left.
     pub fn open(dir: &Path) -> Result<(Self, Recovery), StoreError> {
         let io = |source| StoreError::Io {
@@ -325,8 +179,18 @@ impl Store {
         })
     }
 
-    /// Stores a new experiment (queued); its id.
-    pub fn submit(
+    /// Where a run's series file is (or goes).
+    pub fn series_path(&self, file: &str) -> PathBuf {
+        self.dir.join("series").join(file)
+    }
+
+    fn series_file(id: &str, index: u32) -> String {
+        format!("{id}-{index}.tqs")
+    }
+}
+
+impl Store for SqliteStore {
+    fn submit(
         &self,
         owner: &str,
         spec: &pb::ExperimentSpec,
@@ -354,7 +218,7 @@ impl Store {
             .ok_or_else(|| StoreError::Corrupt(format!("{id} vanished after insert")))
     }
 
-    pub fn get(&self, id: &str) -> Result<Option<Record>, StoreError> {
+    fn get(&self, id: &str) -> Result<Option<Record>, StoreError> {
         let conn = self.conn();
         let row = conn
             .query_row(
@@ -367,7 +231,7 @@ impl Store {
     }
 
     /// Newest first.
-    pub fn list(&self, f: &ListFilter) -> Result<Vec<Record>, StoreError> {
+    fn list(&self, f: &ListFilter) -> Result<Vec<Record>, StoreError> {
         let conn = self.conn();
         let mut st = conn.prepare(&format!(
             "SELECT {COLUMNS} FROM experiments
@@ -390,7 +254,7 @@ impl Store {
 
     /// Takes the next runnable experiment for `target` (highest priority, then the oldest;
     /// earliest start reached) and marks it running.
-    pub fn claim(&self, target: &str, now_ms: i64) -> Result<Option<Record>, StoreError> {
+    fn claim(&self, target: &str, now_ms: i64) -> Result<Option<Record>, StoreError> {
         let mut conn = self.conn();
         let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
         let id: Option<String> = tx
@@ -414,7 +278,7 @@ impl Store {
     }
 
     /// The earliest start among queued experiments of `target` that are waiting for it.
-    pub fn next_start_ms(&self, target: &str) -> Result<Option<i64>, StoreError> {
+    fn next_start_ms(&self, target: &str) -> Result<Option<i64>, StoreError> {
         let conn = self.conn();
         Ok(conn.query_row(
             "SELECT MIN(not_before_ms) FROM experiments WHERE state = 'queued' AND target = ?1",
@@ -423,16 +287,26 @@ impl Store {
         )?)
     }
 
-    pub fn set_progress(&self, id: &str, percent: f64) -> Result<(), StoreError> {
+    fn set_progress(&self, id: &str, percent: f64) -> Result<bool, StoreError> {
+        // One server owns every running experiment of its own store.
         self.conn().execute(
             "UPDATE experiments SET progress = ?2 WHERE id = ?1 AND state = 'running'",
             params![id, percent],
         )?;
-        Ok(())
+        Ok(true)
     }
 
-    /// Records a finished run and the experiment's progress, in one transaction.
-    pub fn add_run(&self, id: &str, run: &RunRow, percent: f64) -> Result<(), StoreError> {
+    /// The series file first (synced, renamed into place), then the row that names it.
+    fn add_run(
+        &self,
+        id: &str,
+        run: &RunRow,
+        series: &Recording,
+        percent: f64,
+    ) -> Result<(), StoreError> {
+        let file = Self::series_file(id, run.index);
+        series::write(&self.series_path(&file), series)
+            .map_err(|e| StoreError::Corrupt(e.to_string()))?;
         let mut conn = self.conn();
         let tx = conn.transaction()?;
         let warnings =
@@ -447,7 +321,7 @@ impl Store {
                 run.repetition,
                 run.metrics_json,
                 warnings,
-                run.series_file
+                file
             ],
         )?;
         tx.execute(
@@ -459,10 +333,10 @@ impl Store {
         Ok(())
     }
 
-    pub fn runs(&self, id: &str) -> Result<Vec<RunRow>, StoreError> {
+    fn runs(&self, id: &str) -> Result<Vec<RunRow>, StoreError> {
         let conn = self.conn();
         let mut st = conn.prepare(
-            "SELECT idx, controller, repetition, metrics, warnings, series_file FROM runs
+            "SELECT idx, controller, repetition, metrics, warnings FROM runs
              WHERE experiment_id = ?1 ORDER BY idx",
         )?;
         let rows = st.query_map([id], |r| {
@@ -472,11 +346,10 @@ impl Store {
                 r.get::<_, u32>(2)?,
                 r.get::<_, String>(3)?,
                 r.get::<_, String>(4)?,
-                r.get::<_, String>(5)?,
             ))
         })?;
         rows.map(|r| {
-            let (index, controller, repetition, metrics_json, warnings, series_file) = r?;
+            let (index, controller, repetition, metrics_json, warnings) = r?;
             let warnings = serde_json::from_str(&warnings)
                 .map_err(|e| StoreError::Corrupt(format!("{id} run {index}: warnings: {e}")))?;
             Ok(RunRow {
@@ -485,14 +358,28 @@ impl Store {
                 repetition,
                 metrics_json,
                 warnings,
-                series_file,
             })
         })
         .collect()
     }
 
+    fn series(&self, id: &str, index: u32) -> Result<Option<Recording>, StoreError> {
+        let file: Option<String> = self
+            .conn()
+            .query_row(
+                "SELECT series_file FROM runs WHERE experiment_id = ?1 AND idx = ?2",
+                params![id, index],
+                |r| r.get(0),
+            )
+            .optional()?;
+        file.map(|f| {
+            series::read(&self.series_path(&f)).map_err(|e| StoreError::Corrupt(e.to_string()))
+        })
+        .transpose()
+    }
+
     /// Ends a running experiment.
-    pub fn finish(&self, id: &str, state: State, reason: &str) -> Result<(), StoreError> {
+    fn finish(&self, id: &str, state: State, reason: &str) -> Result<(), StoreError> {
         let progress = if state == State::Succeeded {
             "100.0"
         } else {
@@ -510,7 +397,7 @@ impl Store {
 
     /// Cancels: a queued experiment at once; a running one is flagged (its runner stops at the
     /// next progress point and calls [`Store::finish`]). `None` if there is no such experiment.
-    pub fn cancel(&self, id: &str) -> Result<Option<Record>, StoreError> {
+    fn cancel(&self, id: &str) -> Result<Option<Record>, StoreError> {
         let mut conn = self.conn();
         let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
         tx.execute(
@@ -525,11 +412,6 @@ impl Store {
         tx.commit()?;
         drop(conn);
         self.get(id)
-    }
-
-    /// Where a run's series file is (or goes).
-    pub fn series_path(&self, file: &str) -> PathBuf {
-        self.dir.join("series").join(file)
     }
 }
 
@@ -548,22 +430,6 @@ fn migrate(conn: &mut Connection) -> Result<(), StoreError> {
         tx.commit()?;
     }
     Ok(())
-}
-
-fn new_id() -> Result<String, StoreError> {
-    let mut b = [0u8; 8];
-    getrandom::fill(&mut b).map_err(|e| StoreError::Corrupt(format!("no randomness: {e}")))?;
-    Ok(format!(
-        "exp-{}",
-        b.iter().map(|x| format!("{x:02x}")).collect::<String>()
-    ))
-}
-
-/// Milliseconds since the Unix epoch.
-pub fn now_ms() -> i64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_millis() as i64)
 }
 
 #[cfg(test)]
@@ -588,7 +454,7 @@ mod tests {
     #[test]
     fn priority_first_then_submission_order_and_the_earliest_start_is_kept() {
         let dir = tmp("order");
-        let (s, _) = Store::open(&dir).unwrap();
+        let (s, _) = SqliteStore::open(&dir).unwrap();
         let a = s.submit("alice", &spec("a", 0, "sim"), 1).unwrap();
         let b = s.submit("alice", &spec("b", 5, "sim"), 1).unwrap();
         let c = s.submit("bob", &spec("c", 5, "sim"), 1).unwrap();
@@ -610,7 +476,7 @@ mod tests {
     #[test]
     fn reopening_recovers_what_was_running() {
         let dir = tmp("recover");
-        let (s, _) = Store::open(&dir).unwrap();
+        let (s, _) = SqliteStore::open(&dir).unwrap();
         let sim = s.submit("alice", &spec("sim run", 0, "sim"), 2).unwrap();
         let arm = s.submit("alice", &spec("arm run", 0, "arm-1"), 1).unwrap();
         let gone = s.submit("alice", &spec("cancelled", 0, "sim"), 1).unwrap();
@@ -625,11 +491,11 @@ mod tests {
             repetition: 0,
             metrics_json: "{}".into(),
             warnings: vec!["w".into()],
-            series_file: "x.tqs".into(),
         };
-        s.add_run(&sim.id, &run, 50.0).unwrap();
+        s.add_run(&sim.id, &run, &Recording::default(), 50.0)
+            .unwrap();
         drop(s);
-        let (s, rec) = Store::open(&dir).unwrap();
+        let (s, rec) = SqliteStore::open(&dir).unwrap();
         assert_eq!(rec.requeued, std::slice::from_ref(&sim.id));
         assert_eq!(rec.interrupted, std::slice::from_ref(&arm.id));
         assert_eq!(rec.cancelled, std::slice::from_ref(&gone.id));
@@ -651,7 +517,7 @@ mod tests {
     #[test]
     fn list_filters_and_pages_newest_first() {
         let dir = tmp("list");
-        let (s, _) = Store::open(&dir).unwrap();
+        let (s, _) = SqliteStore::open(&dir).unwrap();
         let ids: Vec<String> = (0..5)
             .map(|k| {
                 let owner = if k % 2 == 0 { "alice" } else { "bob" };

@@ -1,0 +1,380 @@
+//! The scale-out store: the same queue on PostgreSQL, shared by several `torqued serve`
+//! replicas. Series are kept in the database (`BYTEA`, the layout of [`crate::experiment::series`])
+//! so replicas need no shared disk.
+//!
+//! Claiming: `SELECT … FOR UPDATE SKIP LOCKED` picks the next runnable experiment without waiting
+//! for another replica's claim, and sets a **lease** (`lease_owner`, `lease_expires_ms`) that the
+//! runner renews with every progress update. An experiment whose lease ran out (its replica died
+//! or hung) is claimed again by whoever looks next if it is simulated (attempts + 1; its stored
+//! runs are kept), or failed "interrupted" if it ran on hardware. Progress, runs and the end are
+//! written only by the lease holder, so a replica that lost its lease cannot overwrite the new
+//! holder's work. Nothing is recovered when a replica starts: the others may be running.
+//!
+//! Connections: one `postgres::Client` per store behind a mutex (every call is one short
+//! transaction). The URL is libpq-style, e.g. `postgres://torqued@db.lab:5432/torqued`; TLS to
+//! the database is not built (`NoTls`): keep the database on the replicas' private network.
+
+use std::sync::Mutex;
+use std::time::Duration;
+
+use ::postgres::{Client, NoTls, Row};
+use prost::Message as _;
+
+use crate::closed_loop::Recording;
+use crate::experiment::series;
+use crate::proto::v1 as pb;
+
+use super::{new_id, now_ms, ListFilter, Record, RunRow, State, Store, StoreError, INTERRUPTED};
+
+/// The schema, one script per version, applied under an advisory lock (replicas that start
+/// together migrate once).
+const MIGRATIONS: &[&str] = &[
+    // 1: the queue with leases, and the runs with their series.
+    "CREATE TABLE experiments (
+        seq BIGSERIAL PRIMARY KEY,
+        id TEXT NOT NULL UNIQUE,
+        owner TEXT NOT NULL,
+        name TEXT NOT NULL,
+        target TEXT NOT NULL,
+        priority INTEGER NOT NULL,
+        not_before_ms BIGINT NOT NULL,
+        spec BYTEA NOT NULL,
+        state TEXT NOT NULL CHECK (state IN ('queued','running','succeeded','failed','cancelled')),
+        reason TEXT NOT NULL DEFAULT '',
+        runs_total INTEGER NOT NULL,
+        runs_done INTEGER NOT NULL DEFAULT 0,
+        progress DOUBLE PRECISION NOT NULL DEFAULT 0,
+        cancel_requested BOOLEAN NOT NULL DEFAULT FALSE,
+        attempts INTEGER NOT NULL DEFAULT 0,
+        submitted_ms BIGINT NOT NULL,
+        started_ms BIGINT NOT NULL DEFAULT 0,
+        finished_ms BIGINT NOT NULL DEFAULT 0,
+        lease_owner TEXT NOT NULL DEFAULT '',
+        lease_expires_ms BIGINT NOT NULL DEFAULT 0
+    );
+    CREATE INDEX experiments_queue ON experiments (state, priority DESC, seq);
+    CREATE TABLE runs (
+        experiment_id TEXT NOT NULL REFERENCES experiments (id),
+        idx INTEGER NOT NULL,
+        controller INTEGER NOT NULL,
+        repetition INTEGER NOT NULL,
+        metrics TEXT NOT NULL,
+        warnings TEXT NOT NULL,
+        series BYTEA NOT NULL,
+        PRIMARY KEY (experiment_id, idx)
+    );",
+];
+
+/// Any constant: the key of the advisory lock that serialises migrations.
+const MIGRATION_LOCK: i64 = 0x0074_6f72_7175_6564;
+
+const COLUMNS: &str = "seq, id, owner, spec, state, reason, progress, runs_done, runs_total, \
+                       cancel_requested, attempts, submitted_ms, started_ms, finished_ms";
+
+/// The PostgreSQL store of one replica.
+pub struct PgStore {
+    client: Mutex<Client>,
+    /// This replica's name in `lease_owner`.
+    replica: String,
+    lease: Duration,
+}
+
+fn record(row: &Row) -> Result<Record, StoreError> {
+    let spec: Vec<u8> = row.try_get(3)?;
+    let state: String = row.try_get(4)?;
+    let id: String = row.try_get(1)?;
+    Ok(Record {
+        seq: row.try_get(0)?,
+        spec: pb::ExperimentSpec::decode(spec.as_slice())
+            .map_err(|e| StoreError::Corrupt(format!("experiment {id}: spec: {e}")))?,
+        id,
+        owner: row.try_get(2)?,
+        state: State::parse(&state)?,
+        reason: row.try_get(5)?,
+        progress_percent: row.try_get(6)?,
+        runs_done: row.try_get::<_, i32>(7)? as u32,
+        runs_total: row.try_get::<_, i32>(8)? as u32,
+        cancel_requested: row.try_get(9)?,
+        attempts: row.try_get::<_, i32>(10)? as u32,
+        submitted_ms: row.try_get(11)?,
+        started_ms: row.try_get(12)?,
+        finished_ms: row.try_get(13)?,
+    })
+}
+
+impl PgStore {
+    /// Connects, migrates, and names this replica. `lease`: how long a claim lasts without a
+    /// progress update before another replica may take the experiment over.
+    pub fn connect(url: &str, lease: Duration) -> Result<Self, StoreError> {
+        let mut client = Client::connect(url, NoTls)?;
+        migrate(&mut client)?;
+        let replica = format!(
+            "{}-{}",
+            std::env::var("HOSTNAME").unwrap_or_else(|_| "replica".into()),
+            new_id()?.trim_start_matches("exp-")
+        );
+        Ok(Self {
+            client: Mutex::new(client),
+            replica,
+            lease,
+        })
+    }
+
+    /// This replica's lease owner name.
+    pub fn replica(&self) -> &str {
+        &self.replica
+    }
+
+    fn client(&self) -> std::sync::MutexGuard<'_, Client> {
+        // A panic mid-call leaves no transaction open: the server rolls it back.
+        self.client.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn lease_ms(&self) -> i64 {
+        self.lease.as_millis() as i64
+    }
+}
+
+fn migrate(client: &mut Client) -> Result<(), StoreError> {
+    let mut tx = client.transaction()?;
+    tx.execute("SELECT pg_advisory_xact_lock($1)", &[&MIGRATION_LOCK])?;
+    tx.batch_execute("CREATE TABLE IF NOT EXISTS torqued_schema (version INTEGER NOT NULL)")?;
+    let version: i32 = match tx.query_opt("SELECT version FROM torqued_schema", &[])? {
+        Some(r) => r.try_get(0)?,
+        None => {
+            tx.execute("INSERT INTO torqued_schema (version) VALUES (0)", &[])?;
+            0
+        }
+    };
+    if version as usize > MIGRATIONS.len() {
+        return Err(StoreError::TooNew {
+            found: i64::from(version),
+            known: MIGRATIONS.len(),
+        });
+    }
+    for (k, script) in MIGRATIONS.iter().enumerate().skip(version as usize) {
+        tx.batch_execute(script)?;
+        tx.execute(
+            "UPDATE torqued_schema SET version = $1",
+            &[&((k + 1) as i32)],
+        )?;
+    }
+    tx.commit()?;
+    Ok(())
+}
+
+impl Store for PgStore {
+    fn submit(
+        &self,
+        owner: &str,
+        spec: &pb::ExperimentSpec,
+        runs_total: u32,
+    ) -> Result<Record, StoreError> {
+        let id = new_id()?;
+        let row = self.client().query_one(
+            &format!(
+                "INSERT INTO experiments (id, owner, name, target, priority, not_before_ms, spec, state, runs_total, submitted_ms)
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, 'queued', $8, $9) RETURNING {COLUMNS}"
+            ),
+            &[
+                &id,
+                &owner,
+                &spec.name,
+                &spec.target,
+                &spec.priority,
+                &spec.not_before_unix_ms,
+                &spec.encode_to_vec(),
+                &(runs_total as i32),
+                &now_ms(),
+            ],
+        )?;
+        record(&row)
+    }
+
+    fn get(&self, id: &str) -> Result<Option<Record>, StoreError> {
+        let row = self.client().query_opt(
+            &format!("SELECT {COLUMNS} FROM experiments WHERE id = $1"),
+            &[&id],
+        )?;
+        row.as_ref().map(record).transpose()
+    }
+
+    fn list(&self, f: &ListFilter) -> Result<Vec<Record>, StoreError> {
+        let rows = self.client().query(
+            &format!(
+                "SELECT {COLUMNS} FROM experiments
+                 WHERE ($1::TEXT IS NULL OR state = $1) AND ($2::TEXT IS NULL OR target = $2)
+                   AND ($3::TEXT IS NULL OR owner = $3) AND ($4::BIGINT IS NULL OR seq < $4)
+                 ORDER BY seq DESC LIMIT $5"
+            ),
+            &[
+                &f.state.map(|s| s.as_str()),
+                &f.target,
+                &f.owner,
+                &f.before_seq,
+                &i64::from(f.limit),
+            ],
+        )?;
+        rows.iter().map(record).collect()
+    }
+
+    fn claim(&self, target: &str, now: i64) -> Result<Option<Record>, StoreError> {
+        let mut client = self.client();
+        let mut tx = client.transaction()?;
+        // Whatever ran out of lease: a cancel asked for wins; hardware is never retried.
+        tx.execute(
+            "UPDATE experiments SET state = 'cancelled', reason = 'cancelled by its owner', finished_ms = $1
+             WHERE state = 'running' AND lease_expires_ms < $1 AND cancel_requested",
+            &[&now],
+        )?;
+        tx.execute(
+            "UPDATE experiments SET state = 'failed', reason = $2, finished_ms = $1
+             WHERE state = 'running' AND lease_expires_ms < $1 AND target <> 'sim'",
+            &[&now, &INTERRUPTED],
+        )?;
+        let row = tx.query_opt(
+            &format!(
+                "WITH next AS (
+                    SELECT id FROM experiments
+                    WHERE target = $1 AND not_before_ms <= $2
+                      AND (state = 'queued' OR (state = 'running' AND lease_expires_ms < $2))
+                    ORDER BY priority DESC, seq
+                    LIMIT 1
+                    FOR UPDATE SKIP LOCKED)
+                 UPDATE experiments e SET state = 'running', attempts = e.attempts + 1, started_ms = $2,
+                        lease_owner = $3, lease_expires_ms = $2 + $4
+                 FROM next WHERE e.id = next.id
+                 RETURNING {}",
+                COLUMNS
+                    .split(", ")
+                    .map(|c| format!("e.{}", c.trim()))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+            &[&target, &now, &self.replica, &self.lease_ms()],
+        )?;
+        tx.commit()?;
+        row.as_ref().map(record).transpose()
+    }
+
+    fn next_start_ms(&self, target: &str) -> Result<Option<i64>, StoreError> {
+        let row = self.client().query_one(
+            "SELECT MIN(not_before_ms) FROM experiments WHERE state = 'queued' AND target = $1",
+            &[&target],
+        )?;
+        Ok(row.try_get(0)?)
+    }
+
+    fn set_progress(&self, id: &str, percent: f64) -> Result<bool, StoreError> {
+        let now = now_ms();
+        let n = self.client().execute(
+            "UPDATE experiments SET progress = $2, lease_expires_ms = $3
+             WHERE id = $1 AND state = 'running' AND lease_owner = $4",
+            &[&id, &percent, &(now + self.lease_ms()), &self.replica],
+        )?;
+        Ok(n == 1)
+    }
+
+    fn add_run(
+        &self,
+        id: &str,
+        run: &RunRow,
+        recording: &Recording,
+        percent: f64,
+    ) -> Result<(), StoreError> {
+        let warnings =
+            serde_json::to_string(&run.warnings).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+        let mut client = self.client();
+        let mut tx = client.transaction()?;
+        let ours = tx.execute(
+            "UPDATE experiments SET lease_expires_ms = $2 WHERE id = $1 AND state = 'running' AND lease_owner = $3",
+            &[&id, &(now_ms() + self.lease_ms()), &self.replica],
+        )?;
+        if ours == 1 {
+            tx.execute(
+                "INSERT INTO runs (experiment_id, idx, controller, repetition, metrics, warnings, series)
+                 VALUES ($1, $2, $3, $4, $5, $6, $7) ON CONFLICT (experiment_id, idx) DO NOTHING",
+                &[
+                    &id,
+                    &(run.index as i32),
+                    &(run.controller as i32),
+                    &(run.repetition as i32),
+                    &run.metrics_json,
+                    &warnings,
+                    &series::encode(recording),
+                ],
+            )?;
+            tx.execute(
+                "UPDATE experiments SET runs_done = (SELECT COUNT(*) FROM runs WHERE experiment_id = $1), progress = $2
+                 WHERE id = $1",
+                &[&id, &percent],
+            )?;
+        }
+        tx.commit()?;
+        Ok(())
+    }
+
+    fn runs(&self, id: &str) -> Result<Vec<RunRow>, StoreError> {
+        let rows = self.client().query(
+            "SELECT idx, controller, repetition, metrics, warnings FROM runs
+             WHERE experiment_id = $1 ORDER BY idx",
+            &[&id],
+        )?;
+        rows.iter()
+            .map(|r| {
+                let index = r.try_get::<_, i32>(0)? as u32;
+                let warnings: String = r.try_get(4)?;
+                Ok(RunRow {
+                    index,
+                    controller: r.try_get::<_, i32>(1)? as u32,
+                    repetition: r.try_get::<_, i32>(2)? as u32,
+                    metrics_json: r.try_get(3)?,
+                    warnings: serde_json::from_str(&warnings).map_err(|e| {
+                        StoreError::Corrupt(format!("{id} run {index}: warnings: {e}"))
+                    })?,
+                })
+            })
+            .collect()
+    }
+
+    fn series(&self, id: &str, index: u32) -> Result<Option<Recording>, StoreError> {
+        let row = self.client().query_opt(
+            "SELECT series FROM runs WHERE experiment_id = $1 AND idx = $2",
+            &[&id, &(index as i32)],
+        )?;
+        row.map(|r| {
+            let bytes: Vec<u8> = r.try_get(0)?;
+            series::decode(&bytes, &format!("{id} run {index}"))
+                .map_err(|e| StoreError::Corrupt(e.to_string()))
+        })
+        .transpose()
+    }
+
+    fn finish(&self, id: &str, state: State, reason: &str) -> Result<(), StoreError> {
+        self.client().execute(
+            "UPDATE experiments SET state = $2, reason = $3, finished_ms = $4,
+                    progress = CASE WHEN $2 = 'succeeded' THEN 100.0 ELSE progress END
+             WHERE id = $1 AND state = 'running' AND lease_owner = $5",
+            &[&id, &state.as_str(), &reason, &now_ms(), &self.replica],
+        )?;
+        Ok(())
+    }
+
+    fn cancel(&self, id: &str) -> Result<Option<Record>, StoreError> {
+        {
+            let mut client = self.client();
+            let mut tx = client.transaction()?;
+            tx.execute(
+                "UPDATE experiments SET state = 'cancelled', reason = 'cancelled by its owner', finished_ms = $2
+                 WHERE id = $1 AND state = 'queued'",
+                &[&id, &now_ms()],
+            )?;
+            tx.execute(
+                "UPDATE experiments SET cancel_requested = TRUE WHERE id = $1 AND state = 'running'",
+                &[&id],
+            )?;
+            tx.commit()?;
+        }
+        self.get(id)
+    }
+}
