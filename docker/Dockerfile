@@ -31,7 +31,7 @@ RUN cargo build --release --locked --bin torqued \
 
 FROM gcr.io/distroless/cc-debian12:nonroot AS runtime
 COPY --from=builder /out/torqued /usr/local/bin/torqued
-# The data directory (the experiment store, issue 6: not written to yet), owned by nonroot.
+# The data directory (the experiment store: SQLite + series files), owned by nonroot.
 COPY --from=builder --chown=65532:65532 /out/data /var/lib/torqued
 # Defaults for a first start; compose mounts the real ones over them (docker/config/).
 COPY docker/config/ /etc/torqued/

@@ -127,6 +127,23 @@ fn submit_watch_results_and_report_from_a_spec_file() {
 
     let out = experiment(&server, &["list"]);
     assert!(text(&out.stdout).contains(&id));
+    // The server's address from a client config file instead of the flag.
+    let client_toml = dir.join("client.toml");
+    std::fs::write(&client_toml, format!("server = \"{}\"\n", server.url)).unwrap();
+    let with_file = |path: &Path| {
+        common::torqued(&[
+            "experiment",
+            "--client-config",
+            path.to_str().unwrap(),
+            "list",
+        ])
+    };
+    let out = with_file(&client_toml);
+    assert!(text(&out.stdout).contains(&id), "{}", text(&out.stderr));
+    std::fs::write(&client_toml, "server = \"x\"\ncolour = 1\n").unwrap();
+    let out = with_file(&client_toml);
+    let want = format!("{}:2: unknown field `colour`", client_toml.display());
+    assert!(text(&out.stderr).contains(&want), "{}", text(&out.stderr));
     let out = experiment(&server, &["show", &id]);
     assert!(
         text(&out.stdout).contains("state:      succeeded"),

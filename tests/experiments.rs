@@ -93,6 +93,10 @@ async fn an_experiment_runs_and_its_results_are_the_simulators_own() {
     let dir = data_dir("results");
     let addr = serve(&dir, None, 1).await;
     let mut c = connect(addr, None).await;
+    let cfg = ClientConfig::plaintext(format!("http://{addr}"));
+    assert!(client::is_serving(&cfg, service::EXPERIMENT_SERVICE)
+        .await
+        .unwrap());
     let duration_s = 0.6;
     let e = submit(&mut c, paper_comparison("paper-sim", duration_s)).await;
     assert_eq!(state(&e), pb::ExperimentState::Queued);
@@ -404,4 +408,11 @@ async fn without_a_data_directory_the_service_says_how_to_turn_it_on() {
         .unwrap_err();
     assert_eq!(err.code(), Code::FailedPrecondition);
     assert!(err.message().contains("--data-dir"), "{err}");
+    let cfg = ClientConfig::plaintext(format!("http://{addr}"));
+    assert!(!client::is_serving(&cfg, service::EXPERIMENT_SERVICE)
+        .await
+        .unwrap());
+    assert!(client::is_serving(&cfg, "torqued.v1.ControlService")
+        .await
+        .unwrap());
 }

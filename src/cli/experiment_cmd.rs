@@ -14,17 +14,17 @@ use torqued::reproduce::Run;
 
 use super::plots;
 
-/// Where the server is and who we are.
+/// Where the server is and who we are: flags, then the environment, then the client config
+/// file, then the default (the local server, no token).
 #[derive(clap::Args, Debug, Clone)]
 pub struct ServerArgs {
-    /// The server, http://HOST:PORT or https://HOST:PORT.
-    #[arg(
-        long,
-        global = true,
-        default_value = "http://127.0.0.1:50051",
-        env = "TORQUED_URL"
-    )]
-    server: String,
+    /// The server, http://HOST:PORT or https://HOST:PORT [default: http://127.0.0.1:50051].
+    #[arg(long, global = true, env = "TORQUED_URL")]
+    server: Option<String>,
+    /// A client config file (TOML keys: server, token, ca, domain) [default:
+    /// ~/.config/torqued/client.toml when it exists].
+    #[arg(long, global = true, env = "TORQUED_CLIENT_CONFIG")]
+    client_config: Option<PathBuf>,
     /// Bearer token (from the server's [[tokens]]).
     #[arg(long, global = true, env = "TORQUED_TOKEN", hide_env_values = true)]
     token: Option<String>,
@@ -87,15 +87,64 @@ enum ExperimentCommand {
     },
 }
 
+/// The client config file.
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ClientFile {
+    server: Option<String>,
+    token: Option<String>,
+    /// Relative to the file's directory.
+    ca: Option<PathBuf>,
+    domain: Option<String>,
+}
+
+fn client_file(explicit: Option<&Path>) -> Result<Option<(PathBuf, ClientFile)>> {
+    let path = match explicit {
+        Some(p) => p.to_path_buf(),
+        None => {
+            let base = std::env::var_os("XDG_CONFIG_HOME")
+                .map(PathBuf::from)
+                .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".config")));
+            match base.map(|b| b.join("torqued").join("client.toml")) {
+                Some(p) if p.exists() => p,
+                _ => return Ok(None),
+            }
+        }
+    };
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("client config {}: cannot read", path.display()))?;
+    let file: ClientFile = toml::from_str(&text).map_err(|e| {
+        let line = e.span().map_or(1, |s| {
+            text[..s.start.min(text.len())].matches('\n').count() + 1
+        });
+        anyhow::anyhow!("{}:{line}: {}", path.display(), e.message())
+    })?;
+    Ok(Some((path, file)))
+}
+
 impl ServerArgs {
     pub fn config(&self) -> Result<ClientConfig> {
-        let mut cfg = ClientConfig::plaintext(self.server.clone());
-        if let Some(t) = &self.token {
-            cfg = cfg.with_token(t.clone());
+        let (path, file) = client_file(self.client_config.as_deref())?.unzip();
+        let file = file.unwrap_or_default();
+        let server = self
+            .server
+            .clone()
+            .or(file.server)
+            .unwrap_or_else(|| "http://127.0.0.1:50051".to_string());
+        let mut cfg = ClientConfig::plaintext(server.clone());
+        if let Some(t) = self.token.clone().or(file.token) {
+            cfg = cfg.with_token(t);
         }
-        if let Some(ca) = &self.ca {
-            let tls = ClientTls::from_ca_file(ca, self.domain.clone(), &self.server)
-                .with_context(|| format!("--ca {}", ca.display()))?;
+        let from_file = file
+            .ca
+            .map(|ca| match path.as_deref().and_then(Path::parent) {
+                Some(dir) if ca.is_relative() => dir.join(ca),
+                _ => ca,
+            });
+        if let Some(ca) = self.ca.clone().or(from_file) {
+            let domain = self.domain.clone().or(file.domain);
+            let tls = ClientTls::from_ca_file(&ca, domain, &server)
+                .with_context(|| format!("ca {}", ca.display()))?;
             cfg = cfg.with_tls(tls);
         }
         Ok(cfg)

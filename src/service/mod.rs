@@ -301,6 +301,9 @@ impl Service {
     }
 }
 
+/// The experiment service's name for gRPC health checks.
+pub const EXPERIMENT_SERVICE: &str = "torqued.v1.ExperimentService";
+
 /// Serves on an already bound listener until `shutdown` resolves; then health turns
 /// NOT_SERVING, attached streams are ended (UNAVAILABLE), and the server stops once its calls are
 /// done or `shutdown_grace` has passed. TCP_NODELAY is set on every accepted connection (tonic
@@ -370,6 +373,15 @@ pub async fn serve_on(
     });
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<ControlServiceServer<Service>>().await;
+    // NOT_SERVING when experiments are off: a probe of this service learns whether it can submit.
+    let experiments_status = if queue.is_some() {
+        tonic_health::ServingStatus::Serving
+    } else {
+        tonic_health::ServingStatus::NotServing
+    };
+    health
+        .set_service_status(EXPERIMENT_SERVICE, experiments_status)
+        .await;
     let reflection = || {
         tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
@@ -383,6 +395,9 @@ pub async fn serve_on(
         tracing::info!("shutting down: health NOT_SERVING, ending streams");
         health
             .set_not_serving::<ControlServiceServer<Service>>()
+            .await;
+        health
+            .set_service_status(EXPERIMENT_SERVICE, tonic_health::ServingStatus::NotServing)
             .await;
         health
             .set_service_status("", tonic_health::ServingStatus::NotServing)
