@@ -1,9 +1,8 @@
 //! `torqued experiment …` and `torqued demo` as a user runs them: processes, a real server on
 //! 127.0.0.1 with a temporary data directory.
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Output, Stdio};
 
 mod common;
 
@@ -20,23 +19,16 @@ impl Drop for Server {
 }
 
 fn serve(data: &Path) -> Server {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_torqued"))
-        .args(["serve", "--listen", "127.0.0.1:0", "--log", "warn"])
-        .arg("--data-dir")
-        .arg(data)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line.trim().rsplit(' ').next().unwrap().to_string();
-    Server {
-        child,
-        url: format!("http://{addr}"),
-    }
+    let (child, url) = common::serve(
+        &[
+            "--log".as_ref(),
+            "warn".as_ref(),
+            "--data-dir".as_ref(),
+            data.as_os_str(),
+        ],
+        Stdio::null(),
+    );
+    Server { child, url }
 }
 
 fn tmp(name: &str) -> PathBuf {

@@ -3,9 +3,8 @@
 //! simulated one in flight is queued again and resumes after its last stored run; a run on a real
 //! arm that was in flight is failed ("interrupted"), never retried.
 
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::time::{Duration, SystemTime};
 
 use torqued::client::{self, ClientConfig, ExperimentClient};
@@ -13,32 +12,19 @@ use torqued::experiment::plan::paper_comparison;
 use torqued::experiment::store::{SqliteStore, Store, INTERRUPTED};
 use torqued::proto::v1 as pb;
 
-/// Starts `torqued serve` on an ephemeral port with this data directory; its address.
+mod common;
+
+/// Starts `torqued serve` on an ephemeral port with this data directory; its URL.
 fn serve(dir: &Path, log: &Path) -> (Child, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_torqued"))
-        .args([
-            "serve",
-            "--listen",
-            "127.0.0.1:0",
-            "--experiment-workers",
-            "1",
-        ])
-        .arg("--data-dir")
-        .arg(dir)
-        .stdout(Stdio::piped())
-        .stderr(std::fs::File::create(log).unwrap())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line
-        .trim()
-        .strip_prefix("torqued serve: listening on ")
-        .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
-        .to_string();
-    (child, format!("http://{addr}"))
+    common::serve(
+        &[
+            "--experiment-workers".as_ref(),
+            "1".as_ref(),
+            "--data-dir".as_ref(),
+            dir.as_os_str(),
+        ],
+        std::fs::File::create(log).unwrap().into(),
+    )
 }
 
 async fn get(c: &mut ExperimentClient, id: &str) -> pb::Experiment {
