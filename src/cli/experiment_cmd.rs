@@ -48,6 +48,7 @@ pub struct ExperimentArgs {
 enum ExperimentCommand {
     /// Submit a spec file (TOML, see examples/experiment-paper.toml); prints the id.
     Submit {
+        /// The spec file (TOML).
         spec: PathBuf,
         /// Follow it to the end with a progress bar; exit status 1 unless it succeeds.
         #[arg(long)]
@@ -68,11 +69,20 @@ enum ExperimentCommand {
         limit: u32,
     },
     /// One experiment's state and spec.
-    Show { id: String },
+    Show {
+        /// The experiment's id (exp-…).
+        id: String,
+    },
     /// Follow an experiment to the end.
-    Watch { id: String },
+    Watch {
+        /// The experiment's id (exp-…).
+        id: String,
+    },
     /// Cancel a queued or running experiment.
-    Cancel { id: String },
+    Cancel {
+        /// The experiment's id (exp-…).
+        id: String,
+    },
     /// The metrics of every run and the paper's tables.
     Results {
         id: String,

@@ -272,7 +272,7 @@ impl ExperimentService for Experiments {
             if tx.send(Ok(last.clone())).await.is_err() {
                 return;
             }
-            while !done {
+            while !done && !tx.is_closed() {
                 // Changes made here are announced; those of another replica (PostgreSQL) are
                 // seen by reading again at least once a second.
                 let changed = tokio::time::timeout(WATCH_POLL, changes.recv()).await;
@@ -341,7 +341,7 @@ impl ExperimentService for Experiments {
         let rec = self.visible(&who, &request.get_ref().experiment_id).await?;
         let q = self.queue()?.clone();
         let id = rec.id.clone();
-        let csv = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, Status> {
+        let recording = tokio::task::spawn_blocking(move || {
             let runs = q.store.runs(&id).map_err(internal)?;
             let row = runs.iter().find(|r| r.index == index).ok_or_else(|| {
                 Status::not_found(format!(
@@ -349,24 +349,63 @@ impl ExperimentService for Experiments {
                     runs.len()
                 ))
             })?;
-            let rec = q
-                .store
+            q.store
                 .series(&id, row.index)
                 .map_err(internal)?
-                .ok_or_else(|| {
-                    Status::not_found(format!("run_index: no series for run {index}"))
-                })?;
-            let mut out = Vec::new();
-            series::write_csv(&rec, &mut out).map_err(|e| Status::internal(e.to_string()))?;
-            Ok(out)
+                .ok_or_else(|| Status::not_found(format!("run_index: no series for run {index}")))
         })
         .await
         .map_err(|e| Status::internal(format!("series task: {e}")))??;
-        let chunks: Vec<Result<pb::SeriesChunk, Status>> = csv
-            .chunks(CHUNK_BYTES)
-            .map(|c| Ok(pb::SeriesChunk { data: c.to_vec() }))
-            .collect();
-        Ok(Response::new(Box::pin(tokio_stream::iter(chunks))))
+        // Rows are written into 64 KiB chunks as the client takes them: the whole CSV is never
+        // held (a 200 000-step run is ≈ 50 MB of text).
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        tokio::task::spawn_blocking(move || {
+            let mut out = ChunkWriter {
+                buf: Vec::with_capacity(CHUNK_BYTES),
+                tx,
+            };
+            if series::write_csv(&recording, &mut out).is_ok() {
+                let _ = out.flush_chunk();
+            }
+        });
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(rx),
+        )))
+    }
+}
+
+/// CSV text cut into [`CHUNK_BYTES`] messages, sent as they fill (blocking: a worker thread).
+struct ChunkWriter {
+    buf: Vec<u8>,
+    tx: tokio::sync::mpsc::Sender<Result<pb::SeriesChunk, Status>>,
+}
+
+impl ChunkWriter {
+    fn flush_chunk(&mut self) -> std::io::Result<()> {
+        if self.buf.is_empty() {
+            return Ok(());
+        }
+        let data = std::mem::replace(&mut self.buf, Vec::with_capacity(CHUNK_BYTES));
+        self.tx
+            .blocking_send(Ok(pb::SeriesChunk { data }))
+            // The client went away: stop writing.
+            .map_err(|_| std::io::Error::from(std::io::ErrorKind::BrokenPipe))
+    }
+}
+
+impl std::io::Write for ChunkWriter {
+    fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
+        let room = CHUNK_BYTES - self.buf.len();
+        let n = bytes.len().min(room);
+        self.buf.extend_from_slice(&bytes[..n]);
+        if self.buf.len() == CHUNK_BYTES {
+            self.flush_chunk()?;
+        }
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
     }
 }
 
