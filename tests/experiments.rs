@@ -393,6 +393,50 @@ async fn the_queue_runs_by_priority_then_submission_and_cancels_a_running_experi
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_graceful_stop_leaves_a_running_experiment_to_be_resumed() {
+    let dir = data_dir("stop");
+    let (listener, addr) = service::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let options = ServeOptions {
+        experiments: Some(ExperimentOptions {
+            storage: Storage::Sqlite {
+                data_dir: dir.to_path_buf(),
+            },
+            workers: 1,
+            admins: vec![],
+        }),
+        ..Default::default()
+    };
+    let server = tokio::spawn(service::serve_on(listener, options, async {
+        let _ = stopped.await;
+    }));
+    let mut c = connect(addr, None).await;
+    let e = submit(&mut c, paper_comparison("paper-sim", 60.0)).await;
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    while state(&get(&mut c, &e.id).await) != pb::ExperimentState::Running {
+        assert!(tokio::time::Instant::now() < deadline, "never started");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    drop(c);
+    stop.send(()).unwrap();
+    // The run in flight stops at its next progress point; the server does not wait for it.
+    tokio::time::timeout(Duration::from_secs(20), server)
+        .await
+        .expect("the server stops without waiting for the experiment")
+        .unwrap()
+        .unwrap();
+    let reopened = dir.clone();
+    let recovery = tokio::task::spawn_blocking(move || {
+        torqued::experiment::store::SqliteStore::open(&reopened).map(|(_, r)| r)
+    })
+    .await
+    .unwrap()
+    .unwrap();
+    assert_eq!(recovery.requeued, [e.id]);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[tokio::test]
 async fn without_a_data_directory_the_service_says_how_to_turn_it_on() {
     let (listener, addr) = service::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();

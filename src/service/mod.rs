@@ -404,7 +404,8 @@ pub async fn serve_on(
             .await;
         // Streams would otherwise keep the graceful shutdown waiting for ever.
         let _ = stop.send(true);
-        // Runs in flight stop where they are; the store re-queues them on the next start.
+        // Runs in flight stop where they are: SQLite re-queues them when it next opens,
+        // PostgreSQL when their lease runs out.
         if let Some(q) = &queue {
             q.stopping.store(true, std::sync::atomic::Ordering::Relaxed);
         }
