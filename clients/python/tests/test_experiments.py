@@ -40,3 +40,15 @@ def test_a_bad_spec_names_the_field_and_a_queued_experiment_can_be_cancelled(exp
         assert c.cancel_experiment(e.id).state == xpb.EXPERIMENT_STATE_CANCELLED
         with pytest.raises(torqued.TorquedError, match="CANCELLED"):
             c.wait_experiment(e.id)
+
+
+def test_the_example_script_prints_the_tables(experiment_server):
+    import subprocess
+    import sys
+    from pathlib import Path
+    script = Path(__file__).resolve().parents[1] / "examples" / "compare_controllers.py"
+    out = subprocess.run([sys.executable, str(script), experiment_server, "0.3"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "Terminal RMSE (mm)" in out.stdout
+    assert "DFONTSM-STA" in out.stdout and "distance" in out.stdout
