@@ -3,13 +3,14 @@
 //!
 //! - [`plan`]: a spec checked (errors name the field) and turned into runs;
 //! - [`spec_file`]: the same spec as a TOML file (errors with file:line);
-//! - [`store`]: SQLite (WAL) queue, runs and recovery after a crash;
-//! - [`series`]: one binary time-series file per run, and its CSV;
+//! - [`store`]: the queue, runs and series behind one trait — SQLite (WAL, recovery after a
+//!   crash) or PostgreSQL (replicas, `SKIP LOCKED` claims, leases);
+//! - [`series`]: one run's time series in a compact binary layout, and its CSV;
 //! - [`runner`]: one experiment, run (blocking);
 //! - [`scheduler`]: the worker pool and the change announcements.
 //!
 //! Not built yet (see docs/experiments.md): runs on a real arm through an edge agent
-//! (`AgentService`), and the PostgreSQL queue for several replicas.
+//! (`AgentService`).
 
 pub mod plan;
 pub mod runner;
