@@ -4,6 +4,7 @@
 # the arm against gravity, the agent's status and metrics, a stop. No hardware.
 #   bash examples/edge-sim-demo.sh [path/to/torqued]
 #   DEMO_SECONDS=10 bash examples/edge-sim-demo.sh   # the figures in docs/edge.md
+#   MAX_MISSES=25 bash examples/edge-sim-demo.sh      # ride through more missed periods (CI)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bin="${1:-target/release/torqued}"
@@ -14,8 +15,11 @@ trap 'kill $(jobs -p) 2>/dev/null || true; rm -rf "$dir"' EXIT
 "$bin" serve --listen 127.0.0.1:0 --log warn >"$dir/serve.out" 2>"$dir/serve.err" &
 for _ in $(seq 100); do grep -q "listening on" "$dir/serve.out" && break; sleep 0.1; done
 server="$(sed -n 's/^torqued serve: listening on //p' "$dir/serve.out")"
+# MAX_MISSES: a shared CI machine without real-time scheduling may stall the loop for a few
+# periods; the misses are counted below either way (the stop itself is tested in agent::cycle).
 sed -e "s|url = \"http://127.0.0.1:50051\"|url = \"http://$server\"|" \
     -e 's|control_listen = "127.0.0.1:9310"|control_listen = "127.0.0.1:0"|' \
+    -e "s|^max_misses = 5 |max_misses = ${MAX_MISSES:-5} |" \
     examples/edge-sim.toml >"$dir/edge.toml"
 "$bin" edge run --config "$dir/edge.toml" --log warn >"$dir/edge.out" 2>"$dir/edge.err" &
 for _ in $(seq 300); do grep -q "control endpoint on" "$dir/edge.out" && break; sleep 0.1; done
