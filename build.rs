@@ -7,6 +7,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let protos = [
         "proto/torqued/v1/control.proto",
         "proto/torqued/v1/experiment.proto",
+        "proto/torqued/v1/agent.proto",
     ];
     for p in protos {
         println!("cargo:rerun-if-changed={p}");

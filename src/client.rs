@@ -168,6 +168,24 @@ pub async fn experiments(cfg: &ClientConfig) -> Result<ExperimentClient, ClientE
     )
 }
 
+/// The generated `AgentService` client with the token interceptor (edge agents).
+pub type AgentClient = crate::proto::v1::agent_service_client::AgentServiceClient<
+    InterceptedService<Channel, BearerToken>,
+>;
+
+/// Connects an `AgentService` client.
+pub async fn agents(cfg: &ClientConfig) -> Result<AgentClient, ClientError> {
+    let channel = channel(cfg).await?;
+    Ok(
+        crate::proto::v1::agent_service_client::AgentServiceClient::with_interceptor(
+            channel,
+            bearer(cfg)?,
+        )
+        .max_decoding_message_size(crate::service::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(crate::service::MAX_MESSAGE_BYTES),
+    )
+}
+
 impl Client {
     pub async fn connect(cfg: &ClientConfig) -> Result<Self, ClientError> {
         let channel = channel(cfg).await?;

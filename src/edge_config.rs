@@ -139,9 +139,42 @@ struct FileJoint {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+struct FileExperiments {
+    arm: String,
+    #[serde(default = "default_speed_limit")]
+    speed_limit_rad_s: f64,
+    rest_q_rad: Option<Vec<f64>>,
+    #[serde(default = "default_settle")]
+    settle_s: f64,
+}
+
+fn default_speed_limit() -> f64 {
+    0.5
+}
+fn default_settle() -> f64 {
+    0.5
+}
+
+/// The agent's part in remote experiments (`[experiments]`): it registers its arm with the
+/// server's `AgentService` and runs the experiments that target it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExperimentArm {
+    /// The name experiments target.
+    pub arm: String,
+    /// The fastest joint speed of the moves to a run's start pose and back to rest, rad/s.
+    pub speed_limit_rad_s: f64,
+    /// Where the arm rests between runs, rad.
+    pub rest_q_rad: Vec<f64>,
+    /// How long the arm holds the start pose before a run, and rest after one, s.
+    pub settle_s: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
 struct FileEdge {
     agent: FileAgent,
     server: FileServer,
+    experiments: Option<FileExperiments>,
     bus: Spanned<FileBus>,
     joint: Vec<Spanned<FileJoint>>,
 }
@@ -199,6 +232,8 @@ pub struct EdgeConfig {
     pub envelope: Envelope,
     /// What every drive is set up with.
     pub setup: DriveSetup,
+    /// `None`: the agent takes no experiments.
+    pub experiments: Option<ExperimentArm>,
 }
 
 /// A config that cannot be used: `file:line: key: reason`.
@@ -447,8 +482,60 @@ impl EdgeConfig {
                 ),
             ));
         }
+        let experiments = match &f.experiments {
+            None => None,
+            Some(x) => {
+                let key = |k: &str| format!("experiments.{k}");
+                crate::experiment::plan::check_arm_name(&x.arm)
+                    .map_err(|r| err(line_of_key("arm"), &key("arm"), r))?;
+                let slowest = envelope.velocity_rad_s[..n]
+                    .iter()
+                    .copied()
+                    .fold(f64::INFINITY, f64::min);
+                if !(x.speed_limit_rad_s.is_finite()
+                    && x.speed_limit_rad_s > 0.0
+                    && x.speed_limit_rad_s < slowest)
+                {
+                    return Err(err(
+                        line_of_key("speed_limit_rad_s"),
+                        &key("speed_limit_rad_s"),
+                        format!(
+                            "{} rad/s: must be > 0 and below every joint's velocity_limit_rad_s ({slowest})",
+                            x.speed_limit_rad_s
+                        ),
+                    ));
+                }
+                let rest = x.rest_q_rad.clone().unwrap_or_else(|| vec![0.0; n]);
+                let inside = rest.len() == n
+                    && rest.iter().enumerate().all(|(j, q)| {
+                        let (lo, hi) = envelope.position_rad[j];
+                        q.is_finite() && *q > lo && *q < hi
+                    });
+                if !inside {
+                    return Err(err(
+                        line_of_key("rest_q_rad"),
+                        &key("rest_q_rad"),
+                        format!("{n} angles, each inside its joint's position_limits_rad"),
+                    ));
+                }
+                if !(x.settle_s.is_finite() && (0.0..=60.0).contains(&x.settle_s)) {
+                    return Err(err(
+                        line_of_key("settle_s"),
+                        &key("settle_s"),
+                        format!("{} s: must be in [0, 60]", x.settle_s),
+                    ));
+                }
+                Some(ExperimentArm {
+                    arm: x.arm.clone(),
+                    speed_limit_rad_s: x.speed_limit_rad_s,
+                    rest_q_rad: rest,
+                    settle_s: x.settle_s,
+                })
+            }
+        };
         let cycle_ms = period_ms.round() as u8;
         Ok(Self {
+            experiments,
             enable_timeout_ms: f.agent.enable_timeout_ms,
             control_listen: f.agent.control_listen,
             realtime: Realtime {
@@ -515,6 +602,29 @@ mod tests {
         let sim = EdgeConfig::parse(&example("edge-sim.toml"), "edge-sim.toml").unwrap();
         assert_eq!(sim.transport, Transport::Sim);
         assert_eq!(sim.setup.master_node, sim.agent_node);
+        // A real arm takes remote experiments only when its config says so.
+        assert_eq!(real.experiments, None);
+        let x = sim.experiments.unwrap();
+        assert_eq!((x.arm.as_str(), x.rest_q_rad.len()), ("sim-arm", 4));
+    }
+
+    #[test]
+    fn the_experiments_section_is_checked() {
+        let text = example("edge-sim.toml");
+        let bad = |from: &str, to: &str| {
+            EdgeConfig::parse(&replace(&text, from, to), "e.toml")
+                .unwrap_err()
+                .to_string()
+        };
+        assert!(bad("arm = \"sim-arm\"", "arm = \"sim\"")
+            .contains("experiments.arm: \"sim\" is the simulated arm"));
+        assert!(bad("speed_limit_rad_s = 0.5", "speed_limit_rad_s = 3.5")
+            .contains("below every joint's velocity_limit_rad_s (3)"));
+        assert!(bad(
+            "rest_q_rad = [0.0, 0.0, 0.0, 0.0]",
+            "rest_q_rad = [0.0, 0.0, 9.0, 0.0]"
+        )
+        .contains("experiments.rest_q_rad: 4 angles"));
     }
 
     fn replace(text: &str, from: &str, to: &str) -> String {

@@ -144,6 +144,7 @@ fn the_sim_twin_tracks_the_benchmark_as_well_as_the_closed_loop() {
     rt.spawn(link::run(
         link::LinkConfig::from_edge(&cfg, client),
         shared.clone(),
+        None,
     ));
     let started = Instant::now();
     while !shared.link_up.load(Ordering::Acquire) {

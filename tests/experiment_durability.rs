@@ -97,7 +97,7 @@ async fn a_sigkilled_server_loses_nothing_it_accepted() {
     first.wait().unwrap();
     let killed_at = SystemTime::now();
 
-    // Runs on a real arm are not built yet; put one in flight as the server would have.
+    // Put a real-arm run in flight as the server's agent service would have (no agent needed).
     let arm = {
         let (store, _) = SqliteStore::open(&dir.join("data")).unwrap();
         let mut spec = short("on the arm");

@@ -205,13 +205,31 @@ async fn a_bad_spec_is_refused_with_the_field_and_nothing_is_stored() {
         err.message(),
         "spec.controllers[1].preset: unknown preset 'fast' (paper-sim, paper-experiment)"
     );
+    // A real arm's spec has no simulator settings, and its name is checked.
     let mut arm = paper_comparison("paper-sim", 1.0);
     arm.target = "arm-1".into();
+    let err = c
+        .submit(pb::SubmitExperimentRequest {
+            spec: Some(arm.clone()),
+        })
+        .await
+        .unwrap_err();
+    assert!(
+        err.message()
+            .starts_with("spec.sim: applies to target \"sim\" only"),
+        "{err}"
+    );
+    arm.sim = None;
+    arm.target = "arm/1".into();
     let err = c
         .submit(pb::SubmitExperimentRequest { spec: Some(arm) })
         .await
         .unwrap_err();
-    assert!(err.message().starts_with("spec.target: 'arm-1'"), "{err}");
+    assert!(
+        err.message()
+            .starts_with("spec.target: 'arm/1': '/' is not one of"),
+        "{err}"
+    );
     let err = c
         .submit(pb::SubmitExperimentRequest { spec: None })
         .await

@@ -11,12 +11,15 @@
 //!   with backoff. It never touches the bus.
 //! - [`control`]: the operator's endpoint (HTTP on loopback): `GET /status`, `POST /arm`,
 //!   `POST /stop`, `GET /metrics`.
+//! - [`experiments`] (with an `[experiments]` section): the arm registered with the server's
+//!   `AgentService`; assigned runs go through their own sessions, handed over to the link.
 //!
 //! A stop (any fault, a lost server, K missed deadlines, a limit, an operator) is a quick stop
 //! of every drive; torque comes back only after an explicit arm (`torqued edge arm`).
 
 pub mod control;
 pub mod cycle;
+pub mod experiments;
 pub mod link;
 mod report;
 
@@ -329,10 +332,21 @@ pub async fn run(
         "every drive ready; disarmed until an arm"
     );
     ready(control_addr);
-    let link = tokio::spawn(link::run(
-        link::LinkConfig::from_edge(&cfg, client),
-        shared.clone(),
-    ));
+    let link_cfg = link::LinkConfig::from_edge(&cfg, client);
+    let (handovers, experiments) = match &cfg.experiments {
+        None => (None, None),
+        Some(arm) => {
+            let (tx, rx) = tokio::sync::mpsc::channel(1);
+            let ctx = experiments::RunContext {
+                arm: arm.clone(),
+                link: link_cfg.clone(),
+                shared: shared.clone(),
+                handovers: tx,
+            };
+            (Some(rx), Some(tokio::spawn(experiments::run(ctx))))
+        }
+    };
+    let link = tokio::spawn(link::run(link_cfg, shared.clone(), handovers));
     let control = tokio::spawn(control::serve(listener, shared.clone()));
     let stats = tokio::spawn(log_stats(shared.clone()));
     shutdown.await;
@@ -340,6 +354,9 @@ pub async fn run(
     let _ = tokio::task::spawn_blocking(move || thread.join()).await;
     control.abort();
     stats.abort();
+    if let Some(x) = experiments {
+        x.abort();
+    }
     let _ = link.await;
     Ok(())
 }

@@ -1,6 +1,7 @@
-//! Experiments: a durable queue of controller comparisons on the simulated arm, their stored
-//! results and the paper's tables.
+//! Experiments: a durable queue of controller comparisons on the simulated arm or a real one,
+//! their stored results and the paper's tables.
 //!
+//! - [`arm_run`]: a real arm's samples (from its edge agent) made into a recording;
 //! - [`plan`]: a spec checked (errors name the field) and turned into runs;
 //! - [`spec_file`]: the same spec as a TOML file (errors with file:line);
 //! - [`store`]: the queue, runs and series behind one trait — SQLite (WAL, recovery after a
@@ -9,9 +10,10 @@
 //! - [`runner`]: one experiment, run (blocking);
 //! - [`scheduler`]: the worker pool and the change announcements.
 //!
-//! Not built yet (see docs/experiments.md): runs on a real arm through an edge agent
-//! (`AgentService`).
+//! Runs on a real arm are dispatched by `service::agents` (the `AgentService` its edge agent
+//! connects to), one at a time per arm.
 
+pub mod arm_run;
 pub mod plan;
 pub mod runner;
 pub mod scheduler;

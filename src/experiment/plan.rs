@@ -61,9 +61,19 @@ pub struct RunPlan {
     pub repetition: u32,
 }
 
+/// Where an experiment runs.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Target {
+    /// The simulated arm, in the server's workers.
+    Sim,
+    /// A real arm, through its edge agent (`AgentService`), by name.
+    Arm(String),
+}
+
 /// A checked experiment.
 #[derive(Debug, Clone)]
 pub struct Plan {
+    pub target: Target,
     pub model: ArmModel,
     pub controllers: Vec<ControllerPlan>,
     pub closed_loop: ClosedLoopConfig,
@@ -71,8 +81,26 @@ pub struct Plan {
     pub runs: Vec<RunPlan>,
 }
 
-/// The one target that runs today.
+/// The simulated arm's target name.
 pub const SIM_TARGET: &str = "sim";
+
+/// Checks an arm's name (an experiment's target, an agent's Hello): 1–64 characters of
+/// `[A-Za-z0-9_-]`, and not `sim`.
+pub fn check_arm_name(name: &str) -> Result<(), String> {
+    if name == SIM_TARGET {
+        return Err("\"sim\" is the simulated arm, not an arm's name".into());
+    }
+    if name.is_empty() || name.len() > 64 {
+        return Err(format!("1 to 64 characters, got {}", name.len()));
+    }
+    if let Some(c) = name
+        .chars()
+        .find(|c| !(c.is_ascii_alphanumeric() || *c == '-' || *c == '_'))
+    {
+        return Err(format!("'{name}': '{c}' is not one of A-Z a-z 0-9 - _"));
+    }
+    Ok(())
+}
 
 /// Checks `spec`; the plan of its runs.
 pub fn plan(spec: &pb::ExperimentSpec) -> Result<Plan, SpecError> {
@@ -82,18 +110,25 @@ pub fn plan(spec: &pb::ExperimentSpec) -> Result<Plan, SpecError> {
     if spec.name.len() > 200 {
         return Err(err("spec.name", "longer than 200 bytes"));
     }
-    match spec.target.as_str() {
-        SIM_TARGET => {}
-        "" => return Err(err("spec.target", "required: \"sim\"")),
-        other => {
+    let target = match spec.target.as_str() {
+        SIM_TARGET => Target::Sim,
+        "" => {
             return Err(err(
                 "spec.target",
-                format!(
-                    "'{other}': runs on a real arm are not built yet; the only target is \"sim\""
-                ),
+                "required: \"sim\" or the name of an arm served by an edge agent",
             ))
         }
-    }
+        arm => {
+            check_arm_name(arm).map_err(|reason| err("spec.target", reason))?;
+            if spec.sim.is_some() {
+                return Err(err(
+                    "spec.sim",
+                    format!("applies to target \"sim\" only; '{arm}' is a real arm (its own sensors, dynamics and disturbances)"),
+                ));
+            }
+            Target::Arm(arm.to_string())
+        }
+    };
     let model = match &spec.model {
         None => ArmModel::preset("paper-arm").ok_or_else(|| err("spec.model", "no paper-arm"))?,
         Some(m) => convert::model(Some(m)).map_err(|e| rebase(e, "model", "spec.model"))?,
@@ -203,6 +238,7 @@ pub fn plan(spec: &pb::ExperimentSpec) -> Result<Plan, SpecError> {
         }
     }
     Ok(Plan {
+        target,
         model,
         controllers,
         closed_loop,
@@ -390,6 +426,17 @@ mod tests {
     }
 
     #[test]
+    fn an_arm_target_plans_like_sim() {
+        let mut s = paper_comparison("paper-experiment", 2.0);
+        s.target = "lab-arm_1".into();
+        s.sim = None;
+        let p = plan(&s).unwrap();
+        assert_eq!(p.target, Target::Arm("lab-arm_1".into()));
+        assert_eq!(p.runs.len(), 3);
+        assert_eq!(p.closed_loop.case.duration_s, 2.0);
+    }
+
+    #[test]
     fn errors_name_the_field() {
         let bad = |f: &dyn Fn(&mut pb::ExperimentSpec)| {
             let mut s = paper_comparison("paper-sim", 1.0);
@@ -397,7 +444,14 @@ mod tests {
             plan(&s).unwrap_err().to_string()
         };
         assert_eq!(bad(&|s| s.name.clear()), "spec.name: required");
-        assert!(bad(&|s| s.target = "arm-1".into()).starts_with("spec.target: 'arm-1'"));
+        // An arm's spec has no simulator settings; its name is checked.
+        assert!(bad(&|s| s.target = "arm-1".into()).starts_with("spec.sim: applies to target"));
+        assert!(bad(&|s| {
+            s.target = "arm 1".into();
+            s.sim = None;
+        })
+        .starts_with("spec.target: 'arm 1': ' ' is not one of"));
+        assert!(bad(&|s| s.target.clear()).starts_with("spec.target: required"));
         assert!(bad(&|s| s.controllers[1].kind = 9).starts_with("spec.controllers[1].kind: "));
         assert!(bad(&|s| {
             s.controllers[2].gains = Some(pb::controller_spec::Gains::Preset("x".into()))

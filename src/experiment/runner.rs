@@ -9,7 +9,7 @@ use crate::closed_loop::{self, Go};
 use crate::control::Controller;
 use crate::metrics::{self, MetricsConfig};
 
-use super::plan::Plan;
+use super::plan::{Plan, RunPlan};
 use super::store::{Record, RunRow, Store, StoreError};
 
 /// How a run of [`run`] ended.
@@ -22,6 +22,22 @@ pub enum Outcome {
     /// this one's lease ran out: the store is left as it is (re-queued when the SQLite store is
     /// next opened, or when the lease expires).
     Interrupted,
+}
+
+/// A finished run as the store keeps it.
+pub fn run_row(
+    run: &RunPlan,
+    m: &metrics::Metrics,
+    warnings: Vec<String>,
+) -> Result<RunRow, StoreError> {
+    Ok(RunRow {
+        index: run.index,
+        controller: run.controller,
+        repetition: run.repetition,
+        metrics_json: serde_json::to_string(m)
+            .map_err(|e| StoreError::Corrupt(format!("metrics: {e}")))?,
+        warnings,
+    })
 }
 
 /// How often progress is written and the cancel flag read.
@@ -121,14 +137,7 @@ pub fn run(
             }
         };
         let m = metrics::compute(&recording, &metrics_cfg);
-        let row = RunRow {
-            index: run.index,
-            controller: run.controller,
-            repetition: run.repetition,
-            metrics_json: serde_json::to_string(&m)
-                .map_err(|e| StoreError::Corrupt(format!("metrics: {e}")))?,
-            warnings: warnings.iter().map(ToString::to_string).collect(),
-        };
+        let row = run_row(run, &m, warnings.iter().map(ToString::to_string).collect())?;
         store.add_run(&rec.id, &row, &recording, 100.0 * (finished + 1.0) / total)?;
         changed();
     }

@@ -34,7 +34,7 @@ impl Queue {
         })
     }
 
-    fn announce(&self, id: &str) {
+    pub(crate) fn announce(&self, id: &str) {
         // No receiver (nobody watching) is not an error.
         let _ = self.changes.send(id.to_string());
     }

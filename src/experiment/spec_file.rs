@@ -531,8 +531,8 @@ gains = "paper-sim"
             "x.toml:6: duration_s: must be > 0 s (or 0 for the case's own), got -2"
         );
         assert!(
-            err(&PAPER.replace("target = \"sim\"", "target = \"arm-1\""))
-                .starts_with("x.toml:3: target: 'arm-1'")
+            err(&PAPER.replace("target = \"sim\"", "target = \"arm 1\""))
+                .starts_with("x.toml:3: target: 'arm 1': ' ' is not one of")
         );
         assert!(
             err(&PAPER.replace("kind = \"fontsm-sta\"", "kind = \"pid\""))
@@ -544,7 +544,11 @@ gains = "paper-sim"
 
     #[test]
     fn the_example_spec_files_are_valid() {
-        for name in ["experiment-paper.toml", "experiment-custom.toml"] {
+        for name in [
+            "experiment-paper.toml",
+            "experiment-custom.toml",
+            "experiment-arm.toml",
+        ] {
             let path = Path::new(env!("CARGO_MANIFEST_DIR"))
                 .join("examples")
                 .join(name);

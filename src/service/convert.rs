@@ -170,6 +170,28 @@ pub fn trajectory(t: Option<&pb::Trajectory>, field: &str) -> Result<Trajectory,
 }
 
 /// A trajectory update's mode.
+/// A sinusoid back to its message (the cases' trajectories); `None` for waypoints, which keep
+/// only their fitted quintics.
+pub fn trajectory_to_proto(t: &Trajectory) -> Option<pb::Trajectory> {
+    match t {
+        Trajectory::Sinusoid(s) => Some(pb::Trajectory {
+            kind: Some(pb::trajectory::Kind::Sinusoid(pb::Sinusoid {
+                joints: s
+                    .joints()
+                    .iter()
+                    .map(|j| pb::SineJoint {
+                        amplitude_rad: j.amplitude_rad,
+                        frequency_hz: j.frequency_hz,
+                        phase_rad: j.phase_rad,
+                        offset_rad: j.offset_rad,
+                    })
+                    .collect(),
+            })),
+        }),
+        Trajectory::Waypoints(_) => None,
+    }
+}
+
 pub fn update_mode(u: &pb::TrajectoryUpdate) -> Result<UpdateMode, Status> {
     match pb::UpdateMode::try_from(u.mode) {
         Ok(pb::UpdateMode::Replace) | Ok(pb::UpdateMode::Unspecified) => Ok(UpdateMode::Replace),

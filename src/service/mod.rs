@@ -12,6 +12,7 @@
 //! ([`crate::session::Session::step`], no allocation), a few relaxed atomic adds for the metrics,
 //! encode (the reply's repeated fields are allocated by prost).
 
+pub mod agents;
 pub mod auth;
 pub mod config;
 pub mod convert;
@@ -353,6 +354,7 @@ pub async fn serve_on(
         crate::experiment::scheduler::spawn(q.clone(), workers, workers_stopping)
     });
     let experiment_service = experiments::Experiments::new(queue.clone(), admins);
+    let agent_service = agents::Agents::new(queue.clone(), workers_stop.subscribe());
     let (service, stop) = Service::new(limits, metrics.clone());
     // Frees sessions left without a stream past the grace period.
     let registry = service.registry.clone();
@@ -418,6 +420,10 @@ pub async fn serve_on(
     );
     let experiments_authenticated = tonic::service::interceptor::InterceptedService::new(
         experiment_service.into_server(),
+        authenticator.clone(),
+    );
+    let agents_authenticated = tonic::service::interceptor::InterceptedService::new(
+        agent_service.into_server(),
         authenticator,
     );
     let mut builder = tonic::transport::Server::builder()
@@ -432,6 +438,7 @@ pub async fn serve_on(
         .add_service(reflection_v1alpha)
         .add_service(authenticated)
         .add_service(experiments_authenticated)
+        .add_service(agents_authenticated)
         .serve_with_incoming_shutdown(incoming, stopping);
     let gave_up = async {
         let _ = stopped.wait_for(|s| *s).await;
