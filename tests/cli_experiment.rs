@@ -184,17 +184,20 @@ fn a_bad_spec_file_names_its_line_and_is_not_submitted() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-#[test]
-fn the_demo_prints_the_three_tables_and_writes_the_report() {
-    let dir = tmp("demo");
+/// `torqued demo` (through the edge agent) or `torqued demo --in-server`: the tables, the
+/// report, and a line naming the path taken.
+fn demo(extra: &[&str], names: &str) {
+    let dir = tmp(&format!("demo{}", extra.len()));
     let out_dir = dir.join("report");
-    let out = common::torqued(&[
+    let mut args = vec![
         "demo",
         "--duration-s",
         "0.5",
         "--out",
         out_dir.to_str().unwrap(),
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    let out = common::torqued(&args);
     assert!(out.status.success(), "{}", text(&out.stderr));
     let stdout = text(&out.stdout);
     assert!(
@@ -205,14 +208,25 @@ fn the_demo_prints_the_three_tables_and_writes_the_report() {
         "Convergence time (s)",
         "Chattering index",
         "Terminal RMSE (mm)",
+        "succeeded",
+        names,
     ] {
         assert!(stdout.contains(t), "{t}: {stdout}");
     }
-    assert!(
-        stdout.contains("paper-experiment gains, hall sensors"),
-        "{stdout}"
-    );
     assert!(out_dir.join("report.md").exists());
     assert!(out_dir.join("terminal_path.png").exists());
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn the_demo_runs_through_an_edge_agent_and_writes_the_report() {
+    demo(
+        &[],
+        "paper comparison (paper-experiment gains) on 'sim-arm' via its edge agent",
+    );
+}
+
+#[test]
+fn the_demo_in_the_server_runs_the_simulator_with_hall_sensors() {
+    demo(&["--in-server"], "paper-experiment gains, hall sensors");
 }

@@ -479,3 +479,61 @@ async fn the_server_checks_agents_and_fails_a_run_whose_agent_disconnects() {
     assert_eq!((state(&y), y.attempts), (pb::ExperimentState::Failed, 1));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cancel_or_a_stop_ends_the_run_and_the_arm_waits_for_the_operator() {
+    let dir = data_dir("cancel");
+    let url = serve(&dir).await;
+    let (agent, _stop) = start_agent(agent_config(&url, true, false)).await;
+    let mut c = experiments(&url).await;
+    let only = |kind: usize, duration_s: f64| {
+        let mut s = arm_spec(duration_s);
+        s.controllers = vec![s.controllers[kind].clone()];
+        s
+    };
+    // Cancelled during the run itself (past the move to the start pose: 10 %).
+    let x = submit(&mut c, only(0, 30.0)).await;
+    wait_until(&mut c, &x.id, "the run under way", |e| {
+        e.progress_percent > 15.0 || finished(e)
+    })
+    .await;
+    c.cancel(pb::CancelExperimentRequest {
+        experiment_id: x.id.clone(),
+    })
+    .await
+    .unwrap();
+    let x = wait_until(&mut c, &x.id, "cancelled", finished).await;
+    assert_eq!(state(&x), pb::ExperimentState::Cancelled, "{x:?}");
+    // The arm went back to rest and takes the next one.
+    let y = submit(&mut c, only(0, 0.5)).await;
+    let y = wait_until(&mut c, &y.id, "after a cancel", finished).await;
+    assert_eq!(state(&y), pb::ExperimentState::Succeeded, "{y:?}");
+
+    // A stop (here the operator's) fails the run with its reason ...
+    let z = submit(&mut c, only(0, 30.0)).await;
+    wait_until(&mut c, &z.id, "the run under way", |e| {
+        e.progress_percent > 15.0 || finished(e)
+    })
+    .await;
+    let answer = tokio::task::spawn_blocking(move || operator(agent, "/stop"))
+        .await
+        .unwrap();
+    assert!(answer.starts_with("HTTP/1.1 200"), "{answer}");
+    let z = wait_until(&mut c, &z.id, "stopped", finished).await;
+    assert_eq!(state(&z), pb::ExperimentState::Failed, "{z:?}");
+    assert!(z.reason.contains("the arm stopped: "), "{}", z.reason);
+    // ... and nothing more runs until an operator arms the arm again.
+    let w = submit(&mut c, only(0, 0.5)).await;
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    assert_eq!(
+        state(&get(&mut c, &w.id).await),
+        pb::ExperimentState::Queued
+    );
+    let answer = tokio::task::spawn_blocking(move || operator(agent, "/arm"))
+        .await
+        .unwrap();
+    assert!(answer.starts_with("HTTP/1.1 200"), "{answer}");
+    let w = wait_until(&mut c, &w.id, "after the arm", finished).await;
+    assert_eq!(state(&w), pb::ExperimentState::Succeeded, "{w:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

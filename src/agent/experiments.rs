@@ -30,8 +30,10 @@ use crate::proto::v1 as pb;
 const HEARTBEAT_EVERY: Duration = Duration::from_secs(1);
 /// How often a running run reports progress.
 const PROGRESS_EVERY: Duration = Duration::from_millis(250);
-/// The link takes a handed-over stream at its next sample: this long is a link that is down.
-const SWITCH_TIMEOUT: Duration = Duration::from_secs(5);
+/// A handed-over stream not taken this long (agent time) after it was due, and this long in
+/// wall time, is a link that is down.
+const SWITCH_GRACE_S: f64 = 1.0;
+const SWITCH_TIMEOUT: Duration = Duration::from_secs(2);
 /// The shortest move to a start pose or to rest, s.
 const MIN_MOVE_S: f64 = 0.5;
 
@@ -116,7 +118,10 @@ async fn one_registration(ctx: &RunContext) -> Result<(), client::ClientError> {
         .await?
         .into_inner();
     tracing::info!(arm = %ctx.arm.arm, "registered with the server for experiments");
-    let mut tick = tokio::time::interval(HEARTBEAT_EVERY);
+    // A heartbeat every second, and at once when readiness changes (so the server never
+    // assigns a run to an arm that just stopped).
+    let mut tick = tokio::time::interval(Duration::from_millis(50));
+    let mut last_beat: Option<(std::time::Instant, bool)> = None;
     // The run in progress: its cancel switch and its task; `busy` is cleared by the run just
     // before it reports its end, so the server's next assignment is never refused.
     let mut current: Option<(oneshot::Sender<String>, tokio::task::JoinHandle<()>)> = None;
@@ -127,8 +132,13 @@ async fn one_registration(ctx: &RunContext) -> Result<(), client::ClientError> {
                 if ctx.shared.shutdown.load(Ordering::Acquire) {
                     break Ok(());
                 }
-                if out.send(heartbeat(&ctx.shared)).await.is_err() {
-                    break Err(client::ClientError::StreamEnded);
+                let now = ready(&ctx.shared);
+                let due = last_beat.is_none_or(|(at, was)| at.elapsed() >= HEARTBEAT_EVERY || was != now);
+                if due {
+                    last_beat = Some((std::time::Instant::now(), now));
+                    if out.send(heartbeat(&ctx.shared)).await.is_err() {
+                        break Err(client::ClientError::StreamEnded);
+                    }
                 }
             }
             m = inbound.message() => match m {
@@ -221,6 +231,9 @@ async fn run_one(
         }
     }
     busy.store(false, Ordering::Release);
+    // Whether the arm can take the next run, before the end of this one: the server reads them
+    // in order.
+    let _ = out.send(heartbeat(&ctx.shared)).await;
     let _ = out.send(msg).await;
 }
 
@@ -287,21 +300,27 @@ async fn run_phases(
         let from = now_q(&ctx.shared, n).ok_or_else(|| Abort::Stopped("no state yet".into()))?;
         let t1 = move_duration_s(&from, &a.start_q_rad, ctx.arm.speed_limit_rad_s);
         let to_start = request(min_jerk(&from, &a.start_q_rad, t1));
-        let s1 = hand_over(&mut client, ctx, to_start, None).await?;
+        let now = f64::NEG_INFINITY;
+        let rx = hand_over(&mut client, ctx, to_start, None, now, false).await?;
+        let s1 = switch(ctx, rx, now, cancel, &mut |_| {}).await?;
         close(&mut client, s1.replaced).await;
-        hold_until(ctx, s1.t0_s, t1 + ctx.arm.settle_s, cancel, &mut |f| {
-            let _ = out.try_send(progress("to-start", 0.1 * f));
-        })
-        .await?;
 
-        // 2. The run, recorded.
+        // 2. The run, recorded: its session takes over at the sample that ends the hold, so
+        // when it starts does not depend on how fast this task is.
         let traj = a
             .trajectory
             .clone()
             .ok_or_else(|| Abort::Failed("the assignment has no trajectory".into()))?;
         let (chunks_tx, mut chunks) = mpsc::channel::<pb::RunSamples>(64);
         let recorder = Recorder::new(n, a.duration_s, chunks_tx);
-        let s2 = hand_over(&mut client, ctx, request(traj), Some(recorder)).await?;
+        let hold_s = t1 + ctx.arm.settle_s;
+        let at = s1.t0_s + hold_s;
+        let rx = hand_over(&mut client, ctx, request(traj), Some(recorder), at, false).await?;
+        let s2 = switch(ctx, rx, at, cancel, &mut |t| {
+            let f = ((t - s1.t0_s) / hold_s).clamp(0.0, 1.0);
+            let _ = out.try_send(progress("to-start", 0.1 * f));
+        })
+        .await?;
         close(&mut client, s2.replaced).await;
         let mut tick = tokio::time::interval(PROGRESS_EVERY);
         let mut last_t = f64::NEG_INFINITY;
@@ -337,7 +356,8 @@ async fn run_phases(
     }
     .await;
 
-    // 3. Back to rest, whatever happened, while torque is on.
+    // 3. Back to rest, whatever happened, while torque is on; with torque off, a session that
+    // holds where the arm is, so a later arm does not resume the run's trajectory.
     if stopped(&ctx.shared).is_none() {
         let back = to_rest(ctx, &mut client, &request, &mut |f| {
             let _ = out.try_send(progress("to-rest", 0.9 + 0.1 * f));
@@ -345,6 +365,18 @@ async fn run_phases(
         .await;
         if let (Ok(()), Err(e)) = (&result, back) {
             return Err(e);
+        }
+    } else {
+        let mut hold = ctx.link.request.clone();
+        hold.initial_trajectory = None;
+        let now = f64::NEG_INFINITY;
+        let (_keep, mut never) = oneshot::channel::<String>();
+        match hand_over(&mut client, ctx, hold, None, now, true).await {
+            Ok(rx) => match switch(ctx, rx, now, &mut never, &mut |_| {}).await {
+                Ok(s) => close(&mut client, s.replaced).await,
+                Err(e) => tracing::warn!(error = %e, "after a stopped run: no hold session"),
+            },
+            Err(e) => tracing::warn!(error = %e, "after a stopped run: no hold session"),
         }
     }
     result
@@ -359,16 +391,14 @@ async fn to_rest(
     let n = ctx.link.dof;
     let from = now_q(&ctx.shared, n).ok_or_else(|| Abort::Stopped("no state".into()))?;
     let t3 = move_duration_s(&from, &ctx.arm.rest_q_rad, ctx.arm.speed_limit_rad_s);
-    let s3 = hand_over(
-        client,
-        ctx,
-        request(min_jerk(&from, &ctx.arm.rest_q_rad, t3)),
-        None,
-    )
-    .await?;
-    close(client, s3.replaced).await;
+    let now = f64::NEG_INFINITY;
+    let to_rest = request(min_jerk(&from, &ctx.arm.rest_q_rad, t3));
+    // The idle session from now on: a reconnect may re-attach it.
+    let rx = hand_over(client, ctx, to_rest, None, now, true).await?;
     // A cancel cannot cut the way back short.
     let (_keep, mut never) = oneshot::channel::<String>();
+    let s3 = switch(ctx, rx, now, &mut never, &mut |_| {}).await?;
+    close(client, s3.replaced).await;
     hold_until(ctx, s3.t0_s, t3 + ctx.arm.settle_s, &mut never, progress).await
 }
 
@@ -383,13 +413,16 @@ fn min_jerk(from: &[f64], to: &[f64], duration_s: f64) -> pb::Trajectory {
     }
 }
 
-/// Creates a session, attaches it and hands it to the link; resolves once the link switched.
+/// Creates a session, attaches it and hands it to the link (to take over at `at_s`); the
+/// receiver hears when it did.
 async fn hand_over(
     client: &mut Client,
     ctx: &RunContext,
     request: pb::CreateSessionRequest,
     recorder: Option<Recorder>,
-) -> Result<Switched, Abort> {
+    at_s: f64,
+    reattach: bool,
+) -> Result<oneshot::Receiver<Switched>, Abort> {
     let created = client.create_session(request).await.map_err(|s| {
         Abort::Failed(format!(
             "the server refused the run's session: {}",
@@ -406,19 +439,55 @@ async fn hand_over(
         .send(Handover {
             session_id: id.clone(),
             stream,
+            at_s,
+            reattach,
             recorder,
             started,
         })
         .await
         .map_err(|_| Abort::Failed("the link is gone".into()))?;
-    // The link switches at its next sample; a link that went down drops the handover.
-    match tokio::time::timeout(SWITCH_TIMEOUT, switched).await {
-        Ok(Ok(s)) => Ok(s),
-        Ok(Err(_)) => Err(Abort::Stopped("the link dropped the run's session".into())),
-        Err(_) => Err(Abort::Stopped(format!(
-            "the link did not take the run's session within {} s",
-            SWITCH_TIMEOUT.as_secs()
-        ))),
+    Ok(switched)
+}
+
+/// Waits for the link to take a handed-over stream (due at `at_s`), reporting the agent's
+/// clock meanwhile; ends early on a stop or a cancel, or when the link has not switched
+/// `SWITCH_GRACE_S` of agent time after it was due (a link that went down drops it).
+async fn switch(
+    ctx: &RunContext,
+    mut switched: oneshot::Receiver<Switched>,
+    at_s: f64,
+    cancel: &mut oneshot::Receiver<String>,
+    progress: &mut (dyn FnMut(f64) + Send),
+) -> Result<Switched, Abort> {
+    let t_now = || ctx.shared.latest_state().map_or(0.0, |s| s.t_s);
+    let due = at_s.max(t_now());
+    let mut tick = tokio::time::interval(Duration::from_millis(20));
+    let mut last = std::time::Instant::now();
+    let started = std::time::Instant::now();
+    loop {
+        tokio::select! {
+            s = &mut switched => {
+                return s.map_err(|_| Abort::Stopped("the link dropped the run's session".into()));
+            }
+            _ = tick.tick() => {}
+            r = &mut *cancel => return Err(Abort::Cancelled(r.unwrap_or_else(|_| "the agent stream ended".into()))),
+        }
+        if ctx.shared.shutdown.load(Ordering::Acquire) {
+            return Err(Abort::Failed("the agent is shutting down".into()));
+        }
+        if let Some(why) = stopped(&ctx.shared) {
+            return Err(Abort::Stopped(why));
+        }
+        let t = t_now();
+        if t > due + SWITCH_GRACE_S && started.elapsed() > SWITCH_TIMEOUT {
+            return Err(Abort::Stopped(format!(
+                "the link did not take the run's session (due at {due:.3} s, now {t:.3} s)"
+            )));
+        }
+        if last.elapsed() >= PROGRESS_EVERY {
+            last = std::time::Instant::now();
+            progress(t);
+        }
     }
 }
 

@@ -63,10 +63,16 @@ impl LinkConfig {
     }
 }
 
-/// An attached Control stream for the link to use from the next state sample on.
+/// An attached Control stream for the link to use from the first state sample at or after
+/// `at_s` (agent clock; `f64::NEG_INFINITY`: the next one). A newer handover replaces one
+/// still pending.
 pub struct Handover {
     pub session_id: String,
     pub stream: ControlStream,
+    pub at_s: f64,
+    /// Whether a reconnect may re-attach this session. A run's sessions may not (a re-armed
+    /// arm must not resume a run's trajectory); the link then opens a fresh idle session.
+    pub reattach: bool,
     /// Record the samples of this stream (the run itself).
     pub recorder: Option<Recorder>,
     /// Told when the link switched: at which sample time, and the session it left.
@@ -175,11 +181,13 @@ fn empty_chunk(dof: usize) -> pb::RunSamples {
     }
 }
 
-/// The session the link is on: its id and the agent's clock at its time 0.
+/// The session the link is on: its id, the agent's clock at its time 0, and whether a
+/// reconnect may re-attach it.
 #[derive(Debug, Clone)]
 struct Current {
     id: String,
     t0_s: f64,
+    reattach: bool,
 }
 
 /// Runs until the shared shutdown flag: connect, create or re-attach, stream, reconnect; takes
@@ -246,7 +254,7 @@ async fn one_session(
 ) -> Result<(), ClientError> {
     let mut client = Client::connect(&cfg.client).await?;
     let now = match current.clone() {
-        Some(c) if client.get_session(&c.id).await.is_ok() => c,
+        Some(c) if c.reattach && client.get_session(&c.id).await.is_ok() => c,
         _ => {
             let created = client.create_session(cfg.request.clone()).await?;
             for w in &created.warnings {
@@ -255,7 +263,11 @@ async fn one_session(
             let id = created.session.map(|s| s.id).unwrap_or_default();
             tracing::info!(session = %id, "session created");
             // The idle session runs on the agent's own clock.
-            Current { id, t0_s: 0.0 }
+            Current {
+                id,
+                t0_s: 0.0,
+                reattach: true,
+            }
         }
     };
     *current = Some(now.clone());
@@ -275,12 +287,14 @@ async fn one_session(
             v = next_state(shared, seen) => {
                 seen = v;
                 let Some(s) = shared.latest_state() else { continue };
-                if let Some(h) = pending.take() {
+                if let Some(h) = pending.take_if(|h| s.t_s >= h.at_s) {
                     // Switch before this sample: it is the new stream's time 0.
                     (tx, inbound) = h.stream.split();
                     t0_s = s.t_s;
                     recorder = h.recorder;
-                    let replaced = current.replace(Current { id: h.session_id.clone(), t0_s }).map(|c| c.id);
+                    let replaced = current
+                        .replace(Current { id: h.session_id.clone(), t0_s, reattach: h.reattach })
+                        .map(|c| c.id);
                     tracing::debug!(session = %h.session_id, "Control stream handed over");
                     let _ = h.started.send(Switched { t0_s, replaced });
                 }
@@ -288,7 +302,7 @@ async fn one_session(
                 tx.send_state(s.seq, s.t_s - t0_s, &s.q_rad[..n], qd).await?;
                 sent[(s.seq % 64) as usize] = Some((s, Instant::now()));
             }
-            h = next_handover(handovers), if pending.is_none() => match h {
+            h = next_handover(handovers) => match h {
                 Some(h) => pending = Some(h),
                 // Nobody can hand over any more.
                 None => *handovers = None,

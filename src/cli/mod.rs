@@ -45,7 +45,7 @@ enum Command {
     /// Schedule experiments on a server and fetch their results (torqued.v1.ExperimentService).
     Experiment(experiment_cmd::ExperimentArgs),
     /// The paper's comparison through the whole service, with no setup: an in-process server,
-    /// a temporary store, the three tables and a report.
+    /// a temporary store, an edge agent on simulated drives, the three tables and a report.
     Demo(demo_cmd::DemoArgs),
 }
 
