@@ -6,8 +6,8 @@
 //! only an operator does.
 //!
 //! An experiment run ([`super::experiments`]) opens its own sessions and *hands their streams
-//! over* ([`Handover`]): the link switches at the next sample, so the cycle never waits for a
-//! session to be created. Each stream has its own clock (0 at its first sample; the deadlines
+//! over* ([`Handover`]): the link switches at the sample the handover names (the next one, or
+//! the one that ends a hold), so the cycle never waits for a session to be created. Each stream has its own clock (0 at its first sample; the deadlines
 //! it returns are moved back to the agent's clock), and a handed-over stream may record what
 //! it sends and gets back ([`Recorder`]) for the run's results.
 

@@ -42,6 +42,21 @@ def test_a_bad_spec_names_the_field_and_a_queued_experiment_can_be_cancelled(exp
             c.wait_experiment(e.id)
 
 
+def test_an_experiment_for_an_arm_waits_for_its_agent(experiment_server):
+    spec = torqued.experiment_spec("on the arm", target="lab-arm", gains="paper-experiment")
+    assert spec.target == "lab-arm" and not spec.HasField("sim")
+    with pytest.raises(ValueError, match="sensor applies to target 'sim' only"):
+        torqued.experiment_spec("x", target="lab-arm", sensor="hall")
+    with torqued.Client(experiment_server) as c:
+        e = c.submit_experiment(spec)
+        # No agent for "lab-arm" is connected: it stays queued until one is (and is armed).
+        assert c.get_experiment(e.id).state == xpb.EXPERIMENT_STATE_QUEUED
+        assert c.cancel_experiment(e.id).state == xpb.EXPERIMENT_STATE_CANCELLED
+        bad = torqued.experiment_spec("bad", target="lab arm")
+        with pytest.raises(torqued.TorquedError, match="INVALID_ARGUMENT: spec.target: 'lab arm'"):
+            c.submit_experiment(bad)
+
+
 def test_the_example_script_prints_the_tables(experiment_server):
     import subprocess
     import sys

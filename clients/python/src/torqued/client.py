@@ -26,23 +26,29 @@ _FINAL = {xpb.EXPERIMENT_STATE_SUCCEEDED, xpb.EXPERIMENT_STATE_FAILED, xpb.EXPER
 def experiment_spec(name: str, *, controllers: Sequence[str] = ("dfontsm_sta", "fontsm_sta", "fontsm"),
                     gains: str = "paper-sim", case: str = "paper-benchmark", duration_s: float = 0.0,
                     sensor: str = "ideal", repetitions: int = 1, priority: int = 0,
-                    model: str = "paper-arm", not_before_unix_ms: int = 0) -> xpb.ExperimentSpec:
-    """A spec for the simulated arm: each controller with the gain preset ``gains``
-    (paper-sim or paper-experiment) on a preset ``case``. For anything else (explicit gains,
-    custom trajectories, mismatch, disturbances) build ``torqued.v1.experiment_pb2.ExperimentSpec``
-    yourself."""
+                    model: str = "paper-arm", not_before_unix_ms: int = 0,
+                    target: str = "sim") -> xpb.ExperimentSpec:
+    """A spec: each controller with the gain preset ``gains`` (paper-sim or paper-experiment)
+    on a preset ``case``, on the simulated arm (``target="sim"``, with ``sensor``) or on an arm
+    served by an edge agent (``target`` = its name; the arm has its own sensors). For anything
+    else (explicit gains, custom trajectories, mismatch, disturbances) build
+    ``torqued.v1.experiment_pb2.ExperimentSpec`` yourself."""
     for c in controllers:
         if c not in _KINDS:
             raise ValueError(f"controller must be one of {sorted(_KINDS)}, got {c!r}")
     if sensor not in _SENSORS:
         raise ValueError(f"sensor must be one of {sorted(_SENSORS)}, got {sensor!r}")
-    return xpb.ExperimentSpec(
-        name=name, target="sim", model=pb.ArmModelSpec(preset=model),
+    if target != "sim" and sensor != "ideal":
+        raise ValueError(f"sensor applies to target 'sim' only; {target!r} is a real arm")
+    spec = xpb.ExperimentSpec(
+        name=name, target=target, model=pb.ArmModelSpec(preset=model),
         controllers=[pb.ControllerSpec(kind=_KINDS[c], preset=gains) for c in controllers],
         case=xpb.CaseSpec(preset=case), duration_s=duration_s,
-        sim=xpb.SimSpec(sensor=_SENSORS[sensor]), repetitions=repetitions, priority=priority,
-        not_before_unix_ms=not_before_unix_ms,
+        repetitions=repetitions, priority=priority, not_before_unix_ms=not_before_unix_ms,
     )
+    if target == "sim":
+        spec.sim.CopyFrom(xpb.SimSpec(sensor=_SENSORS[sensor]))
+    return spec
 
 
 class TorquedError(Exception):
