@@ -13,6 +13,7 @@ use torqued::experiment::store::{SqliteStore, Store, INTERRUPTED};
 use torqued::proto::v1 as pb;
 
 mod common;
+use common::experiments::get;
 
 /// Starts `torqued serve` on an ephemeral port with this data directory; its URL.
 fn serve(dir: &Path, log: &Path) -> (Child, String) {
@@ -25,15 +26,6 @@ fn serve(dir: &Path, log: &Path) -> (Child, String) {
         ],
         std::fs::File::create(log).unwrap().into(),
     )
-}
-
-async fn get(c: &mut ExperimentClient, id: &str) -> pb::Experiment {
-    c.get(pb::GetExperimentRequest {
-        experiment_id: id.into(),
-    })
-    .await
-    .unwrap()
-    .into_inner()
 }
 
 /// Polls until `done` holds (at most a minute).

@@ -15,6 +15,9 @@ use torqued::service::{self, auth::Tokens, ServeOptions};
 use torqued::sim::SensorModel;
 use torqued::trajectory::Case;
 
+mod common;
+use common::experiments::{get, state, submit};
+
 const TOKEN_A: &str = "token-of-lab-a-0123456789";
 const TOKEN_B: &str = "token-of-lab-b-0123456789";
 const TOKEN_ADMIN: &str = "token-of-the-admin-0123456789";
@@ -48,22 +51,6 @@ async fn connect(addr: std::net::SocketAddr, token: Option<&str>) -> ExperimentC
     client::experiments(&cfg).await.unwrap()
 }
 
-async fn submit(c: &mut ExperimentClient, spec: pb::ExperimentSpec) -> pb::Experiment {
-    c.submit(pb::SubmitExperimentRequest { spec: Some(spec) })
-        .await
-        .unwrap()
-        .into_inner()
-}
-
-async fn get(c: &mut ExperimentClient, id: &str) -> pb::Experiment {
-    c.get(pb::GetExperimentRequest {
-        experiment_id: id.into(),
-    })
-    .await
-    .unwrap()
-    .into_inner()
-}
-
 /// Every message of a Watch until the experiment is finished (bounded by a minute).
 async fn watch(c: &mut ExperimentClient, id: &str) -> Vec<pb::Experiment> {
     let mut s = c
@@ -82,10 +69,6 @@ async fn watch(c: &mut ExperimentClient, id: &str) -> Vec<pb::Experiment> {
     .await
     .expect("the experiment finishes within a minute");
     seen
-}
-
-fn state(e: &pb::Experiment) -> pb::ExperimentState {
-    pb::ExperimentState::try_from(e.state).unwrap()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -18,6 +18,9 @@ use torqued::proto::v1 as pb;
 use torqued::service::experiments::{ExperimentOptions, Storage};
 use torqued::service::{self, ServeOptions};
 
+mod common;
+use common::experiments::{get, state, submit};
+
 const ARM: &str = "sim-arm";
 
 fn data_dir(name: &str) -> PathBuf {
@@ -133,26 +136,6 @@ async fn experiments(url: &str) -> ExperimentClient {
     client::experiments(&ClientConfig::plaintext(url.to_string()))
         .await
         .unwrap()
-}
-
-async fn submit(c: &mut ExperimentClient, spec: pb::ExperimentSpec) -> pb::Experiment {
-    c.submit(pb::SubmitExperimentRequest { spec: Some(spec) })
-        .await
-        .unwrap()
-        .into_inner()
-}
-
-async fn get(c: &mut ExperimentClient, id: &str) -> pb::Experiment {
-    c.get(pb::GetExperimentRequest {
-        experiment_id: id.into(),
-    })
-    .await
-    .unwrap()
-    .into_inner()
-}
-
-fn state(e: &pb::Experiment) -> pb::ExperimentState {
-    pb::ExperimentState::try_from(e.state).unwrap()
 }
 
 /// Polls until `done` (bounded: a slow machine gets minutes, a hang fails).

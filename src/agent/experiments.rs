@@ -122,9 +122,10 @@ async fn one_registration(ctx: &RunContext) -> Result<(), client::ClientError> {
     // assigns a run to an arm that just stopped).
     let mut tick = tokio::time::interval(Duration::from_millis(50));
     let mut last_beat: Option<(std::time::Instant, bool)> = None;
-    // The run in progress: its cancel switch and its task; `busy` is cleared by the run just
-    // before it reports its end, so the server's next assignment is never refused.
-    let mut current: Option<(oneshot::Sender<String>, tokio::task::JoinHandle<()>)> = None;
+    // The run in progress: its cancel switch (until used) and its task; `busy` is cleared by
+    // the run just before it reports its end, so the server's next assignment is never refused.
+    let mut cancel: Option<oneshot::Sender<String>> = None;
+    let mut task: Option<tokio::task::JoinHandle<()>> = None;
     let busy = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let result = loop {
         tokio::select! {
@@ -153,14 +154,13 @@ async fn one_registration(ctx: &RunContext) -> Result<(), client::ClientError> {
                         tracing::info!(experiment = %a.experiment_id, run = a.run_index, label = %a.label, "experiment run assigned");
                         let (cancel_tx, cancel_rx) = oneshot::channel();
                         busy.store(true, Ordering::Release);
-                        let task = tokio::spawn(run_one(ctx.clone(), a, out.clone(), cancel_rx, busy.clone()));
-                        current = Some((cancel_tx, task));
+                        task = Some(tokio::spawn(run_one(ctx.clone(), a, out.clone(), cancel_rx, busy.clone())));
+                        cancel = Some(cancel_tx);
                     }
                     Some(pb::agent_instruction::Msg::Cancel(c)) => {
-                        if let Some((cancel, task)) = current.take() {
+                        if let Some(switch) = cancel.take() {
                             tracing::info!(experiment = %c.experiment_id, reason = %c.reason, "experiment run cancelled by the server");
-                            let _ = cancel.send(c.reason);
-                            current = Some((oneshot::channel().0, task));
+                            let _ = switch.send(c.reason);
                         }
                     }
                     None => {}
@@ -169,9 +169,11 @@ async fn one_registration(ctx: &RunContext) -> Result<(), client::ClientError> {
         }
     };
     // The server is gone: a run in progress ends (the arm goes back to rest if it can).
-    if let Some((cancel, task)) = current.take() {
-        let _ = cancel.send("the server's agent stream ended".into());
-        let _ = task.await;
+    if let Some(switch) = cancel.take() {
+        let _ = switch.send("the server's agent stream ended".into());
+    }
+    if let Some(t) = task.take() {
+        let _ = t.await;
     }
     result
 }
@@ -302,7 +304,7 @@ async fn run_phases(
         let to_start = request(min_jerk(&from, &a.start_q_rad, t1));
         let now = f64::NEG_INFINITY;
         let rx = hand_over(&mut client, ctx, to_start, None, now, false).await?;
-        let s1 = switch(ctx, rx, now, cancel, &mut |_| {}).await?;
+        let s1 = switch(ctx, rx, now, Some(&mut *cancel), &mut |_| {}).await?;
         close(&mut client, s1.replaced).await;
 
         // 2. The run, recorded: its session takes over at the sample that ends the hold, so
@@ -316,7 +318,7 @@ async fn run_phases(
         let hold_s = t1 + ctx.arm.settle_s;
         let at = s1.t0_s + hold_s;
         let rx = hand_over(&mut client, ctx, request(traj), Some(recorder), at, false).await?;
-        let s2 = switch(ctx, rx, at, cancel, &mut |t| {
+        let s2 = switch(ctx, rx, at, Some(&mut *cancel), &mut |t| {
             let f = ((t - s1.t0_s) / hold_s).clamp(0.0, 1.0);
             let _ = out.try_send(progress("to-start", 0.1 * f));
         })
@@ -343,13 +345,10 @@ async fn run_phases(
                     }
                 },
                 _ = tick.tick() => {
-                    if let Some(why) = stopped(&ctx.shared) {
-                        return Err(Abort::Stopped(why));
-                    }
-                    let t = ctx.shared.latest_state().map_or(0.0, |s| s.t_s - s2.t0_s);
+                    let t = check(ctx)? - s2.t0_s;
                     let _ = out.try_send(progress("run", 0.1 + 0.8 * (t / a.duration_s).clamp(0.0, 1.0)));
                 }
-                r = &mut *cancel => return Err(Abort::Cancelled(r.unwrap_or_else(|_| "the agent stream ended".into()))),
+                abort = cancelled(Some(&mut *cancel)) => return Err(abort),
             }
         }
         Ok(())
@@ -370,12 +369,13 @@ async fn run_phases(
         let mut hold = ctx.link.request.clone();
         hold.initial_trajectory = None;
         let now = f64::NEG_INFINITY;
-        let (_keep, mut never) = oneshot::channel::<String>();
-        match hand_over(&mut client, ctx, hold, None, now, true).await {
-            Ok(rx) => match switch(ctx, rx, now, &mut never, &mut |_| {}).await {
-                Ok(s) => close(&mut client, s.replaced).await,
-                Err(e) => tracing::warn!(error = %e, "after a stopped run: no hold session"),
-            },
+        let held = async {
+            let rx = hand_over(&mut client, ctx, hold, None, now, true).await?;
+            switch(ctx, rx, now, None, &mut |_| {}).await
+        }
+        .await;
+        match held {
+            Ok(s) => close(&mut client, s.replaced).await,
             Err(e) => tracing::warn!(error = %e, "after a stopped run: no hold session"),
         }
     }
@@ -396,10 +396,9 @@ async fn to_rest(
     // The idle session from now on: a reconnect may re-attach it.
     let rx = hand_over(client, ctx, to_rest, None, now, true).await?;
     // A cancel cannot cut the way back short.
-    let (_keep, mut never) = oneshot::channel::<String>();
-    let s3 = switch(ctx, rx, now, &mut never, &mut |_| {}).await?;
+    let s3 = switch(ctx, rx, now, None, &mut |_| {}).await?;
     close(client, s3.replaced).await;
-    hold_until(ctx, s3.t0_s, t3 + ctx.arm.settle_s, &mut never, progress).await
+    hold_until(ctx, s3.t0_s, t3 + ctx.arm.settle_s, progress).await
 }
 
 fn min_jerk(from: &[f64], to: &[f64], duration_s: f64) -> pb::Trajectory {
@@ -456,11 +455,10 @@ async fn switch(
     ctx: &RunContext,
     mut switched: oneshot::Receiver<Switched>,
     at_s: f64,
-    cancel: &mut oneshot::Receiver<String>,
+    mut cancel: Option<&mut oneshot::Receiver<String>>,
     progress: &mut (dyn FnMut(f64) + Send),
 ) -> Result<Switched, Abort> {
-    let t_now = || ctx.shared.latest_state().map_or(0.0, |s| s.t_s);
-    let due = at_s.max(t_now());
+    let due = at_s.max(check(ctx)?);
     let mut tick = tokio::time::interval(Duration::from_millis(20));
     let mut last = std::time::Instant::now();
     let started = std::time::Instant::now();
@@ -470,15 +468,9 @@ async fn switch(
                 return s.map_err(|_| Abort::Stopped("the link dropped the run's session".into()));
             }
             _ = tick.tick() => {}
-            r = &mut *cancel => return Err(Abort::Cancelled(r.unwrap_or_else(|_| "the agent stream ended".into()))),
+            abort = cancelled(cancel.as_deref_mut()) => return Err(abort),
         }
-        if ctx.shared.shutdown.load(Ordering::Acquire) {
-            return Err(Abort::Failed("the agent is shutting down".into()));
-        }
-        if let Some(why) = stopped(&ctx.shared) {
-            return Err(Abort::Stopped(why));
-        }
-        let t = t_now();
+        let t = check(ctx)?;
         if t > due + SWITCH_GRACE_S && started.elapsed() > SWITCH_TIMEOUT {
             return Err(Abort::Stopped(format!(
                 "the link did not take the run's session (due at {due:.3} s, now {t:.3} s)"
@@ -499,29 +491,38 @@ async fn close(client: &mut Client, id: Option<String>) {
     }
 }
 
+/// The agent's clock now, unless the agent is shutting down or torque cannot go on.
+fn check(ctx: &RunContext) -> Result<f64, Abort> {
+    if ctx.shared.shutdown.load(Ordering::Acquire) {
+        return Err(Abort::Failed("the agent is shutting down".into()));
+    }
+    if let Some(why) = stopped(&ctx.shared) {
+        return Err(Abort::Stopped(why));
+    }
+    Ok(ctx.shared.latest_state().map_or(0.0, |s| s.t_s))
+}
+
+/// Resolves when the run is cancelled; never without a cancel switch.
+async fn cancelled(cancel: Option<&mut oneshot::Receiver<String>>) -> Abort {
+    match cancel {
+        Some(rx) => Abort::Cancelled(rx.await.unwrap_or_else(|_| "the agent stream ended".into())),
+        None => std::future::pending().await,
+    }
+}
+
 /// Waits until the stream's clock (agent clock minus `t0_s`) reaches `until_s`, reporting the
-/// fraction done; ends early on a stop or a cancel.
+/// fraction done; ends early on a stop (nothing cancels a move back to rest).
 async fn hold_until(
     ctx: &RunContext,
     t0_s: f64,
     until_s: f64,
-    cancel: &mut oneshot::Receiver<String>,
     progress: &mut (dyn FnMut(f64) + Send),
 ) -> Result<(), Abort> {
     let mut tick = tokio::time::interval(Duration::from_millis(20));
     let mut last = std::time::Instant::now();
     loop {
-        tokio::select! {
-            _ = tick.tick() => {}
-            r = &mut *cancel => return Err(Abort::Cancelled(r.unwrap_or_else(|_| "the agent stream ended".into()))),
-        }
-        if ctx.shared.shutdown.load(Ordering::Acquire) {
-            return Err(Abort::Failed("the agent is shutting down".into()));
-        }
-        if let Some(why) = stopped(&ctx.shared) {
-            return Err(Abort::Stopped(why));
-        }
-        let t = ctx.shared.latest_state().map_or(0.0, |s| s.t_s - t0_s);
+        tick.tick().await;
+        let t = check(ctx)? - t0_s;
         if last.elapsed() >= PROGRESS_EVERY {
             last = std::time::Instant::now();
             progress((t / until_s).clamp(0.0, 1.0));

@@ -1,5 +1,7 @@
 //! Helpers shared by the command-line tests.
 
+pub mod experiments;
+
 /// Runs the `torqued` binary built for this test run.
 #[allow(dead_code)] // not every test binary that includes this module runs a command
 pub fn torqued(args: &[&str]) -> std::process::Output {
