@@ -24,8 +24,8 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 use tonic::{Request, Status, Streaming};
 
-use crate::proto::v1 as pb;
-use crate::proto::v1::control_service_client::ControlServiceClient;
+use crate::wire::proto::v1 as pb;
+use crate::wire::proto::v1::control_service_client::ControlServiceClient;
 
 /// Client-side TLS: the CA that signed the server's certificate, the name to check it against,
 /// and, for mTLS, the client's own certificate and key (all PEM).
@@ -151,7 +151,7 @@ fn bearer(cfg: &ClientConfig) -> Result<BearerToken, ClientError> {
 }
 
 /// The generated `ExperimentService` client with the token interceptor.
-pub type ExperimentClient = crate::proto::v1::experiment_service_client::ExperimentServiceClient<
+pub type ExperimentClient = crate::wire::proto::v1::experiment_service_client::ExperimentServiceClient<
     InterceptedService<Channel, BearerToken>,
 >;
 
@@ -159,17 +159,17 @@ pub type ExperimentClient = crate::proto::v1::experiment_service_client::Experim
 pub async fn experiments(cfg: &ClientConfig) -> Result<ExperimentClient, ClientError> {
     let channel = channel(cfg).await?;
     Ok(
-        crate::proto::v1::experiment_service_client::ExperimentServiceClient::with_interceptor(
+        crate::wire::proto::v1::experiment_service_client::ExperimentServiceClient::with_interceptor(
             channel,
             bearer(cfg)?,
         )
-        .max_decoding_message_size(crate::service::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(crate::service::MAX_MESSAGE_BYTES),
+        .max_decoding_message_size(crate::wire::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(crate::wire::MAX_MESSAGE_BYTES),
     )
 }
 
 /// The generated `AgentService` client with the token interceptor (edge agents).
-pub type AgentClient = crate::proto::v1::agent_service_client::AgentServiceClient<
+pub type AgentClient = crate::wire::proto::v1::agent_service_client::AgentServiceClient<
     InterceptedService<Channel, BearerToken>,
 >;
 
@@ -177,12 +177,12 @@ pub type AgentClient = crate::proto::v1::agent_service_client::AgentServiceClien
 pub async fn agents(cfg: &ClientConfig) -> Result<AgentClient, ClientError> {
     let channel = channel(cfg).await?;
     Ok(
-        crate::proto::v1::agent_service_client::AgentServiceClient::with_interceptor(
+        crate::wire::proto::v1::agent_service_client::AgentServiceClient::with_interceptor(
             channel,
             bearer(cfg)?,
         )
-        .max_decoding_message_size(crate::service::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(crate::service::MAX_MESSAGE_BYTES),
+        .max_decoding_message_size(crate::wire::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(crate::wire::MAX_MESSAGE_BYTES),
     )
 }
 
@@ -190,8 +190,8 @@ impl Client {
     pub async fn connect(cfg: &ClientConfig) -> Result<Self, ClientError> {
         let channel = channel(cfg).await?;
         let inner = ControlServiceClient::with_interceptor(channel, bearer(cfg)?)
-            .max_decoding_message_size(crate::service::MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(crate::service::MAX_MESSAGE_BYTES);
+            .max_decoding_message_size(crate::wire::MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(crate::wire::MAX_MESSAGE_BYTES);
         Ok(Self { inner })
     }
 

@@ -1,40 +1,31 @@
-//! torqued: the DFONTSM-STA sliding-mode controller of Hu et al. (2022) and its baselines, with
-//! the arm model, rigid-body dynamics, trajectories and a plant simulator they run on.
+//! torqued: the DFONTSM-STA sliding-mode controller of Hu et al. (2022) and its baselines as a
+//! service, with the edge agent that drives a real arm's EPOS4 drives and an experiment queue.
 //!
-//! The core (`model`, `dynamics`, `kinematics`, `trajectory`, `sim`) is pure: no I/O, no async,
-//! deterministic, and allocation-free per step. See ARCHITECTURE.md for how the modules depend on
-//! each other.
+//! The layout shows the direction of every dependency (ARCHITECTURE.md draws it):
+//!
+//! - the control core is its own crate, `torqued-core` (re-exported here module by module:
+//!   [`model`], [`dynamics`], [`control`], [`session`], …): no I/O, no async;
+//! - the drive layer is `torqued-canopen` ([`canopen`], [`cia402`], [`epos4`], [`drive`]):
+//!   sans-IO protocol code;
+//! - this crate holds the edges: [`wire`] (the generated proto and its conversions), [`server`]
+//!   (the gRPC handlers), [`experiment`] (queue, stores, scheduler, arm orchestration),
+//!   [`edge`] (the agent next to the arm: transports, cycle, link), [`telemetry`] (counters,
+//!   histograms, Prometheus) and [`client`].
 
 // Index loops mirror the equations (M_ij, q_i) and read better than zipped iterators here.
 #![allow(clippy::needless_range_loop)]
 
-pub mod agent;
-pub mod bus_hub;
-pub mod can_bus;
-pub mod canopen;
-pub mod cia402;
+// The control core, under the paths the project has always used.
+pub use torqued_core::{
+    closed_loop, control, differentiator, dynamics, figures, fractional, kinematics, linalg, math,
+    model, model_file, reproduce, safety, session, sim, trajectory,
+};
+// The drive layer.
+pub use torqued_canopen::{canopen, cia402, drive, epos4};
+
 pub mod client;
-pub mod closed_loop;
-pub mod control;
-pub mod differentiator;
-pub mod drive;
-pub mod dynamics;
-pub mod edge_config;
-pub mod epos4;
+pub mod edge;
 pub mod experiment;
-pub mod fractional;
-pub mod handoff;
-pub mod kinematics;
-pub mod linalg;
-pub mod math;
-pub mod metrics;
-pub mod model;
-pub mod model_file;
-pub mod proto;
-pub mod reproduce;
-pub mod safety;
-pub mod service;
-pub mod session;
-pub mod sim;
-pub mod sim_bus;
-pub mod trajectory;
+pub mod server;
+pub mod telemetry;
+pub mod wire;

@@ -4,7 +4,7 @@
 Builds the `paper-arm` model (Tables 1-4 of the paper read as shared/paper/NOTES.md items 7-12
 say) in Pinocchio from its modified D-H rows, and writes M(q), c+g (nonlinear effects), g(q),
 rnea(q, qd, qdd) and the terminal point for seeded random states to
-tests/data/pinocchio_golden.json. Run: pip install pin numpy && python3 tools/golden_pinocchio.py
+crates/torqued-core/tests/data/pinocchio_golden.json. Run: pip install pin numpy && python3 tools/golden_pinocchio.py
 The Rust test tests/golden.rs compares torqued against this file.
 """
 import json
@@ -93,7 +93,7 @@ def main():
         "model": "paper-arm",
         "cases": cases,
     }
-    path = os.path.join(os.path.dirname(__file__), "..", "tests", "data", "pinocchio_golden.json")
+    path = os.path.join(os.path.dirname(__file__), "..", "crates", "torqued-core", "tests", "data", "pinocchio_golden.json")
     with open(path, "w") as f:
         json.dump(out, f, indent=1)
     print(f"wrote {len(cases)} cases to {os.path.normpath(path)}")

@@ -5,8 +5,8 @@
 
 use libfuzzer_sys::fuzz_target;
 use prost::Message;
-use torqued::proto::v1 as pb;
-use torqued::service::convert;
+use torqued::wire::proto::v1 as pb;
+use torqued::wire::convert;
 use torqued::session::{Command, Session, StateSample};
 
 fn session() -> Session {

@@ -12,11 +12,11 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result};
 use torqued::client::{self, ClientConfig};
-use torqued::edge_config::EdgeConfig;
+use torqued::edge::config::EdgeConfig;
 use torqued::experiment::plan::paper_comparison;
 use torqued::experiment::scheduler::default_workers;
-use torqued::service::experiments::{ExperimentOptions, Storage};
-use torqued::service::{self, ServeOptions};
+use torqued::server::experiments::{ExperimentOptions, Storage};
+use torqued::server::{self, ServeOptions};
 
 use super::experiment_cmd;
 
@@ -88,7 +88,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
 }
 
 async fn demo(a: &DemoArgs, data_dir: &std::path::Path) -> Result<()> {
-    let (listener, addr) = service::bind(SocketAddr::from(([127, 0, 0, 1], 0)))
+    let (listener, addr) = server::bind(SocketAddr::from(([127, 0, 0, 1], 0)))
         .await
         .context("binding 127.0.0.1:0")?;
     let options = ServeOptions {
@@ -103,7 +103,7 @@ async fn demo(a: &DemoArgs, data_dir: &std::path::Path) -> Result<()> {
         ..ServeOptions::default()
     };
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(service::serve_on(listener, options, async {
+    let server = tokio::spawn(server::serve_on(listener, options, async {
         let _ = stopped.await;
     }));
     println!(
@@ -121,7 +121,7 @@ async fn demo(a: &DemoArgs, data_dir: &std::path::Path) -> Result<()> {
             .map(|x| x.arm.clone())
             .unwrap_or_default();
         let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
-        let task = tokio::spawn(torqued::agent::run(
+        let task = tokio::spawn(torqued::edge::run(
             edge,
             async {
                 let _ = agent_stopped.await;

@@ -2,8 +2,9 @@
 //! and the bus tools (`bus-load`, `check`, `bus-hub`).
 
 use anyhow::{bail, Result};
-use torqued::canopen::busload::{frame_bits, CycleLoad, Feedback, Verdict};
-use torqued::edge_config::EdgeConfig;
+use torqued::canopen::busload::{frame_bits, Verdict};
+use torqued::epos4::cst::{self, Feedback};
+use torqued::edge::config::EdgeConfig;
 
 #[derive(clap::Subcommand, Debug)]
 pub enum EdgeCommand {
@@ -14,7 +15,7 @@ pub enum EdgeCommand {
         config: std::path::PathBuf,
         /// Log format on stderr.
         #[arg(long, value_enum, default_value = "text", env = "TORQUED_LOG_FORMAT")]
-        log_format: torqued::service::config::LogFormat,
+        log_format: torqued::server::config::LogFormat,
         /// Log filter (tracing-subscriber EnvFilter syntax).
         #[arg(long, default_value = "info", env = "TORQUED_LOG")]
         log: String,
@@ -66,10 +67,26 @@ pub struct BusLoadArgs {
     bitrate: f64,
     /// What each drive reports per cycle.
     #[arg(long, value_enum, default_value = "full")]
-    feedback: Feedback,
+    feedback: FeedbackArg,
     /// Print exactly one JSON object.
     #[arg(long)]
     json: bool,
+}
+
+/// `--feedback` on the command line (the protocol crate knows nothing of clap).
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum FeedbackArg {
+    Minimal,
+    Full,
+}
+
+impl From<FeedbackArg> for Feedback {
+    fn from(f: FeedbackArg) -> Self {
+        match f {
+            FeedbackArg::Minimal => Feedback::Minimal,
+            FeedbackArg::Full => Feedback::Full,
+        }
+    }
 }
 
 pub fn run(cmd: &EdgeCommand) -> Result<()> {
@@ -82,7 +99,10 @@ pub fn run(cmd: &EdgeCommand) -> Result<()> {
                     drives: c.joints.len(),
                     rate: c.cycle_hz,
                     bitrate: f64::from(c.bitrate),
-                    feedback: c.feedback,
+                    feedback: match c.feedback {
+                        Feedback::Minimal => FeedbackArg::Minimal,
+                        Feedback::Full => FeedbackArg::Full,
+                    },
                     json: args.json,
                 };
                 bus_load(&from_file)
@@ -102,7 +122,7 @@ pub fn run(cmd: &EdgeCommand) -> Result<()> {
             use anyhow::Context;
             let listener = std::net::TcpListener::bind(listen)
                 .with_context(|| format!("--listen {listen}: cannot bind"))?;
-            let hub = torqued::bus_hub::Hub::start(listener).context("starting the hub")?;
+            let hub = torqued::edge::bus::hub::Hub::start(listener).context("starting the hub")?;
             // One line on stdout with the address, as `torqued serve` prints.
             println!("torqued edge bus-hub: listening on {}", hub.addr());
             loop {
@@ -149,7 +169,7 @@ fn check(path: &std::path::Path) -> Result<()> {
 
 fn run_agent(
     path: &std::path::Path,
-    log_format: torqued::service::config::LogFormat,
+    log_format: torqued::server::config::LogFormat,
     log: &str,
 ) -> Result<()> {
     use anyhow::Context;
@@ -169,7 +189,7 @@ fn run_agent(
         .context("starting the async runtime")?;
     let drives = c.joints.len();
     let transport = format!("{:?}", c.transport);
-    rt.block_on(torqued::agent::run(
+    rt.block_on(torqued::edge::run(
         c,
         super::serve_cmd::shutdown_signal(),
         |addr| {
@@ -186,7 +206,7 @@ fn run_agent(
 /// One request to a running agent's endpoint; prints the body.
 fn operator(agent: &str, method: &str, path: &str) -> Result<()> {
     use anyhow::Context;
-    let (status, body) = torqued::agent::control::request(agent, method, path)
+    let (status, body) = torqued::edge::operator::request(agent, method, path)
         .with_context(|| format!("--agent {agent}: is `torqued edge run` running there?"))?;
     if !status.contains(" 200 ") {
         bail!("{agent}{path}: {status}: {}", body.trim());
@@ -208,7 +228,7 @@ fn bus_load(a: &BusLoadArgs) -> Result<()> {
             a.bitrate
         );
     }
-    let load = CycleLoad::new(a.drives, a.feedback);
+    let load = cst::cycle_load(a.drives, a.feedback.into());
     let fraction = load.fraction(a.rate, a.bitrate);
     let verdict = load.verdict(a.rate, a.bitrate);
     let verdict_name = match verdict {

@@ -9,7 +9,7 @@ use serde_json::json;
 use torqued::client::{self, ClientConfig, ClientTls, ExperimentClient};
 use torqued::control::ControllerKind;
 use torqued::experiment::{self, series, spec_file};
-use torqued::proto::v1 as pb;
+use torqued::wire::proto::v1 as pb;
 use torqued::reproduce::Run;
 
 use super::plots;

@@ -5,7 +5,7 @@ mod demo_cmd;
 mod edge_cmd;
 mod experiment_cmd;
 mod health_cmd;
-mod loadgen_cmd;
+mod loadgen;
 mod model_cmd;
 mod plots;
 mod reproduce_cmd;
@@ -36,7 +36,7 @@ enum Command {
     Serve(serve_cmd::ServeArgs),
     /// Drive N sessions with paced state samples; report round-trip latency against the echo
     /// floor, late and lost replies, achieved rate and server CPU.
-    Loadgen(loadgen_cmd::LoadgenArgs),
+    Loadgen(loadgen::LoadgenArgs),
     /// The edge agent next to the arm (`run`), its operator's commands, and the CAN bus tools.
     #[command(subcommand)]
     Edge(edge_cmd::EdgeCommand),
@@ -56,7 +56,7 @@ pub fn run() -> ExitCode {
         Command::Model(args) => model_cmd::run(&args),
         Command::Reproduce(args) => reproduce_cmd::run(&args),
         Command::Serve(args) => serve_cmd::run(&args),
-        Command::Loadgen(args) => loadgen_cmd::run(&args),
+        Command::Loadgen(args) => loadgen::run(&args),
         Command::Edge(cmd) => edge_cmd::run(&cmd),
         Command::Health(args) => health_cmd::run(&args),
         Command::Experiment(args) => experiment_cmd::run(&args),

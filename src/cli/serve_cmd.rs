@@ -8,8 +8,8 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::{Context, Result};
-use torqued::service::config::{ConfigFile, LogFormat, Overrides, Settings};
-use torqued::service::{self, ServeOptions};
+use torqued::server::config::{ConfigFile, LogFormat, Overrides, Settings};
+use torqued::server::{self, ServeOptions};
 
 #[derive(clap::Args, Debug)]
 pub struct ServeArgs {
@@ -121,12 +121,12 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         .build()
         .context("starting the async runtime")?;
     rt.block_on(async {
-        let (listener, addr) = service::bind(settings.listen)
+        let (listener, addr) = server::bind(settings.listen)
             .await
             .with_context(|| format!("listen {}: cannot bind", settings.listen))?;
         let metrics_listener = match settings.metrics_listen {
             Some(m) => {
-                let (l, a) = service::bind(m)
+                let (l, a) = server::bind(m)
                     .await
                     .with_context(|| format!("metrics_listen {m}: cannot bind"))?;
                 tracing::info!("metrics at http://{a}/metrics");
@@ -162,7 +162,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
             metrics: Arc::default(),
             experiments: settings.experiments.clone(),
         };
-        service::serve_on(listener, options, shutdown_signal())
+        server::serve_on(listener, options, shutdown_signal())
             .await
             .context("serving")?;
         tracing::info!("stopped");

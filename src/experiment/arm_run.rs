@@ -9,7 +9,7 @@ use crate::dynamics::Workspace;
 use crate::kinematics;
 use crate::linalg::JointArray;
 use crate::model::{ArmModel, MAX_JOINTS};
-use crate::proto::v1 as pb;
+use crate::wire::proto::v1 as pb;
 use crate::trajectory::{RefSample, Trajectory};
 
 /// Why an agent's samples cannot be used.

@@ -14,6 +14,7 @@
 //! connects to), one at a time per arm.
 
 pub mod arm_run;
+pub mod arm_worker;
 pub mod plan;
 pub mod runner;
 pub mod scheduler;
@@ -21,15 +22,15 @@ pub mod series;
 pub mod spec_file;
 pub mod store;
 
-use crate::metrics::Metrics;
-use crate::proto::v1 as pb;
-use crate::service::convert;
+use crate::figures::Figures;
+use crate::wire::proto::v1 as pb;
+use crate::wire::convert;
 
 use store::{RunRow, StoreError};
 
 /// A stored run as its message.
 pub fn run_result(spec: &pb::ExperimentSpec, row: &RunRow) -> Result<pb::RunResult, StoreError> {
-    let m: Metrics = serde_json::from_str(&row.metrics_json)
+    let m: Figures = serde_json::from_str(&row.metrics_json)
         .map_err(|e| StoreError::Corrupt(format!("run {}: metrics: {e}", row.index)))?;
     let kind = spec
         .controllers
@@ -55,9 +56,9 @@ pub fn run_result(spec: &pb::ExperimentSpec, row: &RunRow) -> Result<pb::RunResu
 }
 
 /// The inverse of [`run_result`]'s metrics (for reports built from the API's answers).
-pub fn metrics_of(m: &pb::RunMetrics) -> Metrics {
+pub fn metrics_of(m: &pb::RunMetrics) -> Figures {
     let t = |i: usize| m.terminal_rmse_mm.get(i).copied().unwrap_or(f64::NAN);
-    Metrics {
+    Figures {
         convergence_s: m
             .convergence_s
             .iter()
@@ -66,7 +67,7 @@ pub fn metrics_of(m: &pb::RunMetrics) -> Metrics {
         chattering_nm: m.chattering_nm.clone(),
         chattering_after_1s_nm: m.chattering_after_1s_nm.clone(),
         joint_rmse_deg: m.joint_rmse_deg.clone(),
-        terminal_rmse_mm: crate::metrics::TerminalRmse {
+        terminal_rmse_mm: crate::figures::TerminalRmse {
             x: t(0),
             y: t(1),
             z: t(2),

@@ -6,8 +6,9 @@ use crate::closed_loop::ClosedLoopConfig;
 use crate::control::{ControllerConfig, ControllerGains, ControllerKind};
 use crate::linalg::JointArray;
 use crate::model::{ArmModel, ModelScaling, MAX_JOINTS};
-use crate::proto::v1 as pb;
-use crate::service::convert;
+use crate::wire::proto::v1 as pb;
+use crate::wire::arm_name::{check_arm_name, SIM_TARGET};
+use crate::wire::convert::{self, FieldError};
 use crate::sim::{Disturbance, HallConfig, SensorModel};
 use crate::trajectory::Case;
 
@@ -34,16 +35,10 @@ fn err(field: impl Into<String>, reason: impl Into<String>) -> SpecError {
     }
 }
 
-/// A `convert` error ("controller.gains: …") under another path (`spec.controllers[1].`).
-fn rebase(status: tonic::Status, from: &str, to: &str) -> SpecError {
-    let msg = status.message();
-    match msg.split_once(": ") {
-        Some((field, reason)) => {
-            let rest = field.strip_prefix(from).unwrap_or(field);
-            err(format!("{to}{rest}"), reason)
-        }
-        None => err(to.trim_end_matches('.'), msg),
-    }
+/// A `convert` error (`controller.gains…`) under another path (`spec.controllers[1].`).
+fn rebase(e: FieldError, from: &str, to: &str) -> SpecError {
+    let rest = e.field.strip_prefix(from).unwrap_or(&e.field);
+    err(format!("{to}{rest}"), e.reason)
 }
 
 /// One controller of the comparison.
@@ -79,27 +74,6 @@ pub struct Plan {
     pub closed_loop: ClosedLoopConfig,
     pub repetitions: u32,
     pub runs: Vec<RunPlan>,
-}
-
-/// The simulated arm's target name.
-pub const SIM_TARGET: &str = "sim";
-
-/// Checks an arm's name (an experiment's target, an agent's Hello): 1–64 characters of
-/// `[A-Za-z0-9_-]`, and not `sim`.
-pub fn check_arm_name(name: &str) -> Result<(), String> {
-    if name == SIM_TARGET {
-        return Err("\"sim\" is the simulated arm, not an arm's name".into());
-    }
-    if name.is_empty() || name.len() > 64 {
-        return Err(format!("1 to 64 characters, got {}", name.len()));
-    }
-    if let Some(c) = name
-        .chars()
-        .find(|c| !(c.is_ascii_alphanumeric() || *c == '-' || *c == '_'))
-    {
-        return Err(format!("'{name}': '{c}' is not one of A-Z a-z 0-9 - _"));
-    }
-    Ok(())
 }
 
 /// Checks `spec`; the plan of its runs.

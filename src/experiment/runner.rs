@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use crate::closed_loop::{self, Go};
 use crate::control::Controller;
-use crate::metrics::{self, MetricsConfig};
+use crate::figures::{self, FiguresConfig};
 
 use super::plan::{Plan, RunPlan};
 use super::store::{Record, RunRow, Store, StoreError};
@@ -27,7 +27,7 @@ pub enum Outcome {
 /// A finished run as the store keeps it.
 pub fn run_row(
     run: &RunPlan,
-    m: &metrics::Metrics,
+    m: &figures::Figures,
     warnings: Vec<String>,
 ) -> Result<RunRow, StoreError> {
     Ok(RunRow {
@@ -54,7 +54,7 @@ pub fn run(
 ) -> Result<Outcome, StoreError> {
     let done: Vec<u32> = store.runs(&rec.id)?.iter().map(|r| r.index).collect();
     let total = plan.runs.len() as f64;
-    let metrics_cfg = MetricsConfig::paper(plan.model.dof());
+    let metrics_cfg = FiguresConfig::paper(plan.model.dof());
     let mut last = Instant::now();
     let mut cancelled = false;
     let mut lost = false;
@@ -136,7 +136,7 @@ pub fn run(
                 )))
             }
         };
-        let m = metrics::compute(&recording, &metrics_cfg);
+        let m = figures::compute(&recording, &metrics_cfg);
         let row = run_row(run, &m, warnings.iter().map(ToString::to_string).collect())?;
         store.add_run(&rec.id, &row, &recording, 100.0 * (finished + 1.0) / total)?;
         changed();

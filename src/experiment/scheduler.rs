@@ -8,7 +8,8 @@ use std::time::Duration;
 
 use tokio::sync::{broadcast, Notify};
 
-use super::plan::{self, SIM_TARGET};
+use super::plan;
+use crate::wire::arm_name::SIM_TARGET;
 use super::runner::{self, Outcome};
 use super::store::{now_ms, State, Store};
 

@@ -34,7 +34,7 @@ use toml::Spanned;
 
 use crate::control::ControllerKind;
 use crate::model_file::line_of;
-use crate::proto::v1 as pb;
+use crate::wire::proto::v1 as pb;
 
 use super::plan;
 

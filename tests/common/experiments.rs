@@ -3,7 +3,7 @@
 #![allow(dead_code)] // not every test binary that includes `common` uses each helper
 
 use torqued::client::ExperimentClient;
-use torqued::proto::v1 as pb;
+use torqued::wire::proto::v1 as pb;
 
 pub async fn submit(c: &mut ExperimentClient, spec: pb::ExperimentSpec) -> pb::Experiment {
     c.submit(pb::SubmitExperimentRequest { spec: Some(spec) })

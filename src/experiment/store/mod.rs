@@ -10,7 +10,7 @@ pub mod postgres;
 pub mod sqlite;
 
 use crate::closed_loop::Recording;
-use crate::proto::v1 as pb;
+use crate::wire::proto::v1 as pb;
 
 pub use self::postgres::PgStore;
 pub use sqlite::SqliteStore;
@@ -137,7 +137,7 @@ pub struct RunRow {
     pub index: u32,
     pub controller: u32,
     pub repetition: u32,
-    /// [`crate::metrics::Metrics`] as JSON.
+    /// [`crate::figures::Figures`] as JSON.
     pub metrics_json: String,
     pub warnings: Vec<String>,
 }

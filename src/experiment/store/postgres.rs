@@ -22,7 +22,7 @@ use prost::Message as _;
 
 use crate::closed_loop::Recording;
 use crate::experiment::series;
-use crate::proto::v1 as pb;
+use crate::wire::proto::v1 as pb;
 
 use super::{new_id, now_ms, ListFilter, Record, RunRow, State, Store, StoreError, INTERRUPTED};
 

@@ -17,7 +17,7 @@ use rusqlite::{params, Connection, OptionalExtension};
 
 use crate::closed_loop::Recording;
 use crate::experiment::series;
-use crate::proto::v1 as pb;
+use crate::wire::proto::v1 as pb;
 
 use super::{
     new_id, now_ms, ListFilter, Record, Recovery, RunRow, State, Store, StoreError, INTERRUPTED,

@@ -1,0 +1,302 @@
+//! CiA 402 (drives and motion control): the statusword's power state machine and the controlword
+//! commands that move through it. Pure: no I/O, no clock.
+//!
+//! The enabling sequence the agent uses, from Switch on disabled: `Shutdown` (0x06) → Ready to
+//! switch on → `SwitchOnAndEnable` (0x0F; the EPOS4 accepts switch-on and enable in one step) →
+//! Operation enabled. Note that the quick-stop bit (bit 5) is **set** in normal operation: it is
+//! active-low ("quick stop not active").
+//!
+//! ```
+//! use torqued_canopen::cia402::{Command, State, Statusword};
+//! let sw = Statusword(0x0637); // operation enabled, voltage on, quick stop off, remote, target reached
+//! assert_eq!(sw.state(), State::OperationEnabled);
+//! assert_eq!(State::SwitchOnDisabled.next_towards_enabled(), Some(Command::Shutdown));
+//! assert_eq!(Command::SwitchOnAndEnable.controlword(), 0x000F);
+//! ```
+
+/// A raw statusword (object 0x6041).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Statusword(pub u16);
+
+/// The power states of the CiA 402 state machine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum State {
+    NotReadyToSwitchOn,
+    SwitchOnDisabled,
+    ReadyToSwitchOn,
+    SwitchedOn,
+    /// Torque is applied.
+    OperationEnabled,
+    QuickStopActive,
+    FaultReactionActive,
+    Fault,
+    /// A bit pattern that is none of the above (the raw statusword is kept).
+    Unknown(u16),
+}
+
+impl Statusword {
+    pub const READY_TO_SWITCH_ON: u16 = 1 << 0;
+    pub const SWITCHED_ON: u16 = 1 << 1;
+    pub const OPERATION_ENABLED: u16 = 1 << 2;
+    pub const FAULT: u16 = 1 << 3;
+    pub const VOLTAGE_ENABLED: u16 = 1 << 4;
+    /// Active low: set means quick stop is *not* active.
+    pub const QUICK_STOP: u16 = 1 << 5;
+    pub const SWITCH_ON_DISABLED: u16 = 1 << 6;
+    pub const WARNING: u16 = 1 << 7;
+    pub const REMOTE: u16 = 1 << 9;
+    pub const TARGET_REACHED: u16 = 1 << 10;
+    pub const INTERNAL_LIMIT: u16 = 1 << 11;
+    /// In the cyclic synchronous modes: the drive follows the command value.
+    pub const DRIVE_FOLLOWS: u16 = 1 << 12;
+
+    /// The state the low seven bits encode (CiA 402 table; bits 4, 7 and above are ignored).
+    pub fn state(self) -> State {
+        let w = self.0;
+        match (w & 0x4F, w & 0x6F) {
+            (0x00, _) => State::NotReadyToSwitchOn,
+            (0x40, _) => State::SwitchOnDisabled,
+            (_, 0x21) => State::ReadyToSwitchOn,
+            (_, 0x23) => State::SwitchedOn,
+            (_, 0x27) => State::OperationEnabled,
+            (_, 0x07) => State::QuickStopActive,
+            (0x0F, _) => State::FaultReactionActive,
+            (0x08, _) => State::Fault,
+            _ => State::Unknown(w),
+        }
+    }
+
+    pub fn has(self, bit: u16) -> bool {
+        self.0 & bit != 0
+    }
+
+    /// In a cyclic synchronous mode: operation enabled and following the command value.
+    pub fn follows_command(self) -> bool {
+        self.state() == State::OperationEnabled && self.has(Self::DRIVE_FOLLOWS)
+    }
+}
+
+/// Controlword (object 0x6040) commands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Command {
+    /// → Ready to switch on (0x06).
+    Shutdown,
+    /// → Switched on (0x07).
+    SwitchOn,
+    /// → Operation enabled, from Ready to switch on or Switched on (0x0F).
+    SwitchOnAndEnable,
+    /// → Switch on disabled: the power stage off (0x00).
+    DisableVoltage,
+    /// → Quick stop active: decelerate, then disable (0x02).
+    QuickStop,
+    /// Operation enabled → Switched on (0x07).
+    DisableOperation,
+    /// Fault → Switch on disabled, on the **rising edge** of bit 7 (0x80): send
+    /// [`Command::DisableVoltage`] first, then this.
+    FaultReset,
+}
+
+impl Command {
+    pub fn controlword(self) -> u16 {
+        match self {
+            Command::Shutdown => 0x0006,
+            Command::SwitchOn | Command::DisableOperation => 0x0007,
+            Command::SwitchOnAndEnable => 0x000F,
+            Command::DisableVoltage => 0x0000,
+            Command::QuickStop => 0x0002,
+            Command::FaultReset => 0x0080,
+        }
+    }
+}
+
+impl State {
+    /// The command that moves this state one step towards Operation enabled; `None` when already
+    /// there, or when only an explicit decision may continue (a fault needs a reset, which the
+    /// agent never sends by itself; a quick stop ends in Switch on disabled by itself).
+    pub fn next_towards_enabled(self) -> Option<Command> {
+        match self {
+            State::SwitchOnDisabled => Some(Command::Shutdown),
+            State::ReadyToSwitchOn | State::SwitchedOn => Some(Command::SwitchOnAndEnable),
+            State::OperationEnabled
+            | State::NotReadyToSwitchOn
+            | State::QuickStopActive
+            | State::FaultReactionActive
+            | State::Fault
+            | State::Unknown(_) => None,
+        }
+    }
+
+    /// Whether the power stage may be producing torque.
+    pub fn may_produce_torque(self) -> bool {
+        matches!(
+            self,
+            State::OperationEnabled | State::QuickStopActive | State::FaultReactionActive
+        )
+    }
+}
+
+/// Modes of operation (0x6060 / display 0x6061) the agent knows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    ProfilePosition,
+    ProfileVelocity,
+    Homing,
+    CyclicSynchronousPosition,
+    CyclicSynchronousVelocity,
+    /// CST, the mode the agent runs in.
+    CyclicSynchronousTorque,
+    Other(i8),
+}
+
+impl Mode {
+    pub fn code(self) -> i8 {
+        match self {
+            Mode::ProfilePosition => 1,
+            Mode::ProfileVelocity => 3,
+            Mode::Homing => 6,
+            Mode::CyclicSynchronousPosition => 8,
+            Mode::CyclicSynchronousVelocity => 9,
+            Mode::CyclicSynchronousTorque => 10,
+            Mode::Other(c) => c,
+        }
+    }
+
+    pub fn from_code(c: i8) -> Self {
+        match c {
+            1 => Mode::ProfilePosition,
+            3 => Mode::ProfileVelocity,
+            6 => Mode::Homing,
+            8 => Mode::CyclicSynchronousPosition,
+            9 => Mode::CyclicSynchronousVelocity,
+            10 => Mode::CyclicSynchronousTorque,
+            c => Mode::Other(c),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    // One test per state, with the bits the table ignores (voltage, warning, remote, target
+    // reached, drive follows) both clear and set.
+    fn both(base: u16) -> [Statusword; 2] {
+        [Statusword(base), Statusword(base | 0x1690)]
+    }
+
+    #[test]
+    fn not_ready_to_switch_on() {
+        for sw in both(0x0000) {
+            assert_eq!(sw.state(), State::NotReadyToSwitchOn, "{sw:?}");
+        }
+        // Bit 5 is "don't care" here.
+        assert_eq!(Statusword(0x0020).state(), State::NotReadyToSwitchOn);
+    }
+
+    #[test]
+    fn switch_on_disabled() {
+        for sw in both(0x0040) {
+            assert_eq!(sw.state(), State::SwitchOnDisabled, "{sw:?}");
+        }
+        assert_eq!(Statusword(0x0060).state(), State::SwitchOnDisabled);
+    }
+
+    #[test]
+    fn ready_to_switch_on() {
+        for sw in both(0x0021) {
+            assert_eq!(sw.state(), State::ReadyToSwitchOn, "{sw:?}");
+        }
+    }
+
+    #[test]
+    fn switched_on() {
+        for sw in both(0x0023) {
+            assert_eq!(sw.state(), State::SwitchedOn, "{sw:?}");
+        }
+    }
+
+    #[test]
+    fn operation_enabled_has_the_quick_stop_bit_set() {
+        for sw in both(0x0027) {
+            assert_eq!(sw.state(), State::OperationEnabled, "{sw:?}");
+        }
+        assert!(Statusword(0x0027).has(Statusword::QUICK_STOP));
+        assert!(Statusword(0x1037).follows_command());
+        assert!(!Statusword(0x0037).follows_command(), "bit 12 clear");
+    }
+
+    #[test]
+    fn quick_stop_active_has_it_clear() {
+        for sw in both(0x0007) {
+            assert_eq!(sw.state(), State::QuickStopActive, "{sw:?}");
+        }
+    }
+
+    #[test]
+    fn fault_reaction_active() {
+        for sw in both(0x000F) {
+            assert_eq!(sw.state(), State::FaultReactionActive, "{sw:?}");
+        }
+        assert_eq!(Statusword(0x002F).state(), State::FaultReactionActive);
+    }
+
+    #[test]
+    fn fault() {
+        for sw in both(0x0008) {
+            assert_eq!(sw.state(), State::Fault, "{sw:?}");
+        }
+        assert_eq!(Statusword(0x0028).state(), State::Fault);
+    }
+
+    #[test]
+    fn patterns_outside_the_table_are_unknown() {
+        for w in [0x0001u16, 0x0003, 0x0041, 0x004F, 0x0025] {
+            assert_eq!(Statusword(w).state(), State::Unknown(w), "{w:#06x}");
+        }
+    }
+
+    #[test]
+    fn decoding_ignores_the_bits_outside_the_table() {
+        // The state is a function of bits 0-3, 5 and 6 only.
+        for w in 0u16..0x80 {
+            let s = Statusword(w).state();
+            let s2 = Statusword(w | 0xFF90).state();
+            let same = match (s, s2) {
+                (State::Unknown(_), State::Unknown(_)) => true,
+                (a, b) => a == b,
+            };
+            assert!(same, "{w:#06x}: {s:?} vs {s2:?}");
+        }
+    }
+
+    #[test]
+    fn the_enabling_sequence_reaches_operation_enabled_and_stops_at_faults() {
+        assert_eq!(
+            State::SwitchOnDisabled.next_towards_enabled(),
+            Some(Command::Shutdown)
+        );
+        assert_eq!(Command::Shutdown.controlword(), 0x06);
+        assert_eq!(
+            State::ReadyToSwitchOn.next_towards_enabled(),
+            Some(Command::SwitchOnAndEnable)
+        );
+        assert_eq!(Command::SwitchOnAndEnable.controlword(), 0x0F);
+        assert_eq!(State::OperationEnabled.next_towards_enabled(), None);
+        assert_eq!(
+            State::Fault.next_towards_enabled(),
+            None,
+            "never reset by itself"
+        );
+        assert_eq!(Command::QuickStop.controlword(), 0x02);
+        assert_eq!(Command::DisableVoltage.controlword(), 0x00);
+        assert_eq!(Command::FaultReset.controlword(), 0x80);
+    }
+
+    #[test]
+    fn modes_round_trip() {
+        for c in -3i8..12 {
+            assert_eq!(Mode::from_code(c).code(), c);
+        }
+        assert_eq!(Mode::from_code(10), Mode::CyclicSynchronousTorque);
+    }
+}

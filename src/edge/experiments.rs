@@ -1,0 +1,549 @@
+//! The agent's part in remote experiments: it registers its arm with the server's
+//! `AgentService` (a Hello, then a heartbeat a second saying whether a run may start) and runs
+//! the runs it is assigned, one at a time, through ordinary sessions handed over to the link
+//! ([`super::link::Handover`]):
+//!
+//! 1. **to-start**: a minimum-jerk move from where the arm is to the run's start pose, no
+//!    joint faster than `speed_limit_rad_s`, then `settle_s` of hold;
+//! 2. **run**: a fresh session with the run's controller and trajectory, recorded for its
+//!    duration and streamed back as [`pb::RunSamples`];
+//! 3. **to-rest**: a minimum-jerk move to `rest_q_rad`, then `settle_s` of hold; that session
+//!    stays on as the idle one.
+//!
+//! It never arms: a run is only accepted while an operator has armed the arm, and a stop (any
+//! fault, the operator) ends the run as failed with the reason. A cancel, or a run that cannot
+//! go on, still returns the arm to rest when torque is on.
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::{mpsc, oneshot};
+
+use super::link::{Handover, LinkConfig, Recorder, Switched};
+use super::{Phase, Shared};
+use crate::client::{self, Client};
+use crate::edge::config::ExperimentArm;
+use crate::wire::proto::v1 as pb;
+
+/// How often the agent says it is alive (the server gives up after 5 s of silence).
+const HEARTBEAT_EVERY: Duration = Duration::from_secs(1);
+/// How often a running run reports progress.
+const PROGRESS_EVERY: Duration = Duration::from_millis(250);
+/// A handed-over stream not taken this long (agent time) after it was due, and this long in
+/// wall time, is a link that is down.
+const SWITCH_GRACE_S: f64 = 1.0;
+const SWITCH_TIMEOUT: Duration = Duration::from_secs(2);
+/// The shortest move to a start pose or to rest, s.
+const MIN_MOVE_S: f64 = 0.5;
+
+/// The peak joint speed of a minimum-jerk move is 1.875 × distance / duration.
+pub fn move_duration_s(from: &[f64], to: &[f64], speed_limit_rad_s: f64) -> f64 {
+    let far = from
+        .iter()
+        .zip(to)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    (1.875 * far / speed_limit_rad_s).max(MIN_MOVE_S)
+}
+
+/// What one run needs besides the assignment.
+#[derive(Clone)]
+pub struct RunContext {
+    pub arm: ExperimentArm,
+    pub link: LinkConfig,
+    pub shared: Arc<Shared>,
+    pub handovers: mpsc::Sender<Handover>,
+}
+
+/// Registers with the server and serves assignments until the shared shutdown flag; reconnects
+/// with backoff (1 s doubling to 30 s).
+pub async fn run(ctx: RunContext) {
+    let mut backoff = Duration::from_secs(1);
+    while !ctx.shared.shutdown.load(Ordering::Acquire) {
+        match one_registration(&ctx).await {
+            Ok(()) => {
+                backoff = Duration::from_secs(1);
+                tracing::warn!(arm = %ctx.arm.arm, "the server ended the agent stream; registering again");
+            }
+            Err(e) => {
+                tracing::warn!(arm = %ctx.arm.arm, error = %e, retry_s = backoff.as_secs(), "experiments: cannot register the arm with the server")
+            }
+        }
+        let until = tokio::time::Instant::now() + backoff;
+        while tokio::time::Instant::now() < until && !ctx.shared.shutdown.load(Ordering::Acquire) {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        backoff = (backoff * 2).min(Duration::from_secs(30));
+    }
+}
+
+/// Armed, torque on, a Control stream up.
+fn ready(shared: &Shared) -> bool {
+    shared.link_up.load(Ordering::Acquire)
+        && shared
+            .report()
+            .is_some_and(|r| matches!(r.phase, Phase::Running))
+}
+
+fn heartbeat(shared: &Shared) -> pb::AgentMessage {
+    pb::AgentMessage {
+        msg: Some(pb::agent_message::Msg::Heartbeat(pb::AgentHeartbeat {
+            ready: ready(shared),
+            phase: shared
+                .report()
+                .map_or("starting", |r| r.phase_name())
+                .to_string(),
+        })),
+    }
+}
+
+async fn one_registration(ctx: &RunContext) -> Result<(), client::ClientError> {
+    let mut agents = client::agents(&ctx.link.client).await?;
+    let (out, rx) = mpsc::channel::<pb::AgentMessage>(64);
+    let hello = pb::AgentMessage {
+        msg: Some(pb::agent_message::Msg::Hello(pb::AgentHello {
+            arm: ctx.arm.arm.clone(),
+            dof: ctx.link.dof as u32,
+            control_period_s: ctx.link.request.control_period_s,
+            speed_limit_rad_s: ctx.arm.speed_limit_rad_s,
+            rest_q_rad: ctx.arm.rest_q_rad.clone(),
+        })),
+    };
+    out.send(hello)
+        .await
+        .map_err(|_| client::ClientError::StreamEnded)?;
+    let mut inbound = agents
+        .register(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await?
+        .into_inner();
+    tracing::info!(arm = %ctx.arm.arm, "registered with the server for experiments");
+    // A heartbeat every second, and at once when readiness changes (so the server never
+    // assigns a run to an arm that just stopped).
+    let mut tick = tokio::time::interval(Duration::from_millis(50));
+    let mut last_beat: Option<(std::time::Instant, bool)> = None;
+    // The run in progress: its cancel switch (until used) and its task; `busy` is cleared by
+    // the run just before it reports its end, so the server's next assignment is never refused.
+    let mut cancel: Option<oneshot::Sender<String>> = None;
+    let mut task: Option<tokio::task::JoinHandle<()>> = None;
+    let busy = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let result = loop {
+        tokio::select! {
+            _ = tick.tick() => {
+                if ctx.shared.shutdown.load(Ordering::Acquire) {
+                    break Ok(());
+                }
+                let now = ready(&ctx.shared);
+                let due = last_beat.is_none_or(|(at, was)| at.elapsed() >= HEARTBEAT_EVERY || was != now);
+                if due {
+                    last_beat = Some((std::time::Instant::now(), now));
+                    if out.send(heartbeat(&ctx.shared)).await.is_err() {
+                        break Err(client::ClientError::StreamEnded);
+                    }
+                }
+            }
+            m = inbound.message() => match m {
+                Err(status) => break Err(status.into()),
+                Ok(None) => break Ok(()),
+                Ok(Some(i)) => match i.msg {
+                    Some(pb::agent_instruction::Msg::Run(a)) => {
+                        if busy.load(Ordering::Acquire) {
+                            let _ = out.send(finished(&a.experiment_id, a.run_index, false, "the agent is already running a run", 0)).await;
+                            continue;
+                        }
+                        tracing::info!(experiment = %a.experiment_id, run = a.run_index, label = %a.label, "experiment run assigned");
+                        let (cancel_tx, cancel_rx) = oneshot::channel();
+                        busy.store(true, Ordering::Release);
+                        task = Some(tokio::spawn(run_one(ctx.clone(), a, out.clone(), cancel_rx, busy.clone())));
+                        cancel = Some(cancel_tx);
+                    }
+                    Some(pb::agent_instruction::Msg::Cancel(c)) => {
+                        if let Some(switch) = cancel.take() {
+                            tracing::info!(experiment = %c.experiment_id, reason = %c.reason, "experiment run cancelled by the server");
+                            let _ = switch.send(c.reason);
+                        }
+                    }
+                    None => {}
+                },
+            },
+        }
+    };
+    // The server is gone: a run in progress ends (the arm goes back to rest if it can).
+    if let Some(switch) = cancel.take() {
+        let _ = switch.send("the server's agent stream ended".into());
+    }
+    if let Some(t) = task.take() {
+        let _ = t.await;
+    }
+    result
+}
+
+fn finished(id: &str, index: u32, ok: bool, reason: &str, samples: u64) -> pb::AgentMessage {
+    pb::AgentMessage {
+        msg: Some(pb::agent_message::Msg::Finished(pb::RunFinished {
+            experiment_id: id.to_string(),
+            run_index: index,
+            ok,
+            reason: reason.to_string(),
+            samples,
+        })),
+    }
+}
+
+/// Why a run phase ended early.
+#[derive(Debug)]
+enum Abort {
+    /// Cancelled (by the server, or its stream ended): the reason.
+    Cancelled(String),
+    /// Torque is off (a stop, the operator) or the link is down: nothing more can move.
+    Stopped(String),
+    /// A session could not be opened, or the agent is shutting down.
+    Failed(String),
+}
+
+impl std::fmt::Display for Abort {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Abort::Cancelled(r) => write!(f, "cancelled: {r}"),
+            Abort::Stopped(r) | Abort::Failed(r) => f.write_str(r),
+        }
+    }
+}
+
+/// One assignment, start to rest; always ends with a RunFinished.
+async fn run_one(
+    ctx: RunContext,
+    a: pb::RunAssignment,
+    out: mpsc::Sender<pb::AgentMessage>,
+    mut cancel: oneshot::Receiver<String>,
+    busy: Arc<std::sync::atomic::AtomicBool>,
+) {
+    let mut sent = 0u64;
+    let result = run_phases(&ctx, &a, &out, &mut cancel, &mut sent).await;
+    let msg = match &result {
+        Ok(()) => finished(&a.experiment_id, a.run_index, true, "", sent),
+        Err(e) => finished(&a.experiment_id, a.run_index, false, &e.to_string(), sent),
+    };
+    match &result {
+        Ok(()) => {
+            tracing::info!(experiment = %a.experiment_id, run = a.run_index, samples = sent, "experiment run done")
+        }
+        Err(e) => {
+            tracing::warn!(experiment = %a.experiment_id, run = a.run_index, reason = %e, "experiment run ended early")
+        }
+    }
+    busy.store(false, Ordering::Release);
+    // Whether the arm can take the next run, before the end of this one: the server reads them
+    // in order.
+    let _ = out.send(heartbeat(&ctx.shared)).await;
+    let _ = out.send(msg).await;
+}
+
+/// Why torque cannot go on: the cycle stopped, or the link is down.
+fn stopped(shared: &Shared) -> Option<String> {
+    if !shared.link_up.load(Ordering::Acquire) {
+        return Some("the link to the server is down".into());
+    }
+    match shared.report().map(|r| r.phase) {
+        Some(Phase::Running) => None,
+        Some(Phase::Stopped(reason)) => Some(format!("the arm stopped: {reason}")),
+        Some(Phase::Disarmed) | Some(Phase::Enabling) | None => Some("the arm is not armed".into()),
+    }
+}
+
+fn now_q(shared: &Shared, n: usize) -> Option<Vec<f64>> {
+    shared.latest_state().map(|s| s.q_rad[..n].to_vec())
+}
+
+async fn run_phases(
+    ctx: &RunContext,
+    a: &pb::RunAssignment,
+    out: &mpsc::Sender<pb::AgentMessage>,
+    cancel: &mut oneshot::Receiver<String>,
+    sent: &mut u64,
+) -> Result<(), Abort> {
+    let n = ctx.link.dof;
+    if a.start_q_rad.len() != n {
+        return Err(Abort::Failed(format!(
+            "start_q_rad has {} values for {n} joints",
+            a.start_q_rad.len()
+        )));
+    }
+    if !(a.duration_s.is_finite() && a.duration_s > 0.0) {
+        return Err(Abort::Failed(format!(
+            "duration_s {} is not > 0",
+            a.duration_s
+        )));
+    }
+    if let Some(why) = stopped(&ctx.shared) {
+        return Err(Abort::Stopped(why));
+    }
+    let mut client = Client::connect(&ctx.link.client)
+        .await
+        .map_err(|e| Abort::Failed(format!("cannot reach the server: {e}")))?;
+    let request = |trajectory: pb::Trajectory| {
+        let mut r = ctx.link.request.clone();
+        r.model = a.model.clone();
+        r.controller = a.controller.clone();
+        r.initial_trajectory = Some(trajectory);
+        r
+    };
+    let progress = |phase: &str, fraction: f64| pb::AgentMessage {
+        msg: Some(pb::agent_message::Msg::Progress(pb::RunProgress {
+            experiment_id: a.experiment_id.clone(),
+            run_index: a.run_index,
+            phase: phase.into(),
+            fraction,
+        })),
+    };
+    // Whole-run fractions: the moves count for a tenth each.
+    let result = async {
+        // 1. To the start pose.
+        let from = now_q(&ctx.shared, n).ok_or_else(|| Abort::Stopped("no state yet".into()))?;
+        let t1 = move_duration_s(&from, &a.start_q_rad, ctx.arm.speed_limit_rad_s);
+        let to_start = request(min_jerk(&from, &a.start_q_rad, t1));
+        let now = f64::NEG_INFINITY;
+        let rx = hand_over(&mut client, ctx, to_start, None, now, false).await?;
+        let s1 = switch(ctx, rx, now, Some(&mut *cancel), &mut |_| {}).await?;
+        close(&mut client, s1.replaced).await;
+
+        // 2. The run, recorded: its session takes over at the sample that ends the hold, so
+        // when it starts does not depend on how fast this task is.
+        let traj = a
+            .trajectory
+            .clone()
+            .ok_or_else(|| Abort::Failed("the assignment has no trajectory".into()))?;
+        let (chunks_tx, mut chunks) = mpsc::channel::<pb::RunSamples>(64);
+        let recorder = Recorder::new(n, a.duration_s, chunks_tx);
+        let hold_s = t1 + ctx.arm.settle_s;
+        let at = s1.t0_s + hold_s;
+        let rx = hand_over(&mut client, ctx, request(traj), Some(recorder), at, false).await?;
+        let s2 = switch(ctx, rx, at, Some(&mut *cancel), &mut |t| {
+            let f = ((t - s1.t0_s) / hold_s).clamp(0.0, 1.0);
+            let _ = out.try_send(progress("to-start", 0.1 * f));
+        })
+        .await?;
+        close(&mut client, s2.replaced).await;
+        let mut tick = tokio::time::interval(PROGRESS_EVERY);
+        let mut last_t = f64::NEG_INFINITY;
+        loop {
+            tokio::select! {
+                c = chunks.recv() => match c {
+                    Some(mut c) => {
+                        last_t = c.t_s.last().copied().unwrap_or(last_t);
+                        c.experiment_id.clone_from(&a.experiment_id);
+                        c.run_index = a.run_index;
+                        *sent += c.t_s.len() as u64;
+                        let m = pb::AgentMessage { msg: Some(pb::agent_message::Msg::Samples(c)) };
+                        out.send(m).await.map_err(|_| Abort::Cancelled("the server's agent stream ended".into()))?;
+                    }
+                    // The recorder passed the run's duration (complete), or the link dropped it.
+                    None if last_t >= a.duration_s - 1.5 * ctx.link.request.control_period_s => break,
+                    None => {
+                        let why = stopped(&ctx.shared).unwrap_or_else(|| "the link lost the run's stream".into());
+                        return Err(Abort::Stopped(format!("{why} (recorded up to {last_t:.3} s of {} s)", a.duration_s)));
+                    }
+                },
+                _ = tick.tick() => {
+                    let t = check(ctx)? - s2.t0_s;
+                    let _ = out.try_send(progress("run", 0.1 + 0.8 * (t / a.duration_s).clamp(0.0, 1.0)));
+                }
+                abort = cancelled(Some(&mut *cancel)) => return Err(abort),
+            }
+        }
+        Ok(())
+    }
+    .await;
+
+    // 3. Back to rest, whatever happened, while torque is on; with torque off, a session that
+    // holds where the arm is, so a later arm does not resume the run's trajectory.
+    if stopped(&ctx.shared).is_none() {
+        let back = to_rest(ctx, &mut client, &request, &mut |f| {
+            let _ = out.try_send(progress("to-rest", 0.9 + 0.1 * f));
+        })
+        .await;
+        if let (Ok(()), Err(e)) = (&result, back) {
+            return Err(e);
+        }
+    } else {
+        let mut hold = ctx.link.request.clone();
+        hold.initial_trajectory = None;
+        let now = f64::NEG_INFINITY;
+        let held = async {
+            let rx = hand_over(&mut client, ctx, hold, None, now, true).await?;
+            switch(ctx, rx, now, None, &mut |_| {}).await
+        }
+        .await;
+        match held {
+            Ok(s) => close(&mut client, s.replaced).await,
+            Err(e) => tracing::warn!(error = %e, "after a stopped run: no hold session"),
+        }
+    }
+    result
+}
+
+async fn to_rest(
+    ctx: &RunContext,
+    client: &mut Client,
+    request: &(dyn Fn(pb::Trajectory) -> pb::CreateSessionRequest + Sync),
+    progress: &mut (dyn FnMut(f64) + Send),
+) -> Result<(), Abort> {
+    let n = ctx.link.dof;
+    let from = now_q(&ctx.shared, n).ok_or_else(|| Abort::Stopped("no state".into()))?;
+    let t3 = move_duration_s(&from, &ctx.arm.rest_q_rad, ctx.arm.speed_limit_rad_s);
+    let now = f64::NEG_INFINITY;
+    let to_rest = request(min_jerk(&from, &ctx.arm.rest_q_rad, t3));
+    // The idle session from now on: a reconnect may re-attach it.
+    let rx = hand_over(client, ctx, to_rest, None, now, true).await?;
+    // A cancel cannot cut the way back short.
+    let s3 = switch(ctx, rx, now, None, &mut |_| {}).await?;
+    close(client, s3.replaced).await;
+    hold_until(ctx, s3.t0_s, t3 + ctx.arm.settle_s, progress).await
+}
+
+fn min_jerk(from: &[f64], to: &[f64], duration_s: f64) -> pb::Trajectory {
+    pb::Trajectory {
+        kind: Some(pb::trajectory::Kind::MinimumJerk(pb::MinimumJerk {
+            from_rad: from.to_vec(),
+            to_rad: to.to_vec(),
+            start_s: 0.0,
+            duration_s,
+        })),
+    }
+}
+
+/// Creates a session, attaches it and hands it to the link (to take over at `at_s`); the
+/// receiver hears when it did.
+async fn hand_over(
+    client: &mut Client,
+    ctx: &RunContext,
+    request: pb::CreateSessionRequest,
+    recorder: Option<Recorder>,
+    at_s: f64,
+    reattach: bool,
+) -> Result<oneshot::Receiver<Switched>, Abort> {
+    let created = client.create_session(request).await.map_err(|s| {
+        Abort::Failed(format!(
+            "the server refused the run's session: {}",
+            s.message()
+        ))
+    })?;
+    let id = created.session.map(|s| s.id).unwrap_or_default();
+    let stream = client
+        .open(&id)
+        .await
+        .map_err(|e| Abort::Failed(format!("attaching the run's session: {e}")))?;
+    let (started, switched) = oneshot::channel();
+    ctx.handovers
+        .send(Handover {
+            session_id: id.clone(),
+            stream,
+            at_s,
+            reattach,
+            recorder,
+            started,
+        })
+        .await
+        .map_err(|_| Abort::Failed("the link is gone".into()))?;
+    Ok(switched)
+}
+
+/// Waits for the link to take a handed-over stream (due at `at_s`), reporting the agent's
+/// clock meanwhile; ends early on a stop or a cancel, or when the link has not switched
+/// `SWITCH_GRACE_S` of agent time after it was due (a link that went down drops it).
+async fn switch(
+    ctx: &RunContext,
+    mut switched: oneshot::Receiver<Switched>,
+    at_s: f64,
+    mut cancel: Option<&mut oneshot::Receiver<String>>,
+    progress: &mut (dyn FnMut(f64) + Send),
+) -> Result<Switched, Abort> {
+    let due = at_s.max(check(ctx)?);
+    let mut tick = tokio::time::interval(Duration::from_millis(20));
+    let mut last = std::time::Instant::now();
+    let started = std::time::Instant::now();
+    loop {
+        tokio::select! {
+            s = &mut switched => {
+                return s.map_err(|_| Abort::Stopped("the link dropped the run's session".into()));
+            }
+            _ = tick.tick() => {}
+            abort = cancelled(cancel.as_deref_mut()) => return Err(abort),
+        }
+        let t = check(ctx)?;
+        if t > due + SWITCH_GRACE_S && started.elapsed() > SWITCH_TIMEOUT {
+            return Err(Abort::Stopped(format!(
+                "the link did not take the run's session (due at {due:.3} s, now {t:.3} s)"
+            )));
+        }
+        if last.elapsed() >= PROGRESS_EVERY {
+            last = std::time::Instant::now();
+            progress(t);
+        }
+    }
+}
+
+async fn close(client: &mut Client, id: Option<String>) {
+    if let Some(id) = id {
+        if let Err(e) = client.close_session(&id).await {
+            tracing::debug!(session = %id, error = %e.message(), "closing a replaced session");
+        }
+    }
+}
+
+/// The agent's clock now, unless the agent is shutting down or torque cannot go on.
+fn check(ctx: &RunContext) -> Result<f64, Abort> {
+    if ctx.shared.shutdown.load(Ordering::Acquire) {
+        return Err(Abort::Failed("the agent is shutting down".into()));
+    }
+    if let Some(why) = stopped(&ctx.shared) {
+        return Err(Abort::Stopped(why));
+    }
+    Ok(ctx.shared.latest_state().map_or(0.0, |s| s.t_s))
+}
+
+/// Resolves when the run is cancelled; never without a cancel switch.
+async fn cancelled(cancel: Option<&mut oneshot::Receiver<String>>) -> Abort {
+    match cancel {
+        Some(rx) => Abort::Cancelled(rx.await.unwrap_or_else(|_| "the agent stream ended".into())),
+        None => std::future::pending().await,
+    }
+}
+
+/// Waits until the stream's clock (agent clock minus `t0_s`) reaches `until_s`, reporting the
+/// fraction done; ends early on a stop (nothing cancels a move back to rest).
+async fn hold_until(
+    ctx: &RunContext,
+    t0_s: f64,
+    until_s: f64,
+    progress: &mut (dyn FnMut(f64) + Send),
+) -> Result<(), Abort> {
+    let mut tick = tokio::time::interval(Duration::from_millis(20));
+    let mut last = std::time::Instant::now();
+    loop {
+        tick.tick().await;
+        let t = check(ctx)? - t0_s;
+        if last.elapsed() >= PROGRESS_EVERY {
+            last = std::time::Instant::now();
+            progress((t / until_s).clamp(0.0, 1.0));
+        }
+        if t >= until_s {
+            return Ok(());
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_move_never_exceeds_the_speed_limit() {
+        // 1 rad at 0.5 rad/s: the peak of a minimum-jerk move is 1.875 rad / T.
+        let t = move_duration_s(&[0.0, 0.2], &[1.0, -0.1], 0.5);
+        assert!((t - 3.75).abs() < 1e-12);
+        assert!(1.875 * 1.0 / t <= 0.5 + 1e-12);
+        // No distance still takes the shortest move.
+        assert_eq!(move_duration_s(&[0.3], &[0.3], 0.5), MIN_MOVE_S);
+    }
+}

@@ -1,0 +1,346 @@
+//! The agent's async side: one session on a `torqued serve`, one Control stream; every state
+//! sample the cycle publishes goes out, every torque command that comes back is handed to the
+//! cycle (newest wins). On any failure the link is marked down (the cycle then stops the arm:
+//! "server lost"), and it reconnects with exponential backoff (0.1 s doubling to 5 s),
+//! re-attaching the same session while the server still has it. A resumed link never re-arms:
+//! only an operator does.
+//!
+//! An experiment run ([`super::experiments`]) opens its own sessions and *hands their streams
+//! over* ([`Handover`]): the link switches at the sample the handover names (the next one, or
+//! the one that ends a hold), so the cycle never waits for a session to be created. Each stream has its own clock (0 at its first sample; the deadlines
+//! it returns are moved back to the agent's clock), and a handed-over stream may record what
+//! it sends and gets back ([`Recorder`]) for the run's results.
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::task::Poll;
+use std::time::{Duration, Instant};
+
+use tokio::sync::{mpsc, oneshot};
+
+use super::{Shared, StateSample, TorqueCommand};
+use crate::client::{Client, ClientConfig, ClientError, ControlStream};
+use crate::edge::config::EdgeConfig;
+use crate::model::MAX_JOINTS;
+use crate::wire::proto::v1 as pb;
+use crate::trajectory::Case;
+
+/// How the link opens its session.
+#[derive(Debug, Clone)]
+pub struct LinkConfig {
+    pub client: ClientConfig,
+    pub request: pb::CreateSessionRequest,
+    /// Joints the samples carry.
+    pub dof: usize,
+    /// Send velocities (full feedback) or let the server estimate them.
+    pub send_velocity: bool,
+}
+
+impl LinkConfig {
+    /// From the agent's config: the `paper-arm` model on the server, DFONTSM-STA with the
+    /// config's gain preset, the cycle's period, the envelope's torque limits, deadlines of 1.5
+    /// periods, and the config's trajectory (`hold`: the first sample's position).
+    pub fn from_edge(c: &EdgeConfig, client: ClientConfig) -> Self {
+        let period_s = f64::from(c.cycle_ms) * 1e-3;
+        let mut request = crate::client::preset_request(&c.gains);
+        request.control_period_s = period_s;
+        request.deadline_offset_s = 1.5 * period_s;
+        let full = c.feedback == crate::epos4::cst::Feedback::Full;
+        request.velocity_source = if full {
+            pb::VelocitySource::Client
+        } else {
+            pb::VelocitySource::Estimated
+        } as i32;
+        request.torque_limits_nm = c.envelope.torque_limit_nm[..c.joints.len()].to_vec();
+        request.initial_trajectory = Case::preset(&c.trajectory)
+            .and_then(|case| crate::wire::convert::trajectory_to_proto(&case.trajectory));
+        Self {
+            client,
+            request,
+            dof: c.joints.len(),
+            send_velocity: full,
+        }
+    }
+}
+
+/// An attached Control stream for the link to use from the first state sample at or after
+/// `at_s` (agent clock; `f64::NEG_INFINITY`: the next one). A newer handover replaces one
+/// still pending.
+pub struct Handover {
+    pub session_id: String,
+    pub stream: ControlStream,
+    pub at_s: f64,
+    /// Whether a reconnect may re-attach this session. A run's sessions may not (a re-armed
+    /// arm must not resume a run's trajectory); the link then opens a fresh idle session.
+    pub reattach: bool,
+    /// Record the samples of this stream (the run itself).
+    pub recorder: Option<Recorder>,
+    /// Told when the link switched: at which sample time, and the session it left.
+    pub started: oneshot::Sender<Switched>,
+}
+
+/// What a [`Handover`] replaced.
+#[derive(Debug, Clone)]
+pub struct Switched {
+    /// The agent's clock at the stream's first sample (its time 0).
+    pub t0_s: f64,
+    /// The session the link used before (the caller may close it).
+    pub replaced: Option<String>,
+}
+
+/// Records the samples of a stream with their torques (matched by seq), in chunks, until the
+/// stream's clock passes `until_s`; then it sends the last chunk and drops its sender, which
+/// tells the receiver the recording is complete.
+pub struct Recorder {
+    dof: usize,
+    until_s: f64,
+    chunk: pb::RunSamples,
+    out: Option<mpsc::Sender<pb::RunSamples>>,
+}
+
+/// Samples per chunk (≈ 160 KiB for 4 joints).
+const CHUNK_SAMPLES: usize = 500;
+
+impl Recorder {
+    pub fn new(dof: usize, until_s: f64, out: mpsc::Sender<pb::RunSamples>) -> Self {
+        Self {
+            dof,
+            until_s,
+            chunk: empty_chunk(dof),
+            out: Some(out),
+        }
+    }
+
+    /// One sample (stream time `t_s`) and the torque that answered it.
+    fn record(&mut self, t_s: f64, s: &StateSample, t: &pb::TorqueCommand) {
+        if self.out.is_none() {
+            return;
+        }
+        if t_s > self.until_s + 1e-9 {
+            self.close();
+            return;
+        }
+        let n = self.dof;
+        let c = &mut self.chunk;
+        c.t_s.push(t_s);
+        c.q_rad.extend_from_slice(&s.q_rad[..n]);
+        c.qd_rad_s.extend_from_slice(&s.qd_rad_s[..n]);
+        let none = pb::Diagnostics::default();
+        let d = t.diagnostics.as_ref().unwrap_or(&none);
+        let at = |v: &[f64], j: usize| v.get(j).copied().unwrap_or(0.0);
+        for j in 0..n {
+            c.tau_nm.push(at(&t.tau_nm, j));
+            c.s.push(at(&d.s, j));
+            c.k_star.push(at(&d.k_star, j));
+            c.clipped.push(d.clipped.get(j).copied().unwrap_or(false));
+        }
+        if c.t_s.len() >= CHUNK_SAMPLES {
+            self.flush();
+        }
+    }
+
+    fn flush(&mut self) {
+        if self.chunk.t_s.is_empty() {
+            return;
+        }
+        let full = std::mem::replace(&mut self.chunk, empty_chunk(self.dof));
+        if let Some(out) = &self.out {
+            // The run task forwards chunks as they come; a full channel means it is gone.
+            if out.try_send(full).is_err() {
+                tracing::warn!("experiment recorder: the run is no longer listening");
+                self.out = None;
+            }
+        }
+    }
+
+    /// Sends what is left and ends the recording.
+    fn close(&mut self) {
+        self.flush();
+        self.out = None;
+    }
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        self.close();
+    }
+}
+
+/// A chunk with room for [`CHUNK_SAMPLES`] samples (allocated once per chunk, not per sample).
+fn empty_chunk(dof: usize) -> pb::RunSamples {
+    let cap = CHUNK_SAMPLES * dof;
+    pb::RunSamples {
+        t_s: Vec::with_capacity(CHUNK_SAMPLES),
+        q_rad: Vec::with_capacity(cap),
+        qd_rad_s: Vec::with_capacity(cap),
+        tau_nm: Vec::with_capacity(cap),
+        s: Vec::with_capacity(cap),
+        k_star: Vec::with_capacity(cap),
+        clipped: Vec::with_capacity(cap),
+        ..Default::default()
+    }
+}
+
+/// The session the link is on: its id, the agent's clock at its time 0, and whether a
+/// reconnect may re-attach it.
+#[derive(Debug, Clone)]
+struct Current {
+    id: String,
+    t0_s: f64,
+    reattach: bool,
+}
+
+/// Runs until the shared shutdown flag: connect, create or re-attach, stream, reconnect; takes
+/// over the streams sent on `handovers` (`None`: no experiments).
+pub async fn run(
+    cfg: LinkConfig,
+    shared: Arc<Shared>,
+    mut handovers: Option<mpsc::Receiver<Handover>>,
+) {
+    let mut current: Option<Current> = None;
+    let mut backoff = Duration::from_millis(100);
+    while !shared.shutdown.load(Ordering::Acquire) {
+        let started = Instant::now();
+        let result = one_session(&cfg, &shared, &mut current, &mut handovers).await;
+        shared.link_up.store(false, Ordering::Release);
+        if shared.shutdown.load(Ordering::Acquire) {
+            break;
+        }
+        match result {
+            Ok(()) => tracing::warn!("server ended the Control stream; reconnecting"),
+            Err(e) => tracing::warn!(error = %e, "server link lost; reconnecting"),
+        }
+        shared.stats.reconnects.fetch_add(1, Ordering::Relaxed);
+        if started.elapsed() > Duration::from_secs(10) {
+            backoff = Duration::from_millis(100);
+        }
+        tokio::time::sleep(backoff).await;
+        backoff = (backoff * 2).min(Duration::from_secs(5));
+    }
+}
+
+/// Resolves when the cycle has published a state newer than `seen`.
+async fn next_state(shared: &Shared, seen: u64) -> u64 {
+    std::future::poll_fn(|cx| {
+        shared.state_waker.register(cx.waker());
+        let v = shared.state.version();
+        if v != seen {
+            Poll::Ready(v)
+        } else {
+            Poll::Pending
+        }
+    })
+    .await
+}
+
+async fn next_handover(h: &mut Option<mpsc::Receiver<Handover>>) -> Option<Handover> {
+    match h {
+        Some(rx) => rx.recv().await,
+        None => std::future::pending().await,
+    }
+}
+
+async fn shutdown_requested(shared: &Shared) {
+    while !shared.shutdown.load(Ordering::Acquire) {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+async fn one_session(
+    cfg: &LinkConfig,
+    shared: &Shared,
+    current: &mut Option<Current>,
+    handovers: &mut Option<mpsc::Receiver<Handover>>,
+) -> Result<(), ClientError> {
+    let mut client = Client::connect(&cfg.client).await?;
+    let now = match current.clone() {
+        Some(c) if c.reattach && client.get_session(&c.id).await.is_ok() => c,
+        _ => {
+            let created = client.create_session(cfg.request.clone()).await?;
+            for w in &created.warnings {
+                tracing::warn!(warning = %w, "session");
+            }
+            let id = created.session.map(|s| s.id).unwrap_or_default();
+            tracing::info!(session = %id, "session created");
+            // The idle session runs on the agent's own clock.
+            Current {
+                id,
+                t0_s: 0.0,
+                reattach: true,
+            }
+        }
+    };
+    *current = Some(now.clone());
+    let stream = client.open(&now.id).await?;
+    let (mut tx, mut inbound) = stream.split();
+    let mut t0_s = now.t0_s;
+    let mut recorder: Option<Recorder> = None;
+    let mut pending: Option<Handover> = None;
+    shared.link_up.store(true, Ordering::Release);
+    tracing::info!(session = %now.id, "Control stream attached");
+    let mut seen = shared.state.version();
+    // Each sample sent, and when, by seq modulo the ring (round trips, the recorder).
+    let mut sent = [None::<(StateSample, Instant)>; 64];
+    let n = cfg.dof;
+    loop {
+        tokio::select! {
+            v = next_state(shared, seen) => {
+                seen = v;
+                let Some(s) = shared.latest_state() else { continue };
+                if let Some(h) = pending.take_if(|h| s.t_s >= h.at_s) {
+                    // Switch before this sample: it is the new stream's time 0.
+                    (tx, inbound) = h.stream.split();
+                    t0_s = s.t_s;
+                    recorder = h.recorder;
+                    let replaced = current
+                        .replace(Current { id: h.session_id.clone(), t0_s, reattach: h.reattach })
+                        .map(|c| c.id);
+                    tracing::debug!(session = %h.session_id, "Control stream handed over");
+                    let _ = h.started.send(Switched { t0_s, replaced });
+                }
+                let qd: &[f64] = if cfg.send_velocity { &s.qd_rad_s[..n] } else { &[] };
+                tx.send_state(s.seq, s.t_s - t0_s, &s.q_rad[..n], qd).await?;
+                sent[(s.seq % 64) as usize] = Some((s, Instant::now()));
+            }
+            h = next_handover(handovers) => match h {
+                Some(h) => pending = Some(h),
+                // Nobody can hand over any more.
+                None => *handovers = None,
+            },
+            msg = inbound.message() => {
+                let Some(msg) = msg?.and_then(|m| m.msg) else { return Ok(()) };
+                match msg {
+                    pb::control_response::Msg::Torque(t) => {
+                        if let Some((s, at)) = &sent[(t.seq % 64) as usize] {
+                            if s.seq == t.seq {
+                                shared.stats.round_trip.observe(at.elapsed());
+                                if let Some(r) = &mut recorder {
+                                    r.record(s.t_s - t0_s, s, &t);
+                                }
+                            }
+                        }
+                        let mut tau_nm = [f64::NAN; MAX_JOINTS];
+                        for (dst, src) in tau_nm.iter_mut().zip(&t.tau_nm) {
+                            *dst = *src;
+                        }
+                        if t.tau_nm.len() != n {
+                            // A command for another arm is no command: leave NaNs, which the
+                            // supervisor refuses (stop) rather than guessing.
+                            tracing::error!(got = t.tau_nm.len(), want = n, "torque command has the wrong joint count");
+                        }
+                        shared.publish_command(&TorqueCommand {
+                            seq: t.seq,
+                            deadline_s: t.deadline_s + t0_s,
+                            tau_nm,
+                        });
+                    }
+                    pb::control_response::Msg::Event(e) => {
+                        tracing::warn!(kind = e.kind, field = %e.field, message = %e.message, seq = e.seq, "server event");
+                    }
+                    pb::control_response::Msg::Attached(_) => {}
+                }
+            }
+            () = shutdown_requested(shared) => return Ok(()),
+        }
+    }
+}

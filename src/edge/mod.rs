@@ -1,0 +1,386 @@
+//! The edge agent (`torqued edge run`): next to the arm, it owns the CAN bus, brings the EPOS4
+//! drives up, runs the cyclic exchange on a dedicated thread, streams the joint states to a
+//! `torqued serve` session and writes the torques it gets back, inside the safety envelope of
+//! its config.
+//!
+//! Three parts, joined only by lock-free slots ([`crate::edge::handoff::Latest`]) and atomics:
+//! - [`cycle`]: the cycle thread (read → supervise → write, ros2_control style): bring-up, the
+//!   CiA 402 enabling, SYNC/RPDO/heartbeat, the watchdogs and [`crate::safety::Supervisor`].
+//!   It never waits for the network: it takes the newest torque command there is.
+//! - [`link`]: the async gRPC side: a session on the server, one Control stream, reconnects
+//!   with backoff. It never touches the bus.
+//! - [`control`]: the operator's endpoint (HTTP on loopback): `GET /status`, `POST /arm`,
+//!   `POST /stop`, `GET /metrics`.
+//! - [`experiments`] (with an `[experiments]` section): the arm registered with the server's
+//!   `AgentService`; assigned runs go through their own sessions, handed over to the link.
+//!
+//! A stop (any fault, a lost server, K missed deadlines, a limit, an operator) is a quick stop
+//! of every drive; torque comes back only after an explicit arm (`torqued edge arm`).
+
+pub mod bus;
+pub mod config;
+pub mod cycle;
+pub mod experiments;
+pub mod handoff;
+pub mod link;
+pub mod operator;
+mod report;
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+
+use futures_util::task::AtomicWaker;
+
+pub use report::{Phase, Refusal, Report};
+
+use crate::edge::handoff::Latest;
+use crate::model::MAX_JOINTS;
+use crate::telemetry::Histogram;
+
+/// Words of a state sample: seq, t_s, q_rad × 7, qd_rad_s × 7.
+pub const STATE_WORDS: usize = 2 + 2 * MAX_JOINTS;
+/// Words of a torque command: seq, deadline_s, tau_nm × 7.
+pub const COMMAND_WORDS: usize = 2 + MAX_JOINTS;
+
+/// One joint-state sample, cycle thread → link.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StateSample {
+    pub seq: u64,
+    pub t_s: f64,
+    pub q_rad: [f64; MAX_JOINTS],
+    pub qd_rad_s: [f64; MAX_JOINTS],
+}
+
+impl StateSample {
+    fn words(&self) -> [u64; STATE_WORDS] {
+        let mut w = [0u64; STATE_WORDS];
+        w[0] = self.seq;
+        w[1] = self.t_s.to_bits();
+        for j in 0..MAX_JOINTS {
+            w[2 + j] = self.q_rad[j].to_bits();
+            w[2 + MAX_JOINTS + j] = self.qd_rad_s[j].to_bits();
+        }
+        w
+    }
+
+    fn from_words(w: &[u64; STATE_WORDS]) -> Self {
+        Self {
+            seq: w[0],
+            t_s: f64::from_bits(w[1]),
+            q_rad: std::array::from_fn(|j| f64::from_bits(w[2 + j])),
+            qd_rad_s: std::array::from_fn(|j| f64::from_bits(w[2 + MAX_JOINTS + j])),
+        }
+    }
+}
+
+/// One torque command, link → cycle thread.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct TorqueCommand {
+    /// The sample it answers.
+    pub seq: u64,
+    pub deadline_s: f64,
+    pub tau_nm: [f64; MAX_JOINTS],
+}
+
+impl TorqueCommand {
+    fn words(&self) -> [u64; COMMAND_WORDS] {
+        let mut w = [0u64; COMMAND_WORDS];
+        w[0] = self.seq;
+        w[1] = self.deadline_s.to_bits();
+        for j in 0..MAX_JOINTS {
+            w[2 + j] = self.tau_nm[j].to_bits();
+        }
+        w
+    }
+
+    fn from_words(w: &[u64; COMMAND_WORDS]) -> Self {
+        Self {
+            seq: w[0],
+            deadline_s: f64::from_bits(w[1]),
+            tau_nm: std::array::from_fn(|j| f64::from_bits(w[2 + j])),
+        }
+    }
+}
+
+/// Counters and histograms of the agent (atomics: recording is a few relaxed adds).
+#[derive(Default)]
+pub struct Stats {
+    pub cycles: AtomicU64,
+    /// Cycles without a fresh torque while running.
+    pub misses: AtomicU64,
+    pub stops: AtomicU64,
+    /// Frames or lines the transport could not use, and send/receive failures.
+    pub bus_errors: AtomicU64,
+    /// Cycles that woke more than half a period late.
+    pub overruns: AtomicU64,
+    /// Wake-up time minus the scheduled cycle start.
+    pub jitter: Histogram,
+    /// State sample sent → its torque command received (link side).
+    pub round_trip: Histogram,
+    pub reconnects: AtomicU64,
+}
+
+/// What the three parts share.
+#[derive(Default)]
+pub struct Shared {
+    pub state: Latest<STATE_WORDS>,
+    pub command: Latest<COMMAND_WORDS>,
+    pub report: Latest<{ report::WORDS }>,
+    /// Wakes the link when the cycle has published a state.
+    pub state_waker: AtomicWaker,
+    /// A Control stream is attached and answering.
+    pub link_up: AtomicBool,
+    /// Incremented by each operator request; the cycle acts on changes.
+    pub arm_requests: AtomicU64,
+    pub stop_requests: AtomicU64,
+    pub shutdown: AtomicBool,
+    pub stats: Stats,
+}
+
+impl Shared {
+    pub fn new() -> Arc<Self> {
+        Arc::new(Self::default())
+    }
+
+    /// The newest state sample, if any.
+    pub fn latest_state(&self) -> Option<StateSample> {
+        self.state.read().map(|(_, w)| StateSample::from_words(&w))
+    }
+
+    pub(crate) fn publish_state(&self, s: &StateSample) {
+        self.state.publish(&s.words());
+        self.state_waker.wake();
+    }
+
+    pub(crate) fn publish_command(&self, c: &TorqueCommand) {
+        self.command.publish(&c.words());
+    }
+
+    /// The newest command and its version.
+    pub fn latest_command(&self) -> Option<(u64, TorqueCommand)> {
+        self.command
+            .read()
+            .map(|(v, w)| (v, TorqueCommand::from_words(&w)))
+    }
+
+    /// The newest report of the cycle thread.
+    pub fn report(&self) -> Option<Report> {
+        self.report.read().map(|(_, w)| Report::from_words(&w))
+    }
+
+    /// Asks for an arm; the cycle decides (and reports a refusal).
+    pub fn request_arm(&self) {
+        self.arm_requests.fetch_add(1, Ordering::AcqRel);
+    }
+
+    pub fn request_stop(&self) {
+        self.stop_requests.fetch_add(1, Ordering::AcqRel);
+    }
+}
+
+/// Why the agent could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    #[error("{0}")]
+    Config(String),
+    #[error("opening the bus: {0}")]
+    Bus(#[from] crate::edge::bus::BusError),
+    #[error("{0}")]
+    Cycle(#[from] cycle::CycleError),
+    #[error("control endpoint {addr}: {source}")]
+    Control {
+        addr: String,
+        source: std::io::Error,
+    },
+    #[error("the cycle thread: {0}")]
+    Thread(String),
+}
+
+/// The client settings of the agent's link, from its config (reads the CA file for TLS).
+pub fn client_config(
+    c: &crate::edge::config::EdgeConfig,
+) -> Result<crate::client::ClientConfig, AgentError> {
+    let mut client = crate::client::ClientConfig::plaintext(c.server_url.clone());
+    if let Some(t) = &c.token {
+        client = client.with_token(t.clone());
+    }
+    if let Some(ca) = &c.ca_file {
+        let tls = crate::client::ClientTls::from_ca_file(
+            std::path::Path::new(ca),
+            c.domain.clone(),
+            &c.server_url,
+        )
+        .map_err(|e| AgentError::Config(format!("server.ca_file '{ca}': {e}")))?;
+        client = client.with_tls(tls);
+    }
+    Ok(client)
+}
+
+/// Opens the config's transport and spawns the cycle thread on it: real-time settings, the
+/// bring-up of every drive (its result is returned once known), then cycles until
+/// `shared.shutdown`.
+pub fn spawn_cycle(
+    cfg: &crate::edge::config::EdgeConfig,
+    shared: Arc<Shared>,
+) -> Result<std::thread::JoinHandle<()>, AgentError> {
+    use crate::edge::config::Transport;
+    let cycle_cfg = cycle::CycleConfig::from_edge(cfg);
+    match &cfg.transport {
+        Transport::Sim => {
+            let clock = if cfg.lockstep {
+                crate::edge::bus::sim::SimClock::Virtual
+            } else {
+                crate::edge::bus::sim::SimClock::Real
+            };
+            let bus = crate::edge::bus::sim::SimBus::for_joints(
+                crate::model::ArmModel::paper_arm(),
+                &cfg.joints,
+                &cfg.sim_initial_q_rad,
+                cycle_cfg.period,
+                clock,
+            )
+            .map_err(|e| AgentError::Config(format!("sim: {e}")))?;
+            start_thread(bus, cycle_cfg, cfg.realtime, shared)
+        }
+        Transport::SlcanTcp { address } => {
+            let bus = crate::edge::bus::SlcanBus::tcp(address, cfg.bitrate)?;
+            start_thread(bus, cycle_cfg, cfg.realtime, shared)
+        }
+        Transport::SlcanSerial { device } => {
+            let bus = crate::edge::bus::SlcanBus::serial(device, cfg.bitrate)?;
+            start_thread(bus, cycle_cfg, cfg.realtime, shared)
+        }
+        Transport::Socketcan { interface } => {
+            let bus = crate::edge::bus::SocketCanBus::open(interface)?;
+            start_thread(bus, cycle_cfg, cfg.realtime, shared)
+        }
+    }
+}
+
+fn start_thread<B: crate::edge::bus::CanBus + 'static>(
+    mut bus: B,
+    cfg: cycle::CycleConfig,
+    rt: crate::edge::config::Realtime,
+    shared: Arc<Shared>,
+) -> Result<std::thread::JoinHandle<()>, AgentError> {
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let handle = std::thread::Builder::new()
+        .name("torqued-cycle".into())
+        .spawn(move || {
+            for w in cycle::apply_realtime(&rt) {
+                tracing::warn!("{w}");
+            }
+            let up = cycle::bring_up(&mut bus, &cfg, &mut |node, _| {
+                tracing::info!(%node, "drive ready: configured, mapping read back, operational");
+            });
+            let started = up
+                .map_err(AgentError::from)
+                .and_then(|()| cycle::Cycle::new(bus, cfg, shared).map_err(AgentError::Config));
+            match started {
+                Ok(c) => {
+                    let _ = ready_tx.send(Ok(()));
+                    c.run();
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                }
+            }
+        })
+        .map_err(|e| AgentError::Thread(e.to_string()))?;
+    match ready_rx.recv() {
+        Ok(Ok(())) => Ok(handle),
+        Ok(Err(e)) => {
+            let _ = handle.join();
+            Err(e)
+        }
+        Err(_) => Err(AgentError::Thread("ended during the bring-up".into())),
+    }
+}
+
+/// The whole agent: the cycle thread, the link and the control endpoint, until `shutdown`
+/// resolves; then a quick stop of every drive. `ready` hears the control endpoint's address
+/// once every drive is up.
+pub async fn run(
+    cfg: crate::edge::config::EdgeConfig,
+    shutdown: impl std::future::Future<Output = ()>,
+    ready: impl FnOnce(std::net::SocketAddr),
+) -> Result<(), AgentError> {
+    let shared = Shared::new();
+    let client = client_config(&cfg)?;
+    let listener = tokio::net::TcpListener::bind(&cfg.control_listen)
+        .await
+        .map_err(|source| AgentError::Control {
+            addr: cfg.control_listen.clone(),
+            source,
+        })?;
+    let control_addr = listener
+        .local_addr()
+        .map_err(|source| AgentError::Control {
+            addr: cfg.control_listen.clone(),
+            source,
+        })?;
+    tracing::info!(control = %control_addr, "operator endpoint: GET /status, POST /arm, POST /stop, GET /metrics");
+    if !control_addr.ip().is_loopback() {
+        tracing::warn!(control = %control_addr, "the operator endpoint is not on loopback: whoever reaches it can arm the arm");
+    }
+    // The bring-up blocks its thread until every drive is ready or one failed.
+    let thread = {
+        let (cfg, shared) = (cfg.clone(), shared.clone());
+        tokio::task::spawn_blocking(move || spawn_cycle(&cfg, shared))
+            .await
+            .map_err(|e| AgentError::Thread(e.to_string()))??
+    };
+    tracing::info!(
+        drives = cfg.joints.len(),
+        "every drive ready; disarmed until an arm"
+    );
+    ready(control_addr);
+    let link_cfg = link::LinkConfig::from_edge(&cfg, client);
+    let (handovers, experiments) = match &cfg.experiments {
+        None => (None, None),
+        Some(arm) => {
+            let (tx, rx) = tokio::sync::mpsc::channel(1);
+            let ctx = experiments::RunContext {
+                arm: arm.clone(),
+                link: link_cfg.clone(),
+                shared: shared.clone(),
+                handovers: tx,
+            };
+            (Some(rx), Some(tokio::spawn(experiments::run(ctx))))
+        }
+    };
+    let link = tokio::spawn(link::run(link_cfg, shared.clone(), handovers));
+    let control = tokio::spawn(operator::serve(listener, shared.clone()));
+    let stats = tokio::spawn(log_stats(shared.clone()));
+    shutdown.await;
+    shared.shutdown.store(true, Ordering::Release);
+    let _ = tokio::task::spawn_blocking(move || thread.join()).await;
+    control.abort();
+    stats.abort();
+    if let Some(x) = experiments {
+        x.abort();
+    }
+    let _ = link.await;
+    Ok(())
+}
+
+/// One line a second at info: cycles, misses, stops, bus errors (never per cycle).
+async fn log_stats(shared: Arc<Shared>) {
+    let mut tick = tokio::time::interval(std::time::Duration::from_secs(1));
+    tick.tick().await;
+    loop {
+        tick.tick().await;
+        let s = &shared.stats;
+        let phase = shared.report().map_or("starting", |r| r.phase_name());
+        tracing::info!(
+            phase,
+            link_up = shared.link_up.load(Ordering::Relaxed),
+            cycles = s.cycles.load(Ordering::Relaxed),
+            misses = s.misses.load(Ordering::Relaxed),
+            stops = s.stops.load(Ordering::Relaxed),
+            bus_errors = s.bus_errors.load(Ordering::Relaxed),
+            overruns = s.overruns.load(Ordering::Relaxed),
+            "edge"
+        );
+    }
+}

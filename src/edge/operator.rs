@@ -1,0 +1,147 @@
+//! The operator's endpoint of the agent, plain HTTP (loopback by default):
+//!
+//! | request | what |
+//! |---|---|
+//! | `GET /status` | JSON: phase, why it stopped, last refusal, link, cycle, misses, torques |
+//! | `POST /arm` | ask for an arm (the answer is the status after the request is queued) |
+//! | `POST /stop` | quick stop now |
+//! | `GET /metrics` | Prometheus text: cycles, misses, stops, bus errors, jitter, round trip |
+//!
+//! `torqued edge status|arm|stop --agent HOST:PORT` are its clients ([`request`]).
+
+use std::fmt::Write as _;
+use std::io::{Read, Write};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+use super::{Phase, Shared};
+use crate::telemetry::{serve_routes, HttpReply, PROMETHEUS_TEXT};
+
+/// The status as JSON.
+pub fn status_json(shared: &Shared) -> String {
+    let link = shared.link_up.load(Ordering::Acquire);
+    let Some(r) = shared.report() else {
+        return serde_json::json!({ "phase": "starting", "link_up": link }).to_string();
+    };
+    let stop = match r.phase {
+        Phase::Stopped(why) => Some(why.to_string()),
+        _ => None,
+    };
+    serde_json::json!({
+        "phase": r.phase_name(),
+        "stop_reason": stop,
+        "arm_refused": r.refusal.map(|x| x.to_string()),
+        "link_up": link,
+        "cycle": r.cycle,
+        "misses": r.misses,
+        "applied_nm": &r.applied_nm[..r.dof],
+        "commanded_nm": &r.commanded_nm[..r.dof],
+    })
+    .to_string()
+}
+
+/// The metrics in the Prometheus text format.
+pub fn metrics_text(shared: &Shared) -> String {
+    let s = &shared.stats;
+    let mut out = String::new();
+    let counters = [
+        ("torqued_edge_cycles_total", "cycles run", &s.cycles),
+        (
+            "torqued_edge_misses_total",
+            "running cycles without a fresh torque",
+            &s.misses,
+        ),
+        ("torqued_edge_stops_total", "quick stops", &s.stops),
+        (
+            "torqued_edge_bus_errors_total",
+            "transport failures and unusable frames",
+            &s.bus_errors,
+        ),
+        (
+            "torqued_edge_overruns_total",
+            "cycles that woke over half a period late",
+            &s.overruns,
+        ),
+        (
+            "torqued_edge_reconnects_total",
+            "server links lost and retried",
+            &s.reconnects,
+        ),
+    ];
+    for (name, help, c) in counters {
+        let _ = writeln!(
+            out,
+            "# HELP {name} {help}\n# TYPE {name} counter\n{name} {}",
+            c.load(Ordering::Relaxed)
+        );
+    }
+    let phase = shared.report().map(|r| match r.phase {
+        Phase::Disarmed => 0,
+        Phase::Enabling => 1,
+        Phase::Running => 2,
+        Phase::Stopped(_) => 3,
+    });
+    let _ = writeln!(
+        out,
+        "# HELP torqued_edge_phase 0 disarmed, 1 enabling, 2 running, 3 stopped, -1 starting\n\
+         # TYPE torqued_edge_phase gauge\ntorqued_edge_phase {}",
+        phase.unwrap_or(-1)
+    );
+    let _ = writeln!(
+        out,
+        "# HELP torqued_edge_link_up 1 while a Control stream is attached\n\
+         # TYPE torqued_edge_link_up gauge\ntorqued_edge_link_up {}",
+        u8::from(shared.link_up.load(Ordering::Acquire))
+    );
+    s.jitter.render(
+        "torqued_edge_cycle_lateness_seconds",
+        "wake-up minus the scheduled cycle start",
+        &mut out,
+    );
+    s.round_trip.render(
+        "torqued_edge_round_trip_seconds",
+        "state sample sent to its torque received",
+        &mut out,
+    );
+    out
+}
+
+/// Serves the endpoint until the task is dropped.
+pub async fn serve(listener: tokio::net::TcpListener, shared: Arc<Shared>) {
+    serve_routes(listener, move |method, path| match (method, path) {
+        ("GET", "/status") => HttpReply::ok("application/json", status_json(&shared)),
+        ("POST", "/arm") => {
+            shared.request_arm();
+            HttpReply::ok("application/json", status_json(&shared))
+        }
+        ("POST", "/stop") => {
+            shared.request_stop();
+            HttpReply::ok("application/json", status_json(&shared))
+        }
+        ("GET", "/metrics") => HttpReply::ok(PROMETHEUS_TEXT, metrics_text(&shared)),
+        _ => HttpReply::not_found("GET /status, POST /arm, POST /stop, GET /metrics\n"),
+    })
+    .await
+}
+
+/// One request to an agent's endpoint (blocking, 5 s limits): the status line and the body.
+pub fn request(agent: &str, method: &str, path: &str) -> std::io::Result<(String, String)> {
+    let addr = agent.parse::<std::net::SocketAddr>().map_err(|e| {
+        std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("'{agent}': {e} (want HOST:PORT)"),
+        )
+    })?;
+    let mut c = std::net::TcpStream::connect_timeout(&addr, Duration::from_secs(5))?;
+    c.set_read_timeout(Some(Duration::from_secs(5)))?;
+    write!(
+        c,
+        "{method} {path} HTTP/1.1\r\nhost: {agent}\r\ncontent-length: 0\r\n\r\n"
+    )?;
+    let mut text = String::new();
+    c.read_to_string(&mut text)?;
+    let (head, body) = text.split_once("\r\n\r\n").unwrap_or((&text, ""));
+    let status = head.lines().next().unwrap_or("").to_string();
+    Ok((status, body.to_string()))
+}

@@ -1,0 +1,422 @@
+//! `torqued.v1.ExperimentService`: the experiment queue over gRPC. Every store call runs on a
+//! blocking thread; a caller sees only its own experiments (others are NOT_FOUND, so ids do not
+//! leak) unless its principal is an admin.
+
+use std::collections::HashSet;
+use std::path::PathBuf;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::Duration;
+
+use futures_util::Stream;
+use tonic::{Request, Response, Status};
+
+use crate::experiment::scheduler::Queue;
+use crate::experiment::store::{ListFilter, Record, State, StoreError};
+use crate::experiment::store::{PgStore, SqliteStore, Store};
+use crate::experiment::{self, plan, series};
+use crate::wire::proto::v1 as pb;
+use crate::wire::proto::v1::experiment_service_server::{ExperimentService, ExperimentServiceServer};
+
+use super::auth::{principal_of, Principal};
+use crate::wire::MAX_MESSAGE_BYTES;
+
+/// Where the experiment queue lives.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Storage {
+    /// SQLite and the series files in a directory (one server).
+    Sqlite { data_dir: PathBuf },
+    /// PostgreSQL (several replicas share the queue); `lease`: how long a replica's claim lasts
+    /// without progress before another may take the experiment over.
+    Postgres { url: String, lease: Duration },
+}
+
+/// How `torqued serve` runs experiments.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExperimentOptions {
+    pub storage: Storage,
+    /// Simulated experiments run at once.
+    pub workers: usize,
+    /// Principals that see and cancel every experiment.
+    pub admins: Vec<String>,
+}
+
+/// Opens the store the options name (blocking), with what it recovered (SQLite) — a
+/// description for the log.
+pub fn open_store(o: &ExperimentOptions) -> Result<(Arc<dyn Store>, String), StoreError> {
+    match &o.storage {
+        Storage::Sqlite { data_dir } => {
+            let (store, r) = SqliteStore::open(data_dir)?;
+            let what = format!(
+                "SQLite in {}; recovered: requeued {:?}, interrupted {:?}, cancelled {:?}",
+                data_dir.display(),
+                r.requeued,
+                r.interrupted,
+                r.cancelled
+            );
+            Ok((Arc::new(store), what))
+        }
+        Storage::Postgres { url, lease } => {
+            let store = PgStore::connect(url, *lease)?;
+            let what = format!(
+                "PostgreSQL (replica {}, lease {lease:?}); experiments whose lease runs out are taken over",
+                store.replica()
+            );
+            Ok((Arc::new(store), what))
+        }
+    }
+}
+
+/// The service; `queue` is `None` when the server has no data directory.
+#[derive(Clone)]
+pub struct Experiments {
+    queue: Option<Arc<Queue>>,
+    admins: Arc<HashSet<String>>,
+}
+
+const CHUNK_BYTES: usize = 64 * 1024;
+/// How often a Watch reads the experiment again without an announcement.
+const WATCH_POLL: Duration = Duration::from_secs(1);
+
+fn internal(e: StoreError) -> Status {
+    tracing::error!(error = %e, "experiment store");
+    Status::internal(e.to_string())
+}
+
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, StoreError> + Send + 'static,
+) -> Result<T, Status> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| Status::internal(format!("experiment store task: {e}")))?
+        .map_err(internal)
+}
+
+impl Experiments {
+    pub fn new(queue: Option<Arc<Queue>>, admins: Vec<String>) -> Self {
+        Self {
+            queue,
+            admins: Arc::new(admins.into_iter().collect()),
+        }
+    }
+
+    pub fn into_server(self) -> ExperimentServiceServer<Self> {
+        ExperimentServiceServer::new(self)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES)
+    }
+
+    fn queue(&self) -> Result<&Arc<Queue>, Status> {
+        self.queue.as_ref().ok_or_else(|| {
+            Status::failed_precondition(
+                "experiments are off on this server: start torqued serve with --data-dir DIR (or [experiments] data_dir)",
+            )
+        })
+    }
+
+    fn is_admin(&self, who: &Principal) -> bool {
+        self.admins.contains(who.as_str())
+    }
+
+    /// The experiment, if the caller may see it.
+    async fn visible(&self, who: &Principal, id: &str) -> Result<Record, Status> {
+        if id.is_empty() {
+            return Err(Status::invalid_argument("experiment_id: required"));
+        }
+        let q = self.queue()?.clone();
+        let key = id.to_string();
+        let rec = blocking(move || q.store.get(&key)).await?;
+        match rec {
+            Some(r) if r.owner == who.as_str() || self.is_admin(who) => Ok(r),
+            _ => Err(Status::not_found(format!(
+                "experiment_id: no experiment '{id}'"
+            ))),
+        }
+    }
+}
+
+type WatchStream = Pin<Box<dyn Stream<Item = Result<pb::Experiment, Status>> + Send>>;
+type SeriesStream = Pin<Box<dyn Stream<Item = Result<pb::SeriesChunk, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl ExperimentService for Experiments {
+    async fn submit(
+        &self,
+        request: Request<pb::SubmitExperimentRequest>,
+    ) -> Result<Response<pb::Experiment>, Status> {
+        let who = principal_of(&request)?;
+        let q = self.queue()?.clone();
+        let spec = request
+            .into_inner()
+            .spec
+            .ok_or_else(|| Status::invalid_argument("spec: required"))?;
+        let p = plan::plan(&spec).map_err(|e| Status::invalid_argument(e.to_string()))?;
+        let runs = p.runs.len() as u32;
+        let store = q.store.clone();
+        let rec = blocking(move || store.submit(who.as_str(), &spec, runs)).await?;
+        tracing::info!(id = %rec.id, owner = %rec.owner, name = %rec.spec.name, runs, "experiment queued");
+        q.wake.notify_waiters();
+        Ok(Response::new(rec.to_proto()))
+    }
+
+    async fn get(
+        &self,
+        request: Request<pb::GetExperimentRequest>,
+    ) -> Result<Response<pb::Experiment>, Status> {
+        let who = principal_of(&request)?;
+        let rec = self.visible(&who, &request.get_ref().experiment_id).await?;
+        Ok(Response::new(rec.to_proto()))
+    }
+
+    async fn list(
+        &self,
+        request: Request<pb::ListExperimentsRequest>,
+    ) -> Result<Response<pb::ListExperimentsResponse>, Status> {
+        let who = principal_of(&request)?;
+        let q = self.queue()?.clone();
+        let r = request.into_inner();
+        let owner = if r.owner.is_empty() {
+            (!self.is_admin(&who)).then(|| who.to_string())
+        } else if r.owner == who.as_str() || self.is_admin(&who) {
+            Some(r.owner.clone())
+        } else {
+            return Err(Status::permission_denied(
+                "owner: only admins may list another principal's experiments",
+            ));
+        };
+        let state = match pb::ExperimentState::try_from(r.state) {
+            Ok(s) => State::from_proto(s),
+            Err(_) => {
+                return Err(Status::invalid_argument(format!(
+                    "state: unknown value {}",
+                    r.state
+                )))
+            }
+        };
+        let limit = match r.page_size {
+            0 => 50,
+            n if n <= 500 => n,
+            n => {
+                return Err(Status::invalid_argument(format!(
+                    "page_size: at most 500, got {n}"
+                )))
+            }
+        };
+        let before_seq = if r.page_token.is_empty() {
+            None
+        } else {
+            Some(r.page_token.parse::<i64>().map_err(|_| {
+                Status::invalid_argument("page_token: not a token from a previous response")
+            })?)
+        };
+        let filter = ListFilter {
+            state,
+            target: (!r.target.is_empty()).then(|| r.target.clone()),
+            owner,
+            before_seq,
+            limit: limit + 1,
+        };
+        let store = q.store.clone();
+        let mut rows = blocking(move || store.list(&filter)).await?;
+        let next_page_token = if rows.len() > limit as usize {
+            rows.truncate(limit as usize);
+            rows.last().map(|r| r.seq.to_string()).unwrap_or_default()
+        } else {
+            String::new()
+        };
+        Ok(Response::new(pb::ListExperimentsResponse {
+            experiments: rows.iter().map(Record::to_proto).collect(),
+            next_page_token,
+        }))
+    }
+
+    async fn cancel(
+        &self,
+        request: Request<pb::CancelExperimentRequest>,
+    ) -> Result<Response<pb::Experiment>, Status> {
+        let who = principal_of(&request)?;
+        let id = request.get_ref().experiment_id.clone();
+        let rec = self.visible(&who, &id).await?;
+        if rec.state.is_final() {
+            return Err(Status::failed_precondition(format!(
+                "experiment_id: '{id}' is already {}",
+                rec.state.as_str()
+            )));
+        }
+        let q = self.queue()?.clone();
+        let store = q.store.clone();
+        let key = id.clone();
+        let rec = blocking(move || store.cancel(&key))
+            .await?
+            .ok_or_else(|| Status::not_found(format!("experiment_id: no experiment '{id}'")))?;
+        tracing::info!(%id, by = %who, "experiment cancel requested");
+        let _ = q.changes.send(id);
+        Ok(Response::new(rec.to_proto()))
+    }
+
+    type WatchStream = WatchStream;
+
+    async fn watch(
+        &self,
+        request: Request<pb::WatchExperimentRequest>,
+    ) -> Result<Response<Self::WatchStream>, Status> {
+        let who = principal_of(&request)?;
+        let id = request.get_ref().experiment_id.clone();
+        let q = self.queue()?.clone();
+        // Subscribe before the first read, so no change falls between the two.
+        let mut changes = q.changes.subscribe();
+        let first = self.visible(&who, &id).await?;
+        let stream = async_stream(move |tx| async move {
+            let mut last = first.to_proto();
+            let mut done = first.state.is_final();
+            if tx.send(Ok(last.clone())).await.is_err() {
+                return;
+            }
+            while !done && !tx.is_closed() {
+                // Changes made here are announced; those of another replica (PostgreSQL) are
+                // seen by reading again at least once a second.
+                let changed = tokio::time::timeout(WATCH_POLL, changes.recv()).await;
+                match changed {
+                    Ok(Ok(changed)) if changed != id => continue,
+                    Ok(Ok(_)) | Ok(Err(tokio::sync::broadcast::error::RecvError::Lagged(_))) => {}
+                    Ok(Err(tokio::sync::broadcast::error::RecvError::Closed)) => return,
+                    Err(_elapsed) => {}
+                }
+                let store = q.store.clone();
+                let key = id.clone();
+                let now = match blocking(move || store.get(&key)).await {
+                    Ok(Some(r)) => r,
+                    Ok(None) => return,
+                    Err(e) => {
+                        let _ = tx.send(Err(e)).await;
+                        return;
+                    }
+                };
+                done = now.state.is_final();
+                let msg = now.to_proto();
+                if msg != last {
+                    last = msg.clone();
+                    if tx.send(Ok(msg)).await.is_err() {
+                        return;
+                    }
+                }
+            }
+        });
+        Ok(Response::new(stream))
+    }
+
+    async fn results(
+        &self,
+        request: Request<pb::ResultsRequest>,
+    ) -> Result<Response<pb::ExperimentResults>, Status> {
+        let who = principal_of(&request)?;
+        let rec = self.visible(&who, &request.get_ref().experiment_id).await?;
+        let q = self.queue()?.clone();
+        let id = rec.id.clone();
+        let spec = rec.spec.clone();
+        let runs = blocking(move || {
+            q.store
+                .runs(&id)?
+                .iter()
+                .map(|row| experiment::run_result(&spec, row))
+                .collect::<Result<Vec<_>, _>>()
+        })
+        .await?;
+        let tables = experiment::tables(&rec.spec, &runs);
+        Ok(Response::new(pb::ExperimentResults {
+            experiment: Some(rec.to_proto()),
+            runs,
+            tables,
+        }))
+    }
+
+    type SeriesStream = SeriesStream;
+
+    async fn series(
+        &self,
+        request: Request<pb::SeriesRequest>,
+    ) -> Result<Response<Self::SeriesStream>, Status> {
+        let who = principal_of(&request)?;
+        let index = request.get_ref().run_index;
+        let rec = self.visible(&who, &request.get_ref().experiment_id).await?;
+        let q = self.queue()?.clone();
+        let id = rec.id.clone();
+        let recording = tokio::task::spawn_blocking(move || {
+            let runs = q.store.runs(&id).map_err(internal)?;
+            let row = runs.iter().find(|r| r.index == index).ok_or_else(|| {
+                Status::not_found(format!(
+                    "run_index: experiment '{id}' has no finished run {index} ({} stored)",
+                    runs.len()
+                ))
+            })?;
+            q.store
+                .series(&id, row.index)
+                .map_err(internal)?
+                .ok_or_else(|| Status::not_found(format!("run_index: no series for run {index}")))
+        })
+        .await
+        .map_err(|e| Status::internal(format!("series task: {e}")))??;
+        // Rows are written into 64 KiB chunks as the client takes them: the whole CSV is never
+        // held (a 200 000-step run is ≈ 50 MB of text).
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        tokio::task::spawn_blocking(move || {
+            let mut out = ChunkWriter {
+                buf: Vec::with_capacity(CHUNK_BYTES),
+                tx,
+            };
+            if series::write_csv(&recording, &mut out).is_ok() {
+                let _ = out.flush_chunk();
+            }
+        });
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(rx),
+        )))
+    }
+}
+
+/// CSV text cut into [`CHUNK_BYTES`] messages, sent as they fill (blocking: a worker thread).
+struct ChunkWriter {
+    buf: Vec<u8>,
+    tx: tokio::sync::mpsc::Sender<Result<pb::SeriesChunk, Status>>,
+}
+
+impl ChunkWriter {
+    fn flush_chunk(&mut self) -> std::io::Result<()> {
+        if self.buf.is_empty() {
+            return Ok(());
+        }
+        let data = std::mem::replace(&mut self.buf, Vec::with_capacity(CHUNK_BYTES));
+        self.tx
+            .blocking_send(Ok(pb::SeriesChunk { data }))
+            // The client went away: stop writing.
+            .map_err(|_| std::io::Error::from(std::io::ErrorKind::BrokenPipe))
+    }
+}
+
+impl std::io::Write for ChunkWriter {
+    fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
+        let room = CHUNK_BYTES - self.buf.len();
+        let n = bytes.len().min(room);
+        self.buf.extend_from_slice(&bytes[..n]);
+        if self.buf.len() == CHUNK_BYTES {
+            self.flush_chunk()?;
+        }
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+/// A stream fed by a task through a small channel (the task ends when the client goes away).
+fn async_stream<T, F, Fut>(f: F) -> Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>
+where
+    T: Send + 'static,
+    F: FnOnce(tokio::sync::mpsc::Sender<Result<T, Status>>) -> Fut,
+    Fut: std::future::Future<Output = ()> + Send + 'static,
+{
+    let (tx, rx) = tokio::sync::mpsc::channel(16);
+    tokio::spawn(f(tx));
+    Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
+}

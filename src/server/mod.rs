@@ -1,0 +1,480 @@
+//! `torqued.v1.ControlService`: controller sessions over gRPC.
+//!
+//! CreateSession / GetSession / ListSessions / CloseSession, the bidirectional Control stream
+//! (attach, trajectory updates, one TorqueCommand or one rejection event per state sample, in
+//! order), Echo and EchoStream (the transport's floor), limits on sessions in all and per
+//! principal, message size limits, bearer tokens ([`auth`]), optional TLS / mTLS, Prometheus
+//! metrics ([`metrics`]), gRPC health and reflection (v1 and v1alpha), expiry of sessions left
+//! without a stream, and a shutdown that turns health NOT_SERVING, ends attached streams and waits
+//! a bounded time.
+//!
+//! The per-sample work of a stream is: decode (tonic), validate + controller step
+//! ([`crate::session::Session::step`], no allocation), a few relaxed atomic adds for the metrics,
+//! encode (the reply's repeated fields are allocated by prost).
+
+pub mod agents;
+pub mod auth;
+pub mod config;
+pub mod experiments;
+pub mod registry;
+mod stream;
+
+use std::net::SocketAddr;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::wire::proto::v1 as pb;
+use crate::wire::proto::v1::control_service_server::{ControlService, ControlServiceServer};
+use crate::session::Session;
+use crate::wire::MAX_MESSAGE_BYTES;
+use crate::wire::convert;
+use auth::{principal_of, Authenticator, Tokens};
+use crate::telemetry::{self as metrics, Metrics};
+use registry::{Registry, SessionInfo};
+
+
+/// How many sessions a server hosts and how long an unattached one is kept.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Limits {
+    pub max_sessions: usize,
+    /// The most sessions one principal may have at once.
+    pub max_sessions_per_principal: usize,
+    /// A session with no stream (new, or whose stream ended) is freed after this long.
+    pub detach_grace: Duration,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_sessions: 64,
+            max_sessions_per_principal: 64,
+            detach_grace: Duration::from_secs(10),
+        }
+    }
+}
+
+/// How a server runs, beyond its listener.
+pub struct ServeOptions {
+    pub limits: Limits,
+    /// `None`: no authentication (every caller is [`auth::Principal::anonymous`]).
+    pub tokens: Option<Tokens>,
+    pub tls: Option<tonic::transport::ServerTlsConfig>,
+    /// How long a shutdown waits for calls and streams to finish before it gives up on them.
+    pub shutdown_grace: Duration,
+    /// Where to serve `GET /metrics` (plain HTTP), if anywhere.
+    pub metrics_listener: Option<tokio::net::TcpListener>,
+    /// Shared with the caller, who may read them (tests do).
+    pub metrics: Arc<Metrics>,
+    /// The experiment queue; `None`: ExperimentService answers FAILED_PRECONDITION.
+    pub experiments: Option<experiments::ExperimentOptions>,
+}
+
+impl Default for ServeOptions {
+    fn default() -> Self {
+        Self {
+            limits: Limits::default(),
+            tokens: None,
+            tls: None,
+            shutdown_grace: Duration::from_secs(5),
+            metrics_listener: None,
+            metrics: Arc::new(Metrics::default()),
+            experiments: None,
+        }
+    }
+}
+
+/// The service state shared by all calls.
+pub struct Service {
+    registry: Arc<Registry>,
+    metrics: Arc<Metrics>,
+    /// Turns true when the server is stopping: every attached stream ends.
+    stopping: tokio::sync::watch::Receiver<bool>,
+}
+
+impl Service {
+    /// A service, and the switch that tells its streams the server is stopping.
+    pub fn new(limits: Limits, metrics: Arc<Metrics>) -> (Self, tokio::sync::watch::Sender<bool>) {
+        let (stop, stopping) = tokio::sync::watch::channel(false);
+        (
+            Self {
+                registry: Arc::new(Registry::new(limits)),
+                metrics,
+                stopping,
+            },
+            stop,
+        )
+    }
+
+    /// Counts an error by its code on its way out.
+    fn counted<T>(&self, r: Result<T, Status>) -> Result<T, Status> {
+        if let Err(e) = &r {
+            self.metrics.count_error(e.code());
+        }
+        r
+    }
+
+    /// The tonic service with this project's message size limits.
+    pub fn into_server(self) -> ControlServiceServer<Self> {
+        ControlServiceServer::new(self)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES)
+    }
+}
+
+fn session_message(info: &SessionInfo) -> pb::Session {
+    pb::Session {
+        id: info.id.clone(),
+        model_name: info.model_name.clone(),
+        dof: info.dof as u32,
+        controller_kind: convert::kind_to_proto(info.kind) as i32,
+        control_period_s: info.period_s,
+        state: if info.attached {
+            pb::SessionState::Attached
+        } else {
+            pb::SessionState::Idle
+        } as i32,
+        samples: info.samples,
+        last_t_s: info.last_t_s,
+    }
+}
+
+fn event(kind: pb::EventKind, message: String, field: String, seq: u64) -> pb::ControlResponse {
+    pb::ControlResponse {
+        msg: Some(pb::control_response::Msg::Event(pb::Event {
+            kind: kind as i32,
+            message,
+            field,
+            seq,
+        })),
+    }
+}
+
+type ControlStream = Pin<Box<dyn Stream<Item = Result<pb::ControlResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl ControlService for Service {
+    async fn create_session(
+        &self,
+        request: Request<pb::CreateSessionRequest>,
+    ) -> Result<Response<pb::CreateSessionResponse>, Status> {
+        let result = (|| {
+            let caller = principal_of(&request)?;
+            let req = request.get_ref();
+            let cfg = convert::session_config(req)?;
+            let model_name = cfg.model.name().to_string();
+            let (session, warnings) = Session::new(cfg).map_err(|e| match e {
+                crate::session::SessionError::Rejected(r) => convert::invalid(&r.field, r.reason).into(),
+                other => Status::invalid_argument(other.to_string()),
+            })?;
+            let info = self.registry.insert(session, &model_name, &caller)?;
+            tracing::info!(
+                session = %info.id, owner = %caller, model = %info.model_name,
+                controller = ?info.kind, dof = info.dof, "session created"
+            );
+            Ok(Response::new(pb::CreateSessionResponse {
+                session: Some(session_message(&info)),
+                warnings,
+            }))
+        })();
+        self.counted(result)
+    }
+
+    async fn get_session(
+        &self,
+        request: Request<pb::GetSessionRequest>,
+    ) -> Result<Response<pb::Session>, Status> {
+        let result = principal_of(&request)
+            .and_then(|caller| self.registry.get(&request.get_ref().session_id, &caller))
+            .map(|info| Response::new(session_message(&info)));
+        self.counted(result)
+    }
+
+    async fn list_sessions(
+        &self,
+        request: Request<pb::ListSessionsRequest>,
+    ) -> Result<Response<pb::ListSessionsResponse>, Status> {
+        let result = principal_of(&request).map(|caller| {
+            let sessions = self
+                .registry
+                .list(&caller)
+                .iter()
+                .map(session_message)
+                .collect();
+            Response::new(pb::ListSessionsResponse { sessions })
+        });
+        self.counted(result)
+    }
+
+    async fn close_session(
+        &self,
+        request: Request<pb::CloseSessionRequest>,
+    ) -> Result<Response<pb::CloseSessionResponse>, Status> {
+        let id = &request.get_ref().session_id;
+        let result = principal_of(&request).and_then(|caller| {
+            self.registry.close(id, &caller)?;
+            tracing::info!(session = %id, owner = %caller, "session closed");
+            Ok(Response::new(pb::CloseSessionResponse {}))
+        });
+        self.counted(result)
+    }
+
+    type ControlStream = ControlStream;
+
+    async fn control(
+        &self,
+        request: Request<Streaming<pb::ControlRequest>>,
+    ) -> Result<Response<Self::ControlStream>, Status> {
+        let result = self.attach(request).await;
+        self.counted(result)
+    }
+
+    type EchoStreamStream = Pin<Box<dyn Stream<Item = Result<pb::EchoResponse, Status>> + Send>>;
+
+    async fn echo_stream(
+        &self,
+        request: Request<Streaming<pb::EchoRequest>>,
+    ) -> Result<Response<Self::EchoStreamStream>, Status> {
+        // Built like the Control stream (the transport polls the loop), minus the controller.
+        let state = (request.into_inner(), self.stopping.clone());
+        let replies =
+            futures_util::stream::unfold(state, |(mut inbound, mut stopping)| async move {
+                let next = tokio::select! {
+                    m = inbound.message() => m,
+                    _ = stopping.wait_for(|stop| *stop) => return None,
+                };
+                let m = next.ok().flatten()?;
+                Some((
+                    Ok(pb::EchoResponse { payload: m.payload }),
+                    (inbound, stopping),
+                ))
+            });
+        Ok(Response::new(Box::pin(replies) as Self::EchoStreamStream))
+    }
+
+    async fn echo(
+        &self,
+        request: Request<pb::EchoRequest>,
+    ) -> Result<Response<pb::EchoResponse>, Status> {
+        Ok(Response::new(pb::EchoResponse {
+            payload: request.into_inner().payload,
+        }))
+    }
+}
+
+impl Service {
+    /// Reads the attach, takes the session's core, and returns the reply stream that serves it.
+    async fn attach(
+        &self,
+        request: Request<Streaming<pb::ControlRequest>>,
+    ) -> Result<Response<ControlStream>, Status> {
+        let caller = principal_of(&request)?;
+        let mut inbound = request.into_inner();
+        let first = inbound
+            .message()
+            .await?
+            .ok_or_else(|| Status::invalid_argument("attach: the stream ended before an attach"))?;
+        let Some(pb::control_request::Msg::Attach(attach)) = first.msg else {
+            return Err(Status::invalid_argument(
+                "attach: the first message of a Control stream must be an attach",
+            ));
+        };
+        let (core, info, closed) = self.registry.attach(&attach.session_id, &caller)?;
+        tracing::info!(session = %info.id, owner = %caller, "stream attached");
+        let attached = stream::Attached::new(
+            core,
+            info,
+            closed,
+            self.registry.clone(),
+            self.metrics.clone(),
+            self.stopping.clone(),
+            inbound,
+        );
+        Ok(Response::new(
+            Box::pin(attached.into_stream()) as ControlStream
+        ))
+    }
+}
+
+/// The experiment service's name for gRPC health checks.
+pub const EXPERIMENT_SERVICE: &str = "torqued.v1.ExperimentService";
+
+/// Serves on an already bound listener until `shutdown` resolves; then health turns
+/// NOT_SERVING, attached streams are ended (UNAVAILABLE), and the server stops once its calls are
+/// done or `shutdown_grace` has passed. TCP_NODELAY is set on every accepted connection (tonic
+/// does not when given a listener).
+pub async fn serve_on(
+    listener: tokio::net::TcpListener,
+    options: ServeOptions,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<(), ServeError> {
+    let incoming = TcpListenerStream::new(listener).map(|s| {
+        if let Ok(stream) = &s {
+            // Without it, small replies can wait ~40 ms for Nagle's algorithm.
+            let _ = stream.set_nodelay(true);
+        }
+        s
+    });
+    let ServeOptions {
+        limits,
+        tokens,
+        tls,
+        shutdown_grace,
+        metrics_listener,
+        metrics,
+        experiments,
+    } = options;
+    if tokens.as_ref().is_some_and(|t| t.is_empty()) {
+        return Err(ServeError::NoTokens);
+    }
+    let (queue, admins, workers) = match experiments {
+        None => (None, Vec::new(), 0),
+        Some(o) => {
+            let opts = o.clone();
+            let (store, what) = tokio::task::spawn_blocking(move || experiments::open_store(&opts))
+                .await
+                .map_err(|e| ServeError::Store(e.to_string()))?
+                .map_err(|e| ServeError::Store(e.to_string()))?;
+            tracing::info!(workers = o.workers, "experiment store open: {what}");
+            (
+                Some(crate::experiment::scheduler::Queue::new(store)),
+                o.admins,
+                o.workers,
+            )
+        }
+    };
+    let (workers_stop, workers_stopping) = tokio::sync::watch::channel(false);
+    let worker_tasks = queue.as_ref().map_or_else(Vec::new, |q| {
+        crate::experiment::scheduler::spawn(q.clone(), workers, workers_stopping)
+    });
+    let experiment_service = experiments::Experiments::new(queue.clone(), admins);
+    let agent_service = agents::Agents::new(queue.clone(), workers_stop.subscribe());
+    let (service, stop) = Service::new(limits, metrics.clone());
+    // Frees sessions left without a stream past the grace period.
+    let registry = service.registry.clone();
+    let sweep = (limits.detach_grace / 4).max(Duration::from_millis(50));
+    let reaper = tokio::spawn(async move {
+        let mut tick = tokio::time::interval(sweep);
+        loop {
+            tick.tick().await;
+            registry.expire(Instant::now());
+        }
+    });
+    let scraper = metrics_listener.map(|l| {
+        let registry = service.registry.clone();
+        let metrics = metrics.clone();
+        tokio::spawn(metrics::serve_http(l, move || {
+            metrics.render(registry.len())
+        }))
+    });
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<ControlServiceServer<Service>>().await;
+    // NOT_SERVING when experiments are off: a probe of this service learns whether it can submit.
+    let experiments_status = if queue.is_some() {
+        tonic_health::ServingStatus::Serving
+    } else {
+        tonic_health::ServingStatus::NotServing
+    };
+    health
+        .set_service_status(EXPERIMENT_SERVICE, experiments_status)
+        .await;
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(crate::wire::proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_v1 = reflection().build_v1()?;
+    let reflection_v1alpha = reflection().build_v1alpha()?;
+    let mut stopped = stop.subscribe();
+    let stopping = async move {
+        shutdown.await;
+        tracing::info!("shutting down: health NOT_SERVING, ending streams");
+        health
+            .set_not_serving::<ControlServiceServer<Service>>()
+            .await;
+        health
+            .set_service_status(EXPERIMENT_SERVICE, tonic_health::ServingStatus::NotServing)
+            .await;
+        health
+            .set_service_status("", tonic_health::ServingStatus::NotServing)
+            .await;
+        // Streams would otherwise keep the graceful shutdown waiting for ever.
+        let _ = stop.send(true);
+        // Runs in flight stop where they are: SQLite re-queues them when it next opens,
+        // PostgreSQL when their lease runs out.
+        if let Some(q) = &queue {
+            q.stopping.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+        let _ = workers_stop.send(true);
+    };
+    let authenticator = Authenticator::new(tokens.map(Arc::new), metrics);
+    let authenticated = tonic::service::interceptor::InterceptedService::new(
+        service.into_server(),
+        authenticator.clone(),
+    );
+    let experiments_authenticated = tonic::service::interceptor::InterceptedService::new(
+        experiment_service.into_server(),
+        authenticator.clone(),
+    );
+    let agents_authenticated = tonic::service::interceptor::InterceptedService::new(
+        agent_service.into_server(),
+        authenticator,
+    );
+    let mut builder = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(Duration::from_secs(10)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(20)));
+    if let Some(tls) = tls {
+        builder = builder.tls_config(tls)?;
+    }
+    let served = builder
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(authenticated)
+        .add_service(experiments_authenticated)
+        .add_service(agents_authenticated)
+        .serve_with_incoming_shutdown(incoming, stopping);
+    let gave_up = async {
+        let _ = stopped.wait_for(|s| *s).await;
+        tokio::time::sleep(shutdown_grace).await;
+    };
+    let result = tokio::select! {
+        r = served => r.map_err(ServeError::from),
+        _ = gave_up => {
+            tracing::warn!(?shutdown_grace, "shutdown: calls still open after the grace period; stopping anyway");
+            Ok(())
+        }
+    };
+    reaper.abort();
+    for w in worker_tasks {
+        w.abort();
+    }
+    if let Some(s) = scraper {
+        s.abort();
+    }
+    result
+}
+
+/// The server could not be set up or failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("authentication is on but no token is configured: nobody could call")]
+    NoTokens,
+    #[error("reflection: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+    #[error("transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    #[error("{0}")]
+    Store(String),
+}
+
+/// Binds `addr` (use port 0 for an ephemeral one) and returns the listener and its address.
+pub async fn bind(addr: SocketAddr) -> std::io::Result<(tokio::net::TcpListener, SocketAddr)> {
+    let listener = tokio::net::TcpListener::bind(addr).await?;
+    let local = listener.local_addr()?;
+    Ok((listener, local))
+}

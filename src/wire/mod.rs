@@ -1,0 +1,15 @@
+//! The wire: the `torqued.v1` messages as generated from `proto/` ([`proto`]), their conversion
+//! to and from the core's types ([`convert`], every error a [`convert::FieldError`] naming the
+//! field), the message size limit every client and server shares, and arm names ([`arm_name`]).
+//!
+//! Both sides of every gRPC connection use this module: the server (`crate::server`), the Rust
+//! client (`crate::client`), the edge agent (`crate::edge`) and the experiment planner
+//! (`crate::experiment`). It knows tonic only through the generated code; it has no handlers.
+
+pub mod arm_name;
+pub mod convert;
+pub mod proto;
+
+/// Largest message a client or server may send or accept (a TOML model or a long waypoint list
+/// fits easily).
+pub const MAX_MESSAGE_BYTES: usize = 1 << 20;

@@ -1,0 +1,203 @@
+//! `torqued edge run` as a process, on the `sim` transport, against a `torqued serve` process:
+//! the operator's commands, and the safe stop when the server dies (no re-enable until an
+//! arm, even after the server is back).
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use crate::common;
+struct Killed(Child);
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Starts the binary with `args`; returns the child and the first stdout line.
+fn spawn(args: &[&str], log: &std::path::Path) -> (Killed, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_torqued"))
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::from(std::fs::File::create(log).unwrap()))
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    (Killed(child), line.trim().to_string())
+}
+
+fn status(agent: &str) -> serde_json::Value {
+    let out = common::torqued(&["edge", "status", "--agent", agent]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Polls the status until `pred` holds (at most 60 s: this machine may be slow).
+fn wait_for(
+    agent: &str,
+    what: &str,
+    pred: impl Fn(&serde_json::Value) -> bool,
+) -> serde_json::Value {
+    let until = Instant::now() + Duration::from_secs(60);
+    loop {
+        let s = status(agent);
+        if pred(&s) {
+            return s;
+        }
+        assert!(Instant::now() < until, "never {what}: {s}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn operator(agent: &str, cmd: &str) {
+    let out = common::torqued(&["edge", cmd, "--agent", agent]);
+    assert!(
+        out.status.success(),
+        "{cmd}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn the_agent_stops_when_the_server_dies_and_waits_for_an_arm() {
+    let dir = std::env::temp_dir().join(format!("torqued-cli-edge-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (server, line) = spawn(
+        &["serve", "--listen", "127.0.0.1:0"],
+        &dir.join("serve1.log"),
+    );
+    let server_addr = line
+        .strip_prefix("torqued serve: listening on ")
+        .unwrap_or_else(|| panic!("{line}"))
+        .to_string();
+    let example = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/examples/edge-sim.toml"
+    ))
+    .unwrap();
+    // Lockstep: the cycle waits for each answer, so a loaded machine cannot cause misses.
+    let config = example
+        .replace(
+            "url = \"http://127.0.0.1:50051\"",
+            &format!("url = \"http://{server_addr}\""),
+        )
+        .replace(
+            "control_listen = \"127.0.0.1:9310\"",
+            "control_listen = \"127.0.0.1:0\"",
+        )
+        .replace("lockstep = false", "lockstep = true");
+    assert!(config.contains("lockstep = true") && config.contains("127.0.0.1:0\""));
+    let path = dir.join("edge.toml");
+    std::fs::write(&path, config).unwrap();
+    let (mut agent, line) = spawn(
+        &["edge", "run", "--config", path.to_str().unwrap()],
+        &dir.join("edge.log"),
+    );
+    let agent_addr = line
+        .rsplit("control endpoint on ")
+        .next()
+        .filter(|_| line.starts_with("torqued edge: 4 drives ready"))
+        .unwrap_or_else(|| panic!("{line}"))
+        .to_string();
+
+    let s = wait_for(&agent_addr, "linked", |s| s["link_up"] == true);
+    assert_eq!(s["phase"], "disarmed", "never armed by itself: {s}");
+    operator(&agent_addr, "arm");
+    wait_for(&agent_addr, "running", |s| s["phase"] == "running");
+
+    drop(server);
+    let s = wait_for(&agent_addr, "stopped", |s| s["phase"] == "stopped");
+    assert_eq!(s["stop_reason"], "the server stream was lost", "{s}");
+    assert!(s["applied_nm"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|t| t.as_f64() == Some(0.0)));
+
+    // The server comes back on the same address: the link resumes, the arm does not.
+    let (_server, _) = spawn(
+        &["serve", "--listen", &server_addr],
+        &dir.join("serve2.log"),
+    );
+    wait_for(&agent_addr, "relinked", |s| s["link_up"] == true);
+    std::thread::sleep(Duration::from_millis(300));
+    let s = status(&agent_addr);
+    assert_eq!(s["phase"], "stopped", "re-enabled by itself: {s}");
+    operator(&agent_addr, "arm");
+    wait_for(&agent_addr, "running again", |s| s["phase"] == "running");
+    operator(&agent_addr, "stop");
+    let s = wait_for(&agent_addr, "stopped by the operator", |s| {
+        s["phase"] == "stopped"
+    });
+    assert_eq!(s["stop_reason"], "stopped by the operator");
+
+    // SIGTERM: a clean exit.
+    let pid = agent.0.id().to_string();
+    assert!(Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap()
+        .success());
+    let until = Instant::now() + Duration::from_secs(30);
+    let code = loop {
+        if let Some(c) = agent.0.try_wait().unwrap() {
+            break c;
+        }
+        assert!(Instant::now() < until, "the agent did not exit on SIGTERM");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(code.success(), "{code:?}");
+}
+
+#[test]
+fn a_bad_edge_config_names_file_line_and_key_and_a_dead_agent_is_a_clear_error() {
+    let dir = std::env::temp_dir().join(format!("torqued-cli-edge-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let example = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/examples/edge-epos4.toml"
+    ))
+    .unwrap();
+    let bad = example.replace("rt_priority = 80", "rt_priority = 120");
+    assert_ne!(bad, example);
+    let path = dir.join("bad.toml");
+    std::fs::write(&path, &bad).unwrap();
+    let out = common::torqued(&["edge", "run", "--config", path.to_str().unwrap()]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    let line = bad
+        .lines()
+        .position(|l| l.contains("rt_priority = 120"))
+        .unwrap()
+        + 1;
+    assert!(
+        err.contains(&format!("{}:{line}: agent.rt_priority", path.display())),
+        "{err}"
+    );
+    // lockstep on a real bus is refused.
+    let bad = example.replace("lock_memory = true", "lock_memory = true\nlockstep = true");
+    std::fs::write(&path, &bad).unwrap();
+    let out = common::torqued(&["edge", "check", "--config", path.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("agent.lockstep: only with transport = \"sim\""),
+        "{err}"
+    );
+    // Nothing listens on port 9 of loopback.
+    let out = common::torqued(&["edge", "status", "--agent", "127.0.0.1:9"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("is `torqued edge run` running there?"),
+        "{err}"
+    );
+}

@@ -1,0 +1,150 @@
+//! Nothing accepted is lost: `torqued serve` is killed with SIGKILL while one experiment runs and
+//! others wait, then restarted on the same data directory. Every experiment is still there; the
+//! simulated one in flight is queued again and resumes after its last stored run; a run on a real
+//! arm that was in flight is failed ("interrupted"), never retried.
+
+use std::path::Path;
+use std::process::Child;
+use std::time::{Duration, SystemTime};
+
+use torqued::client::{self, ClientConfig, ExperimentClient};
+use torqued::experiment::plan::paper_comparison;
+use torqued::experiment::store::{SqliteStore, Store, INTERRUPTED};
+use torqued::wire::proto::v1 as pb;
+
+use crate::common;
+use common::experiments::get;
+
+/// Starts `torqued serve` on an ephemeral port with this data directory; its URL.
+fn serve(dir: &Path, log: &Path) -> (Child, String) {
+    common::serve(
+        &[
+            "--experiment-workers".as_ref(),
+            "1".as_ref(),
+            "--data-dir".as_ref(),
+            dir.as_os_str(),
+        ],
+        std::fs::File::create(log).unwrap().into(),
+    )
+}
+
+/// Polls until `done` holds (at most a minute).
+async fn until(
+    c: &mut ExperimentClient,
+    id: &str,
+    done: impl Fn(&pb::Experiment) -> bool,
+) -> pb::Experiment {
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
+    loop {
+        let e = get(c, id).await;
+        if done(&e) {
+            return e;
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "gave up waiting: {e:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+}
+
+fn is(e: &pb::Experiment, s: pb::ExperimentState) -> bool {
+    e.state == s as i32
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sigkilled_server_loses_nothing_it_accepted() {
+    let dir = std::env::temp_dir().join(format!("torqued-durability-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let (mut first, url) = serve(&dir.join("data"), &dir.join("serve1.log"));
+    let mut c = client::experiments(&ClientConfig::plaintext(url))
+        .await
+        .unwrap();
+    let submit = |spec| {
+        let mut c = c.clone();
+        async move {
+            c.submit(pb::SubmitExperimentRequest { spec: Some(spec) })
+                .await
+                .unwrap()
+                .into_inner()
+        }
+    };
+    // Long enough that the kill lands inside its second run, whatever the machine's speed.
+    let long = submit(paper_comparison("paper-sim", 20.0)).await;
+    let short = |name: &str| {
+        let mut s = paper_comparison("paper-sim", 0.2);
+        s.name = name.into();
+        s.controllers.truncate(1);
+        s
+    };
+    let b = submit(short("b")).await;
+    let c2 = submit(short("c")).await;
+    let mut later = short("later");
+    later.not_before_unix_ms = torqued::experiment::store::now_ms() + 3_600_000;
+    let later = submit(later).await;
+    let running = until(&mut c, &long.id, |e| e.runs_done >= 1).await;
+    assert!(is(&running, pb::ExperimentState::Running), "{running:?}");
+    first.kill().unwrap();
+    first.wait().unwrap();
+    let killed_at = SystemTime::now();
+
+    // Put a real-arm run in flight as the server's agent service would have (no agent needed).
+    let arm = {
+        let (store, _) = SqliteStore::open(&dir.join("data")).unwrap();
+        let mut spec = short("on the arm");
+        spec.target = "arm-1".into();
+        let rec = store.submit("anonymous", &spec, 1).unwrap();
+        store
+            .claim("arm-1", torqued::experiment::store::now_ms())
+            .unwrap();
+        rec.id
+    };
+
+    let (mut second, url) = serve(&dir.join("data"), &dir.join("serve2.log"));
+    let mut c = client::experiments(&ClientConfig::plaintext(url))
+        .await
+        .unwrap();
+    let arm = get(&mut c, &arm).await;
+    assert!(is(&arm, pb::ExperimentState::Failed), "{arm:?}");
+    assert_eq!(arm.reason, INTERRUPTED);
+    let long = until(&mut c, &long.id, |e| is(e, pb::ExperimentState::Succeeded)).await;
+    assert_eq!((long.attempts, long.runs_done), (2, 3), "{long:?}");
+    // Its first run was stored before the kill and not run again.
+    let first_series = dir
+        .join("data")
+        .join("series")
+        .join(format!("{}-0.tqs", long.id));
+    let written = std::fs::metadata(&first_series)
+        .unwrap()
+        .modified()
+        .unwrap();
+    assert!(
+        written < killed_at,
+        "run 0 was simulated again after the restart"
+    );
+    for id in [&b.id, &c2.id] {
+        let e = until(&mut c, id, |e| is(e, pb::ExperimentState::Succeeded)).await;
+        assert_eq!(e.attempts, 1, "{e:?}");
+    }
+    assert!(is(
+        &get(&mut c, &later.id).await,
+        pb::ExperimentState::Queued
+    ));
+    let all = c
+        .list(pb::ListExperimentsRequest::default())
+        .await
+        .unwrap()
+        .into_inner()
+        .experiments;
+    assert_eq!(all.len(), 5, "{all:?}");
+    let log = std::fs::read_to_string(dir.join("serve2.log")).unwrap();
+    assert!(log.contains("experiment store open"), "{log}");
+    assert!(
+        log.contains(&long.id),
+        "the restart names what it re-queued: {log}"
+    );
+    second.kill().unwrap();
+    second.wait().unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -1,0 +1,244 @@
+//! The experiment queue on a real PostgreSQL server, shared by several replicas: claims never
+//! collide (`FOR UPDATE SKIP LOCKED`), an expired lease is taken over (hardware runs fail
+//! instead), and two `torqued serve` instances serve one queue.
+//!
+//! These need a server: `bash .ci/run` starts one (tools/test-postgres.sh) and runs them with
+//! `--ignored`; by hand:
+//!
+//! ```sh
+//! eval "$(bash tools/test-postgres.sh start /tmp/torqued-pg)"
+//! cargo test --test experiments_postgres -- --ignored
+//! ```
+//!
+//! Each test works in a database of its own, created here and dropped at the end.
+
+use std::collections::HashSet;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Duration;
+
+use torqued::client::{self, ClientConfig};
+use torqued::experiment::plan::paper_comparison;
+use torqued::experiment::store::{now_ms, PgStore, State, Store, INTERRUPTED};
+use torqued::wire::proto::v1 as pb;
+use torqued::server::experiments::{ExperimentOptions, Storage};
+use torqued::server::{self, ServeOptions};
+
+const NEEDS: &str = "needs PostgreSQL: eval \"$(bash tools/test-postgres.sh start DIR)\" sets TORQUED_TEST_POSTGRES_URL";
+
+/// A fresh database on the test server; dropped when this goes out of scope.
+struct Database {
+    admin_url: String,
+    name: String,
+    url: String,
+}
+
+impl Database {
+    fn new() -> Self {
+        static N: AtomicUsize = AtomicUsize::new(0);
+        let base = std::env::var("TORQUED_TEST_POSTGRES_URL").unwrap_or_else(|_| panic!("{NEEDS}"));
+        let name = format!(
+            "torqued_t_{}_{}",
+            std::process::id(),
+            N.fetch_add(1, Ordering::Relaxed)
+        );
+        let (server, _) = base.rsplit_once('/').expect("a URL ending in /DATABASE");
+        let admin_url = format!("{server}/postgres");
+        let mut c = postgres::Client::connect(&admin_url, postgres::NoTls).unwrap();
+        c.batch_execute(&format!("CREATE DATABASE {name}")).unwrap();
+        Self {
+            url: format!("{server}/{name}"),
+            admin_url,
+            name,
+        }
+    }
+}
+
+impl Drop for Database {
+    fn drop(&mut self) {
+        if let Ok(mut c) = postgres::Client::connect(&self.admin_url, postgres::NoTls) {
+            let _ = c.batch_execute(&format!(
+                "DROP DATABASE IF EXISTS {} WITH (FORCE)",
+                self.name
+            ));
+        }
+    }
+}
+
+fn short(name: &str) -> pb::ExperimentSpec {
+    let mut s = paper_comparison("paper-sim", 0.2);
+    s.name = name.into();
+    s.controllers.truncate(1);
+    s
+}
+
+#[test]
+#[ignore = "needs PostgreSQL (bash .ci/run starts one)"]
+fn two_replicas_never_claim_the_same_experiment() {
+    let db = Database::new();
+    let a = PgStore::connect(&db.url, Duration::from_secs(60)).unwrap();
+    let b = PgStore::connect(&db.url, Duration::from_secs(60)).unwrap();
+    let mut ids = HashSet::new();
+    for k in 0..40 {
+        ids.insert(a.submit("lab", &short(&format!("e{k}")), 1).unwrap().id);
+    }
+    let claim_all = |s: &PgStore| {
+        let mut mine = Vec::new();
+        while let Some(r) = s.claim("sim", now_ms()).unwrap() {
+            assert_eq!(r.state, State::Running);
+            mine.push(r.id);
+        }
+        mine
+    };
+    let (ma, mb) = std::thread::scope(|sc| {
+        let ta = sc.spawn(|| claim_all(&a));
+        let tb = sc.spawn(|| claim_all(&b));
+        (ta.join().unwrap(), tb.join().unwrap())
+    });
+    let (sa, sb): (HashSet<_>, HashSet<_>) =
+        (ma.iter().cloned().collect(), mb.iter().cloned().collect());
+    assert_eq!(
+        sa.len() + sb.len(),
+        40,
+        "a claim was made twice: {} + {}",
+        ma.len(),
+        mb.len()
+    );
+    assert!(sa.is_disjoint(&sb));
+    assert_eq!(sa.union(&sb).cloned().collect::<HashSet<_>>(), ids);
+    // Priority first, then submission order, on one replica alone.
+    let c = PgStore::connect(&db.url, Duration::from_secs(60)).unwrap();
+    let low = c.submit("lab", &short("low"), 1).unwrap();
+    let mut hi = short("high");
+    hi.priority = 3;
+    let high = c.submit("lab", &hi, 1).unwrap();
+    assert_eq!(c.claim("sim", now_ms()).unwrap().unwrap().id, high.id);
+    assert_eq!(c.claim("sim", now_ms()).unwrap().unwrap().id, low.id);
+}
+
+#[test]
+#[ignore = "needs PostgreSQL (bash .ci/run starts one)"]
+fn an_expired_lease_is_taken_over_and_a_hardware_run_fails_instead() {
+    let db = Database::new();
+    let dying = PgStore::connect(&db.url, Duration::from_millis(200)).unwrap();
+    let other = PgStore::connect(&db.url, Duration::from_secs(60)).unwrap();
+    let sim = dying.submit("lab", &short("sim"), 1).unwrap();
+    let mut on_arm = short("arm");
+    on_arm.target = "arm-1".into();
+    let arm = dying.submit("lab", &on_arm, 1).unwrap();
+    assert_eq!(dying.claim("sim", now_ms()).unwrap().unwrap().id, sim.id);
+    assert_eq!(dying.claim("arm-1", now_ms()).unwrap().unwrap().id, arm.id);
+    // Within the lease nobody else may take it.
+    assert!(other.claim("sim", now_ms()).unwrap().is_none());
+    assert!(dying.set_progress(&sim.id, 10.0).unwrap());
+    std::thread::sleep(Duration::from_millis(400));
+    let taken = other.claim("sim", now_ms()).unwrap().expect("taken over");
+    assert_eq!((taken.id.as_str(), taken.attempts), (sim.id.as_str(), 2));
+    // The replica that lost the lease can no longer write progress or the end.
+    assert!(!dying.set_progress(&sim.id, 50.0).unwrap());
+    dying.finish(&sim.id, State::Failed, "late").unwrap();
+    assert_eq!(other.get(&sim.id).unwrap().unwrap().state, State::Running);
+    other.finish(&sim.id, State::Succeeded, "").unwrap();
+    assert_eq!(other.get(&sim.id).unwrap().unwrap().state, State::Succeeded);
+    let failed = other.get(&arm.id).unwrap().unwrap();
+    assert_eq!(
+        (failed.state, failed.reason.as_str()),
+        (State::Failed, INTERRUPTED)
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "needs PostgreSQL (bash .ci/run starts one)"]
+async fn two_servers_share_one_queue() {
+    // The synchronous client may not block a runtime thread: set up and drop off it.
+    let db = tokio::task::spawn_blocking(Database::new).await.unwrap();
+    let mut urls = Vec::new();
+    for _ in 0..2 {
+        let (listener, addr) = server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+        let options = ServeOptions {
+            experiments: Some(ExperimentOptions {
+                storage: Storage::Postgres {
+                    url: db.url.clone(),
+                    lease: Duration::from_secs(10),
+                },
+                workers: 1,
+                admins: vec![],
+            }),
+            ..Default::default()
+        };
+        tokio::spawn(server::serve_on(listener, options, std::future::pending()));
+        urls.push(format!("http://{addr}"));
+    }
+    let mut a = client::experiments(&ClientConfig::plaintext(urls[0].clone()))
+        .await
+        .unwrap();
+    let mut b = client::experiments(&ClientConfig::plaintext(urls[1].clone()))
+        .await
+        .unwrap();
+    let mut ids = Vec::new();
+    for k in 0..6 {
+        let e = a
+            .submit(pb::SubmitExperimentRequest {
+                spec: Some(short(&format!("shared {k}"))),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        ids.push(e.id);
+    }
+    // Followed through the other server, which did not take the submissions.
+    for id in &ids {
+        let mut s = b
+            .watch(pb::WatchExperimentRequest {
+                experiment_id: id.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let mut last = None;
+        tokio::time::timeout(Duration::from_secs(60), async {
+            while let Some(e) = s.message().await.unwrap() {
+                last = Some(e);
+            }
+        })
+        .await
+        .expect("finished within a minute");
+        let last = last.unwrap();
+        assert_eq!(
+            last.state,
+            pb::ExperimentState::Succeeded as i32,
+            "{last:?}"
+        );
+        assert_eq!(last.attempts, 1);
+        let via_a = a
+            .results(pb::ResultsRequest {
+                experiment_id: id.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let via_b = b
+            .results(pb::ResultsRequest {
+                experiment_id: id.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(via_a.runs, via_b.runs);
+        assert_eq!(via_a.runs.len(), 1);
+    }
+    let mut series = b
+        .series(pb::SeriesRequest {
+            experiment_id: ids[0].clone(),
+            run_index: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut csv = Vec::new();
+    while let Some(c) = series.message().await.unwrap() {
+        csv.extend(c.data);
+    }
+    let rec = torqued::experiment::series::read_csv(std::str::from_utf8(&csv).unwrap()).unwrap();
+    assert_eq!(rec.t_s.len(), 201);
+    tokio::task::spawn_blocking(move || drop(db)).await.unwrap();
+}

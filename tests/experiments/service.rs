@@ -1,0 +1,463 @@
+//! `torqued.v1.ExperimentService` against a real in-process server on 127.0.0.1 with a temporary
+//! SQLite store: results against the simulator run directly, validation, ownership, the queue's
+//! order, earliest start and cancellation.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use tonic::Code;
+use torqued::client::{self, ClientConfig, ExperimentClient};
+use torqued::experiment::plan::paper_comparison;
+use torqued::wire::proto::v1 as pb;
+use torqued::reproduce::{self, ReproduceConfig};
+use torqued::server::experiments::{ExperimentOptions, Storage};
+use torqued::server::{self, auth::Tokens, ServeOptions};
+use torqued::sim::SensorModel;
+use torqued::trajectory::Case;
+
+use crate::common;
+use common::experiments::{get, state, submit};
+
+const TOKEN_A: &str = "token-of-lab-a-0123456789";
+const TOKEN_B: &str = "token-of-lab-b-0123456789";
+const TOKEN_ADMIN: &str = "token-of-the-admin-0123456789";
+
+fn data_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("torqued-exp-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+async fn serve(dir: &Path, tokens: Option<Tokens>, workers: usize) -> std::net::SocketAddr {
+    let (listener, addr) = server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    let options = ServeOptions {
+        tokens,
+        experiments: Some(ExperimentOptions {
+            storage: Storage::Sqlite {
+                data_dir: dir.to_path_buf(),
+            },
+            workers,
+            admins: vec!["admin".into()],
+        }),
+        ..Default::default()
+    };
+    tokio::spawn(server::serve_on(listener, options, std::future::pending()));
+    addr
+}
+
+async fn connect(addr: std::net::SocketAddr, token: Option<&str>) -> ExperimentClient {
+    let mut cfg = ClientConfig::plaintext(format!("http://{addr}"));
+    cfg.token = token.map(str::to_string);
+    client::experiments(&cfg).await.unwrap()
+}
+
+/// Every message of a Watch until the experiment is finished (bounded by a minute).
+async fn watch(c: &mut ExperimentClient, id: &str) -> Vec<pb::Experiment> {
+    let mut s = c
+        .watch(pb::WatchExperimentRequest {
+            experiment_id: id.into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut seen = Vec::new();
+    tokio::time::timeout(Duration::from_secs(60), async {
+        while let Some(e) = s.message().await.unwrap() {
+            seen.push(e);
+        }
+    })
+    .await
+    .expect("the experiment finishes within a minute");
+    seen
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_experiment_runs_and_its_results_are_the_simulators_own() {
+    let dir = data_dir("results");
+    let addr = serve(&dir, None, 1).await;
+    let mut c = connect(addr, None).await;
+    let cfg = ClientConfig::plaintext(format!("http://{addr}"));
+    assert!(client::is_serving(&cfg, server::EXPERIMENT_SERVICE)
+        .await
+        .unwrap());
+    let duration_s = 0.6;
+    let e = submit(&mut c, paper_comparison("paper-sim", duration_s)).await;
+    assert_eq!(state(&e), pb::ExperimentState::Queued);
+    assert_eq!((e.runs_total, e.owner.as_str()), (3, "anonymous"));
+    let seen = watch(&mut c, &e.id).await;
+    let last = seen.last().unwrap();
+    assert_eq!(state(last), pb::ExperimentState::Succeeded, "{last:?}");
+    assert_eq!((last.runs_done, last.progress_percent), (3, 100.0));
+    // Progress never goes back, and the stream ends on the final state.
+    for w in seen.windows(2) {
+        assert!(w[1].progress_percent >= w[0].progress_percent, "{seen:?}");
+    }
+    assert!(seen
+        .iter()
+        .any(|x| state(x) == pb::ExperimentState::Running));
+
+    // The same comparison run directly gives the same figures, to the bit.
+    let mut case = Case::preset("paper-benchmark").unwrap();
+    case.duration_s = duration_s;
+    let direct = reproduce::run_all(
+        &torqued::model::ArmModel::preset("paper-arm").unwrap(),
+        &ReproduceConfig {
+            case,
+            gains: "paper-sim".into(),
+            sensor: SensorModel::by_name("hall").unwrap(),
+        },
+    )
+    .unwrap();
+    let r = c
+        .results(pb::ResultsRequest {
+            experiment_id: e.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.runs.len(), 3);
+    for (run, want) in r.runs.iter().zip(&direct) {
+        let got = torqued::experiment::metrics_of(run.metrics.as_ref().unwrap());
+        assert_eq!(got, want.metrics, "run {}", run.index);
+        assert_eq!(run.warnings, want.warnings);
+    }
+    // Tables 7–9 laid out: joints × controllers, the mean of one repetition = the run's figure.
+    assert_eq!(r.tables.len(), 3);
+    assert_eq!(r.tables[1].columns, ["DFONTSM-STA", "FONTSM-STA", "FONTSM"]);
+    assert_eq!(r.tables[1].rows[2].name, "Joint 3");
+    assert_eq!(
+        r.tables[1].rows[2].cells[0],
+        format!("{:.4}", direct[0].metrics.chattering_nm[2])
+    );
+    assert_eq!(r.tables[2].rows[3].name, "distance");
+
+    // The series: every sample, in chunks, as CSV.
+    let mut s = c
+        .series(pb::SeriesRequest {
+            experiment_id: e.id.clone(),
+            run_index: 2,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut csv = Vec::new();
+    let mut chunks = 0;
+    while let Some(chunk) = s.message().await.unwrap() {
+        assert!(chunk.data.len() <= 64 * 1024);
+        csv.extend(chunk.data);
+        chunks += 1;
+    }
+    assert!(chunks > 1, "a 0.6 s run is more than one 64 KiB chunk");
+    let rec = torqued::experiment::series::read_csv(std::str::from_utf8(&csv).unwrap()).unwrap();
+    let want = &direct[2].recording;
+    assert_eq!(rec.t_s.len(), want.t_s.len());
+    for k in [0, 100, want.t_s.len() - 1] {
+        for j in 0..4 {
+            let tol = 1e-6 * want.tau_nm[k][j].abs().max(1.0);
+            assert!(
+                (rec.tau_nm[k][j] - want.tau_nm[k][j]).abs() <= tol,
+                "k {k} j {j}"
+            );
+        }
+    }
+    let missing = c
+        .series(pb::SeriesRequest {
+            experiment_id: e.id.clone(),
+            run_index: 7,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(missing.code(), Code::NotFound, "{missing}");
+    assert!(missing.message().starts_with("run_index: "), "{missing}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[tokio::test]
+async fn a_bad_spec_is_refused_with_the_field_and_nothing_is_stored() {
+    let dir = data_dir("invalid");
+    let addr = serve(&dir, None, 1).await;
+    let mut c = connect(addr, None).await;
+    let mut spec = paper_comparison("paper-sim", 1.0);
+    spec.controllers[1].gains = Some(pb::controller_spec::Gains::Preset("fast".into()));
+    let err = c
+        .submit(pb::SubmitExperimentRequest { spec: Some(spec) })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert_eq!(
+        err.message(),
+        "spec.controllers[1].preset: unknown preset 'fast' (paper-sim, paper-experiment)"
+    );
+    // A real arm's spec has no simulator settings, and its name is checked.
+    let mut arm = paper_comparison("paper-sim", 1.0);
+    arm.target = "arm-1".into();
+    let err = c
+        .submit(pb::SubmitExperimentRequest {
+            spec: Some(arm.clone()),
+        })
+        .await
+        .unwrap_err();
+    assert!(
+        err.message()
+            .starts_with("spec.sim: applies to target \"sim\" only"),
+        "{err}"
+    );
+    arm.sim = None;
+    arm.target = "arm/1".into();
+    let err = c
+        .submit(pb::SubmitExperimentRequest { spec: Some(arm) })
+        .await
+        .unwrap_err();
+    assert!(
+        err.message()
+            .starts_with("spec.target: 'arm/1': '/' is not one of"),
+        "{err}"
+    );
+    let err = c
+        .submit(pb::SubmitExperimentRequest { spec: None })
+        .await
+        .unwrap_err();
+    assert_eq!(err.message(), "spec: required");
+    let listed = c
+        .list(pb::ListExperimentsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(listed.experiments.is_empty(), "{listed:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[tokio::test]
+async fn a_caller_sees_and_cancels_only_its_own_experiments_unless_admin() {
+    let dir = data_dir("owners");
+    let tokens = Tokens::new(vec![
+        ("lab-a".into(), TOKEN_A.into()),
+        ("lab-b".into(), TOKEN_B.into()),
+        ("admin".into(), TOKEN_ADMIN.into()),
+    ])
+    .unwrap();
+    // No workers would be needed; one that finds the experiment waiting for its start time.
+    let addr = serve(&dir, Some(tokens), 1).await;
+    let mut a = connect(addr, Some(TOKEN_A)).await;
+    let mut b = connect(addr, Some(TOKEN_B)).await;
+    let mut admin = connect(addr, Some(TOKEN_ADMIN)).await;
+    let mut later = paper_comparison("paper-sim", 1.0);
+    later.not_before_unix_ms = torqued::experiment::store::now_ms() + 3_600_000;
+    let e = submit(&mut a, later).await;
+    assert_eq!(e.owner, "lab-a");
+    let err = b
+        .get(pb::GetExperimentRequest {
+            experiment_id: e.id.clone(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+    let err = b
+        .cancel(pb::CancelExperimentRequest {
+            experiment_id: e.id.clone(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+    let mine = b
+        .list(pb::ListExperimentsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(mine.experiments.is_empty());
+    let err = b
+        .list(pb::ListExperimentsRequest {
+            owner: "lab-a".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::PermissionDenied);
+    let all = admin
+        .list(pb::ListExperimentsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(all.experiments.len(), 1);
+    // Waiting for its start time, it is still queued; the admin may cancel it.
+    assert_eq!(
+        state(&get(&mut a, &e.id).await),
+        pb::ExperimentState::Queued
+    );
+    let c = admin
+        .cancel(pb::CancelExperimentRequest {
+            experiment_id: e.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(state(&c), pb::ExperimentState::Cancelled);
+    let again = a
+        .cancel(pb::CancelExperimentRequest {
+            experiment_id: e.id.clone(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(again.code(), Code::FailedPrecondition);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_queue_runs_by_priority_then_submission_and_cancels_a_running_experiment() {
+    let dir = data_dir("order");
+    let addr = serve(&dir, None, 1).await;
+    let mut c = connect(addr, None).await;
+    // One worker: the blocker runs while the rest queue behind it.
+    let blocker = submit(&mut c, paper_comparison("paper-sim", 30.0)).await;
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    while state(&get(&mut c, &blocker.id).await) != pb::ExperimentState::Running {
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "the blocker never started"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let with = |priority: i32| {
+        let mut s = paper_comparison("paper-sim", 0.1);
+        s.controllers.truncate(1);
+        s.priority = priority;
+        s
+    };
+    let low = submit(&mut c, with(0)).await;
+    let high = submit(&mut c, with(5)).await;
+    let high2 = submit(&mut c, with(5)).await;
+    let mut future = with(9);
+    future.not_before_unix_ms = torqued::experiment::store::now_ms() + 3_600_000;
+    let future = submit(&mut c, future).await;
+    let cancelled = c
+        .cancel(pb::CancelExperimentRequest {
+            experiment_id: blocker.id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        state(&cancelled),
+        pb::ExperimentState::Running,
+        "stops at its next progress point"
+    );
+    let end = watch(&mut c, &blocker.id).await;
+    let end = end.last().unwrap();
+    assert_eq!(state(end), pb::ExperimentState::Cancelled, "{end:?}");
+    assert_eq!(end.reason, "cancelled by its owner");
+    assert!(end.runs_done < 3);
+    let order: Vec<pb::Experiment> = {
+        let mut v = Vec::new();
+        for e in [&high, &high2, &low] {
+            v.push(watch(&mut c, &e.id).await.pop().unwrap());
+        }
+        v
+    };
+    for e in &order {
+        assert_eq!(state(e), pb::ExperimentState::Succeeded, "{e:?}");
+        assert_eq!(e.attempts, 1);
+    }
+    assert!(order[0].started_unix_ms <= order[1].started_unix_ms);
+    assert!(
+        order[1].finished_unix_ms <= order[2].started_unix_ms,
+        "{order:?}"
+    );
+    assert!(order[0].started_unix_ms >= end.finished_unix_ms);
+    // The one waiting for its start time has not run, whatever its priority.
+    assert_eq!(
+        state(&get(&mut c, &future.id).await),
+        pb::ExperimentState::Queued
+    );
+    // Paging: newest first, two at a time, until the token runs out.
+    let mut ids = Vec::new();
+    let mut token = String::new();
+    loop {
+        let page = c
+            .list(pb::ListExperimentsRequest {
+                page_size: 2,
+                page_token: token,
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        ids.extend(page.experiments.into_iter().map(|e| e.id));
+        token = page.next_page_token;
+        if token.is_empty() {
+            break;
+        }
+    }
+    assert_eq!(
+        ids,
+        [&future.id, &high2.id, &high.id, &low.id, &blocker.id].map(String::clone)
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_graceful_stop_leaves_a_running_experiment_to_be_resumed() {
+    let dir = data_dir("stop");
+    let (listener, addr) = server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let options = ServeOptions {
+        experiments: Some(ExperimentOptions {
+            storage: Storage::Sqlite {
+                data_dir: dir.to_path_buf(),
+            },
+            workers: 1,
+            admins: vec![],
+        }),
+        ..Default::default()
+    };
+    let server = tokio::spawn(server::serve_on(listener, options, async {
+        let _ = stopped.await;
+    }));
+    let mut c = connect(addr, None).await;
+    let e = submit(&mut c, paper_comparison("paper-sim", 60.0)).await;
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    while state(&get(&mut c, &e.id).await) != pb::ExperimentState::Running {
+        assert!(tokio::time::Instant::now() < deadline, "never started");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    drop(c);
+    stop.send(()).unwrap();
+    // The run in flight stops at its next progress point; the server does not wait for it.
+    tokio::time::timeout(Duration::from_secs(20), server)
+        .await
+        .expect("the server stops without waiting for the experiment")
+        .unwrap()
+        .unwrap();
+    let reopened = dir.clone();
+    let recovery = tokio::task::spawn_blocking(move || {
+        torqued::experiment::store::SqliteStore::open(&reopened).map(|(_, r)| r)
+    })
+    .await
+    .unwrap()
+    .unwrap();
+    assert_eq!(recovery.requeued, [e.id]);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[tokio::test]
+async fn without_a_data_directory_the_service_says_how_to_turn_it_on() {
+    let (listener, addr) = server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    tokio::spawn(server::serve_on(
+        listener,
+        ServeOptions::default(),
+        std::future::pending(),
+    ));
+    let mut c = connect(addr, None).await;
+    let err = c
+        .list(pb::ListExperimentsRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition);
+    assert!(err.message().contains("--data-dir"), "{err}");
+    let cfg = ClientConfig::plaintext(format!("http://{addr}"));
+    assert!(!client::is_serving(&cfg, server::EXPERIMENT_SERVICE)
+        .await
+        .unwrap());
+    assert!(client::is_serving(&cfg, "torqued.v1.ControlService")
+        .await
+        .unwrap());
+}

@@ -1,0 +1,65 @@
+//! `torqued loadgen` as a process: it starts its own server child, drives it, and prints one JSON
+//! object with the documented keys. Only counts are asserted (every sample answered, in order);
+//! latencies are measured by the tool, never asserted by a test.
+
+use crate::common;
+#[test]
+fn a_short_run_prints_one_json_object_with_every_sample_answered() {
+    let out = common::torqued(&[
+        "loadgen",
+        "--sessions",
+        "2",
+        "--rate",
+        "200",
+        "--duration",
+        "0.5",
+        "--json",
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(
+        stdout.trim().lines().count(),
+        1,
+        "exactly one line: {stdout}"
+    );
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    for key in ["rtt_us", "echo_rtt_us"] {
+        for p in ["p50", "p90", "p99", "p999", "max"] {
+            let x = v[key][p]
+                .as_f64()
+                .unwrap_or_else(|| panic!("{key}.{p} in {v}"));
+            assert!(x > 0.0, "{key}.{p} = {x}");
+        }
+        assert!(v[key]["p50"].as_f64() <= v[key]["max"].as_f64());
+    }
+    assert_eq!(v["sent"], 200, "2 sessions × 200 Hz × 0.5 s");
+    assert_eq!(v["received"], 200);
+    assert_eq!(v["lost"], 0);
+    assert_eq!(v["reordered"], 0);
+    assert_eq!(v["rejected"], 0);
+    assert_eq!(v["echo_lost"], 0);
+    assert!(v["late"].as_u64().is_some());
+    assert!(v["achieved_hz"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn bad_arguments_name_the_flag() {
+    for (args, flag) in [
+        (&["loadgen", "--sessions", "0"][..], "--sessions"),
+        (&["loadgen", "--rate", "0.5"][..], "--rate"),
+        (&["loadgen", "--duration=-1"][..], "--duration"),
+        (
+            &["loadgen", "--sessions", "2", "--connections", "3"][..],
+            "--connections",
+        ),
+    ] {
+        let out = common::torqued(args);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(flag), "{args:?}: {err}");
+    }
+}

@@ -1,0 +1,142 @@
+//! `torqued serve` as a process: it prints its address, answers gRPC, refuses non-loopback
+//! addresses without TLS and tokens (or --insecure), reads its config file (errors with file and
+//! line), and stops on SIGTERM.
+
+use crate::common;
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use torqued::wire::proto::v1 as pb;
+use torqued::wire::proto::v1::control_service_client::ControlServiceClient;
+
+#[test]
+fn refuses_a_non_loopback_address_without_insecure() {
+    let out = common::torqued(&["serve", "--listen", "0.0.0.0:0"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("listen 0.0.0.0:0: not a loopback address"),
+        "{err}"
+    );
+}
+
+#[test]
+fn serves_on_an_ephemeral_port_and_stops_on_sigterm() {
+    let (mut child, addr) = spawn_server(&["--listen", "127.0.0.1:0"]);
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let echoed = rt.block_on(async {
+        let mut client = ControlServiceClient::connect(format!("http://{addr}"))
+            .await
+            .unwrap();
+        client
+            .echo(pb::EchoRequest {
+                payload: b"ping".to_vec(),
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .payload
+    });
+    assert_eq!(echoed, b"ping");
+    // SIGTERM: a clean stop, exit code 0, within a bounded time.
+    let pid = child.id().to_string();
+    assert!(Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap()
+        .success());
+    for _ in 0..200 {
+        if let Some(status) = child.try_wait().unwrap() {
+            assert!(status.success(), "exit status {status}");
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(25));
+    }
+    let _ = child.kill();
+    panic!("torqued serve did not stop within 5 s of SIGTERM");
+}
+
+/// Starts `torqued serve` with `args`; returns the child and its address.
+fn spawn_server(args: &[&str]) -> (std::process::Child, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_torqued"))
+        .arg("serve")
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .trim()
+        .strip_prefix("torqued serve: listening on ")
+        .unwrap_or_else(|| panic!("no address in {line:?}"))
+        .to_string();
+    (child, addr)
+}
+
+#[test]
+fn a_config_file_turns_on_tokens_and_its_errors_carry_file_and_line() {
+    let dir = std::env::temp_dir().join(format!("torqued-cli-serve-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "[server]\nmax_sessions = 0\n").unwrap();
+    let out = common::torqued(&["serve", "--config", bad.to_str().unwrap()]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(&format!("{}:2: server.max_sessions", bad.display())),
+        "{err}"
+    );
+    let good = dir.join("good.toml");
+    std::fs::write(
+        &good,
+        "[server]\nlisten = \"127.0.0.1:0\"\n\n[[tokens]]\nprincipal = \"ci\"\n\
+         token = \"ci-token-0123456789abcdef\"\n",
+    )
+    .unwrap();
+    let (mut child, addr) = spawn_server(&["--config", good.to_str().unwrap()]);
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (refused, listed) = rt.block_on(async {
+        use torqued::client::{Client, ClientConfig};
+        let url = format!("http://{addr}");
+        let mut anonymous = Client::connect(&ClientConfig::plaintext(&url))
+            .await
+            .unwrap();
+        let refused = anonymous.list_sessions().await.unwrap_err().code();
+        let mut ci =
+            Client::connect(&ClientConfig::plaintext(&url).with_token("ci-token-0123456789abcdef"))
+                .await
+                .unwrap();
+        (refused, ci.list_sessions().await.map(|l| l.len()))
+    });
+    let _ = child.kill();
+    let _ = child.wait();
+    let _ = std::fs::remove_dir_all(&dir);
+    assert_eq!(refused, tonic::Code::Unauthenticated);
+    assert_eq!(listed.unwrap(), 0);
+}
+
+#[test]
+fn health_answers_for_a_serving_server_and_fails_clearly_without_one() {
+    let (mut child, addr) = spawn_server(&["--listen", "127.0.0.1:0"]);
+    let url = format!("http://{addr}");
+    let out = common::torqued(&["health", "--url", &url]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("serving"));
+    let out = common::torqued(&["health", "--url", &url, "--service", "no.such.Service"]);
+    assert!(!out.status.success());
+    let _ = child.kill();
+    let _ = child.wait();
+    let out = common::torqued(&["health", "--url", &url, "--timeout-s", "5"]);
+    assert!(!out.status.success(), "a dead server is not healthy");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(&url), "{err}");
+}

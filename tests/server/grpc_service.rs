@@ -1,0 +1,552 @@
+//! The gRPC service in-process: a real tonic server on an ephemeral 127.0.0.1 port, driven by the
+//! generated Rust client. Every torque is compared bit for bit with a local `Session` fed the same
+//! samples.
+
+use std::time::Duration;
+
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::Code;
+use torqued::control::{ControllerConfig, ControllerGains, ControllerKind};
+use torqued::model::ArmModel;
+use torqued::wire::proto::v1 as pb;
+use torqued::wire::proto::v1::control_service_client::ControlServiceClient;
+use torqued::server;
+use torqued::session::{Command, Session, SessionConfig, StateSample, VelocitySource};
+use torqued::trajectory::Case;
+
+type Client = ControlServiceClient<tonic::transport::Channel>;
+
+async fn start() -> (Client, tokio::sync::oneshot::Sender<()>) {
+    let (client, stop, _, _) = start_full().await;
+    (client, stop)
+}
+
+/// The client, the stop switch, the server task and the address.
+async fn start_full() -> (
+    Client,
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<Result<(), server::ServeError>>,
+    std::net::SocketAddr,
+) {
+    let (listener, addr) = server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let options = server::ServeOptions {
+        limits: server::Limits {
+            max_sessions: 4,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let server = tokio::spawn(server::serve_on(listener, options, async {
+        let _ = stopped.await;
+    }));
+    let client = ControlServiceClient::connect(format!("http://{addr}"))
+        .await
+        .unwrap();
+    (client, stop, server, addr)
+}
+
+async fn channel(addr: std::net::SocketAddr) -> tonic::transport::Channel {
+    tonic::transport::Channel::from_shared(format!("http://{addr}"))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap()
+}
+
+/// DFONTSM-STA with the paper-sim gains on paper-arm, client velocities, 1 ms, the benchmark
+/// sinusoid.
+fn create_request() -> pb::CreateSessionRequest {
+    torqued::client::preset_request("paper-sim")
+}
+
+/// The same session, locally.
+fn local_session() -> Session {
+    let gains = ControllerGains::preset(ControllerKind::DfontsmSta, "paper-sim").unwrap();
+    let mut cfg = SessionConfig::new(
+        ArmModel::paper_arm(),
+        ControllerConfig::new(gains, 1e-3),
+        VelocitySource::Client,
+    );
+    cfg.trajectory = Some(Case::preset("paper-benchmark").unwrap().trajectory);
+    Session::new(cfg).unwrap().0
+}
+
+fn state(seq: u64, t: f64) -> (Vec<f64>, Vec<f64>) {
+    let _ = seq;
+    (
+        vec![0.4 * t.sin(), -0.1 * t, 0.05, 0.3 * (2.0 * t).sin()],
+        vec![0.4 * t.cos(), -0.1, 0.0, 0.6 * (2.0 * t).cos()],
+    )
+}
+
+fn state_msg(seq: u64, t: f64) -> pb::ControlRequest {
+    let (q, qd) = state(seq, t);
+    pb::ControlRequest {
+        msg: Some(pb::control_request::Msg::State(pb::StateSample {
+            seq,
+            t_s: t,
+            q_rad: q,
+            qd_rad_s: qd,
+        })),
+    }
+}
+
+fn attach_msg(id: &str) -> pb::ControlRequest {
+    pb::ControlRequest {
+        msg: Some(pb::control_request::Msg::Attach(pb::Attach {
+            session_id: id.into(),
+        })),
+    }
+}
+
+async fn open(
+    client: &mut Client,
+    id: &str,
+) -> (
+    mpsc::Sender<pb::ControlRequest>,
+    tonic::Streaming<pb::ControlResponse>,
+) {
+    let (tx, rx) = mpsc::channel(16);
+    tx.send(attach_msg(id)).await.unwrap();
+    let mut inbound = client
+        .control(ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    match inbound.message().await.unwrap().unwrap().msg {
+        Some(pb::control_response::Msg::Attached(a)) => assert_eq!(a.session.unwrap().id, id),
+        other => panic!("expected Attached, got {other:?}"),
+    }
+    (tx, inbound)
+}
+
+async fn next(inbound: &mut tonic::Streaming<pb::ControlResponse>) -> pb::control_response::Msg {
+    tokio::time::timeout(Duration::from_secs(20), inbound.message())
+        .await
+        .expect("a reply within 20 s")
+        .unwrap()
+        .unwrap()
+        .msg
+        .unwrap()
+}
+
+fn expect_torque(msg: pb::control_response::Msg) -> pb::TorqueCommand {
+    match msg {
+        pb::control_response::Msg::Torque(t) => t,
+        other => panic!("expected a torque, got {other:?}"),
+    }
+}
+
+fn local_step(local: &mut Session, seq: u64, t: f64) -> Command {
+    let (q, qd) = state(seq, t);
+    let mut cmd = Command::default();
+    local
+        .step(
+            &StateSample {
+                seq,
+                t_s: t,
+                q_rad: &q,
+                qd_rad_s: &qd,
+            },
+            &mut cmd,
+        )
+        .unwrap();
+    cmd
+}
+
+#[tokio::test]
+async fn torques_over_grpc_are_bit_identical_to_a_local_session_across_a_reattach() {
+    let (mut client, _stop) = start().await;
+    let created = client
+        .create_session(create_request())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        created.warnings.len(),
+        4,
+        "the paper-sim gains break Section 4's condition"
+    );
+    let id = created.session.unwrap().id;
+    assert_eq!(id.len(), 32);
+    let mut local = local_session();
+    let (tx, mut inbound) = open(&mut client, &id).await;
+    for k in 0..300u64 {
+        let t = k as f64 * 1e-3;
+        tx.send(state_msg(k, t)).await.unwrap();
+        let got = expect_torque(next(&mut inbound).await);
+        let want = local_step(&mut local, k, t);
+        assert_eq!(got.seq, k);
+        assert!((got.deadline_s - (t + 1e-3)).abs() < 1e-15);
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(
+            bits(&got.tau_nm),
+            bits(&want.control.tau_nm[..4]),
+            "sample {k}"
+        );
+    }
+    // End the stream; the session survives and a new stream resumes it exactly.
+    drop(tx);
+    assert!(
+        tokio::time::timeout(Duration::from_secs(20), inbound.message())
+            .await
+            .unwrap()
+            .unwrap()
+            .is_none()
+    );
+    let mut attached = None;
+    for _ in 0..100 {
+        let s = client
+            .get_session(pb::GetSessionRequest {
+                session_id: id.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        if s.state == pb::SessionState::Idle as i32 {
+            attached = Some(s);
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(
+        attached.expect("the stream released the session").samples,
+        300
+    );
+    let (tx, mut inbound) = open(&mut client, &id).await;
+    for k in 300..400u64 {
+        let t = k as f64 * 1e-3;
+        tx.send(state_msg(k, t)).await.unwrap();
+        let got = expect_torque(next(&mut inbound).await);
+        let want = local_step(&mut local, k, t);
+        assert_eq!(
+            got.tau_nm,
+            want.control.tau_nm[..4].to_vec(),
+            "sample {k} after re-attach"
+        );
+    }
+}
+
+#[tokio::test]
+async fn bad_samples_are_rejected_by_field_and_change_nothing() {
+    let (mut client, _stop) = start().await;
+    let id = client
+        .create_session(create_request())
+        .await
+        .unwrap()
+        .into_inner()
+        .session
+        .unwrap()
+        .id;
+    let mut local = local_session();
+    let (tx, mut inbound) = open(&mut client, &id).await;
+    tx.send(state_msg(0, 0.0)).await.unwrap();
+    expect_torque(next(&mut inbound).await);
+    local_step(&mut local, 0, 0.0);
+    let bad = [
+        (
+            pb::StateSample {
+                seq: 1,
+                t_s: 0.001,
+                q_rad: vec![0.0; 3],
+                qd_rad_s: vec![0.0; 4],
+            },
+            "state.q_rad",
+        ),
+        (
+            pb::StateSample {
+                seq: 2,
+                t_s: 0.001,
+                q_rad: vec![0.0, f64::NAN, 0.0, 0.0],
+                qd_rad_s: vec![0.0; 4],
+            },
+            "state.q_rad[1]",
+        ),
+        (
+            pb::StateSample {
+                seq: 3,
+                t_s: 0.0,
+                q_rad: vec![0.0; 4],
+                qd_rad_s: vec![0.0; 4],
+            },
+            "state.t_s",
+        ),
+        (
+            pb::StateSample {
+                seq: 4,
+                t_s: 0.001,
+                q_rad: vec![0.0; 4],
+                qd_rad_s: vec![],
+            },
+            "state.qd_rad_s",
+        ),
+    ];
+    for (sample, field) in bad {
+        let seq = sample.seq;
+        tx.send(pb::ControlRequest {
+            msg: Some(pb::control_request::Msg::State(sample)),
+        })
+        .await
+        .unwrap();
+        match next(&mut inbound).await {
+            pb::control_response::Msg::Event(e) => {
+                assert_eq!(e.kind, pb::EventKind::SampleRejected as i32);
+                assert_eq!(e.field, field);
+                assert_eq!(e.seq, seq);
+            }
+            other => panic!("expected a rejection, got {other:?}"),
+        }
+    }
+    // The session is as if the bad samples never came.
+    tx.send(state_msg(5, 0.001)).await.unwrap();
+    let got = expect_torque(next(&mut inbound).await);
+    assert_eq!(
+        got.tau_nm,
+        local_step(&mut local, 5, 0.001).control.tau_nm[..4].to_vec()
+    );
+}
+
+#[tokio::test]
+async fn attach_errors_have_the_right_codes() {
+    let (mut client, _stop) = start().await;
+    let (tx, rx) = mpsc::channel(4);
+    tx.send(attach_msg("0123456789abcdef0123456789abcdef"))
+        .await
+        .unwrap();
+    let err = client.control(ReceiverStream::new(rx)).await.unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+    let (tx, rx) = mpsc::channel(4);
+    tx.send(state_msg(0, 0.0)).await.unwrap();
+    let err = client.control(ReceiverStream::new(rx)).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    let id = client
+        .create_session(create_request())
+        .await
+        .unwrap()
+        .into_inner()
+        .session
+        .unwrap()
+        .id;
+    let (_keep, _inbound) = open(&mut client, &id).await;
+    let (tx, rx) = mpsc::channel(4);
+    tx.send(attach_msg(&id)).await.unwrap();
+    let err = client.control(ReceiverStream::new(rx)).await.unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{err}");
+}
+
+#[tokio::test]
+async fn create_session_validates_with_field_paths_and_limits_the_count() {
+    let (mut client, _stop) = start().await;
+    let mut req = create_request();
+    req.model = Some(pb::ArmModelSpec {
+        source: Some(pb::arm_model_spec::Source::Preset("nope".into())),
+    });
+    let err = client.create_session(req).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(
+        err.message().starts_with("model.preset:"),
+        "{}",
+        err.message()
+    );
+    let mut req = create_request();
+    req.controller.as_mut().unwrap().kind = 0;
+    assert!(client
+        .create_session(req)
+        .await
+        .unwrap_err()
+        .message()
+        .starts_with("controller.kind:"));
+    let mut req = create_request();
+    req.torque_limits_nm = vec![1.0, 2.0];
+    assert!(client
+        .create_session(req)
+        .await
+        .unwrap_err()
+        .message()
+        .starts_with("torque_limits_nm:"));
+    let mut req = create_request();
+    if let Some(pb::trajectory::Kind::Sinusoid(s)) =
+        req.initial_trajectory.as_mut().unwrap().kind.as_mut()
+    {
+        s.joints[2].frequency_hz = f64::INFINITY;
+    }
+    let err = client.create_session(req).await.unwrap_err();
+    assert!(
+        err.message()
+            .starts_with("initial_trajectory.sinusoid.joint[2].frequency_hz:"),
+        "{}",
+        err.message()
+    );
+    // The server was started with room for 4 sessions.
+    for _ in 0..4 {
+        client.create_session(create_request()).await.unwrap();
+    }
+    assert_eq!(
+        client
+            .create_session(create_request())
+            .await
+            .unwrap_err()
+            .code(),
+        Code::ResourceExhausted
+    );
+    let listed = client
+        .list_sessions(pb::ListSessionsRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .sessions;
+    assert_eq!(listed.len(), 4);
+    client
+        .close_session(pb::CloseSessionRequest {
+            session_id: listed[0].id.clone(),
+        })
+        .await
+        .unwrap();
+    let err = client
+        .get_session(pb::GetSessionRequest {
+            session_id: listed[0].id.clone(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+    client.create_session(create_request()).await.unwrap();
+}
+
+#[tokio::test]
+async fn echo_returns_its_payload() {
+    let (mut client, _stop) = start().await;
+    let r = client
+        .echo(pb::EchoRequest {
+            payload: vec![1, 2, 3],
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.payload, vec![1, 2, 3]);
+}
+
+#[tokio::test]
+async fn health_and_reflection_describe_the_server() {
+    use tonic_health::pb::health_client::HealthClient;
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::{
+        server_reflection_request, server_reflection_response, ServerReflectionRequest,
+    };
+    let (_client, _stop, _server, addr) = start_full().await;
+    let mut health = HealthClient::new(channel(addr).await);
+    let status = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "torqued.v1.ControlService".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .status;
+    assert_eq!(
+        status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    let mut reflection = ServerReflectionClient::new(channel(addr).await);
+    let request = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(server_reflection_request::MessageRequest::ListServices(
+            String::new(),
+        )),
+    };
+    let mut replies = reflection
+        .server_reflection_info(tokio_stream::iter([request]))
+        .await
+        .unwrap()
+        .into_inner();
+    let reply = replies.message().await.unwrap().unwrap();
+    let Some(server_reflection_response::MessageResponse::ListServicesResponse(list)) =
+        reply.message_response
+    else {
+        panic!("expected a service list, got {reply:?}");
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    for want in ["torqued.v1.ControlService", "grpc.health.v1.Health"] {
+        assert!(
+            names.iter().any(|n| n == want),
+            "{want} missing from {names:?}"
+        );
+    }
+}
+
+#[tokio::test]
+async fn shutdown_ends_attached_streams_and_stops_the_server() {
+    let (mut client, stop, server, _) = start_full().await;
+    let id = client
+        .create_session(create_request())
+        .await
+        .unwrap()
+        .into_inner()
+        .session
+        .unwrap()
+        .id;
+    let (_tx, mut inbound) = open(&mut client, &id).await;
+    stop.send(()).unwrap();
+    // The attached stream is told, and the server finishes despite the idle client.
+    let end = tokio::time::timeout(Duration::from_secs(20), inbound.message())
+        .await
+        .expect("stream ended");
+    assert_eq!(end.unwrap_err().code(), Code::Unavailable);
+    tokio::time::timeout(Duration::from_secs(20), server)
+        .await
+        .expect("server stopped")
+        .unwrap()
+        .unwrap();
+}
+
+#[tokio::test]
+async fn a_session_left_without_a_stream_expires_after_the_grace_period() {
+    let (listener, addr) = server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    let options = server::ServeOptions {
+        limits: server::Limits {
+            max_sessions: 4,
+            max_sessions_per_principal: 4,
+            detach_grace: Duration::from_millis(200),
+        },
+        ..Default::default()
+    };
+    tokio::spawn(server::serve_on(listener, options, std::future::pending()));
+    let mut client = ControlServiceClient::connect(format!("http://{addr}"))
+        .await
+        .unwrap();
+    let id = client
+        .create_session(create_request())
+        .await
+        .unwrap()
+        .into_inner()
+        .session
+        .unwrap()
+        .id;
+    // An attached session is kept however long it is attached...
+    let (tx, mut inbound) = open(&mut client, &id).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    tx.send(state_msg(0, 0.0)).await.unwrap();
+    expect_torque(next(&mut inbound).await);
+    // ...and freed once it has had no stream for longer than the grace period.
+    drop(tx);
+    let mut gone = false;
+    for _ in 0..200 {
+        match client
+            .get_session(pb::GetSessionRequest {
+                session_id: id.clone(),
+            })
+            .await
+        {
+            Err(e) if e.code() == Code::NotFound => {
+                gone = true;
+                break;
+            }
+            _ => tokio::time::sleep(Duration::from_millis(50)).await,
+        }
+    }
+    assert!(
+        gone,
+        "the session was still there 10 s after its stream ended"
+    );
+}
