@@ -16,7 +16,7 @@ trap 'kill $(jobs -p) 2>/dev/null || true; rm -rf "$dir"' EXIT
 for _ in $(seq 100); do grep -q "listening on" "$dir/serve.out" && break; sleep 0.1; done
 server="$(sed -n 's/^torqued serve: listening on //p' "$dir/serve.out")"
 # MAX_MISSES: a shared CI machine without real-time scheduling may stall the loop for a few
-# periods; the misses are counted below either way (the stop itself is tested in agent::cycle).
+# periods; the misses are counted below either way (the stop itself is tested in edge::cycle).
 sed -e "s|url = \"http://127.0.0.1:50051\"|url = \"http://$server\"|" \
     -e 's|control_listen = "127.0.0.1:9310"|control_listen = "127.0.0.1:0"|' \
     -e "s|^max_misses = 5 |max_misses = ${MAX_MISSES:-5} |" \

@@ -151,9 +151,10 @@ fn bearer(cfg: &ClientConfig) -> Result<BearerToken, ClientError> {
 }
 
 /// The generated `ExperimentService` client with the token interceptor.
-pub type ExperimentClient = crate::wire::proto::v1::experiment_service_client::ExperimentServiceClient<
-    InterceptedService<Channel, BearerToken>,
->;
+pub type ExperimentClient =
+    crate::wire::proto::v1::experiment_service_client::ExperimentServiceClient<
+        InterceptedService<Channel, BearerToken>,
+    >;
 
 /// Connects an `ExperimentService` client.
 pub async fn experiments(cfg: &ClientConfig) -> Result<ExperimentClient, ClientError> {

@@ -12,6 +12,9 @@
 //!   [`edge`] (the agent next to the arm: transports, cycle, link), [`telemetry`] (counters,
 //!   histograms, Prometheus) and [`client`].
 
+// No unwrap() in library code (CODE_STYLE.md): a value that cannot be absent says why with
+// expect(), everything else is an error the caller handles.
+#![cfg_attr(not(test), deny(clippy::unwrap_used))]
 // Index loops mirror the equations (M_ij, q_i) and read better than zipped iterators here.
 #![allow(clippy::needless_range_loop)]
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Golden values for torqued's dynamics from an independent rigid-body implementation.
 
-Builds the `paper-arm` model (Tables 1-4 of the paper read as shared/paper/NOTES.md items 7-12
+Builds the `paper-arm` model (Tables 1-4 of the paper read as docs/paper-notes.md items 7-12
 say) in Pinocchio from its modified D-H rows, and writes M(q), c+g (nonlinear effects), g(q),
 rnea(q, qd, qdd) and the terminal point for seeded random states to
 crates/torqued-core/tests/data/pinocchio_golden.json. Run: pip install pin numpy && python3 tools/golden_pinocchio.py

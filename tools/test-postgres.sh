@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# A throwaway PostgreSQL server on 127.0.0.1 for the PostgreSQL tests (tests/experiments_postgres.rs).
+# A throwaway PostgreSQL server on 127.0.0.1 for the PostgreSQL tests (tests/experiments/postgres.rs).
 #
 #   eval "$(bash tools/test-postgres.sh start /tmp/torqued-pg)"   # exports TORQUED_TEST_POSTGRES_URL
-#   cargo test --test experiments_postgres -- --ignored
+#   cargo test --test experiments -- --ignored postgres::
 #   bash tools/test-postgres.sh stop /tmp/torqued-pg
 #
 # PostgreSQL refuses to run as root: as root, the server runs as the `postgres` user.

@@ -3,8 +3,8 @@
 
 use anyhow::{bail, Result};
 use torqued::canopen::busload::{frame_bits, Verdict};
-use torqued::epos4::cst::{self, Feedback};
 use torqued::edge::config::EdgeConfig;
+use torqued::epos4::cst::{self, Feedback};
 
 #[derive(clap::Subcommand, Debug)]
 pub enum EdgeCommand {

@@ -9,8 +9,8 @@ use serde_json::json;
 use torqued::client::{self, ClientConfig, ClientTls, ExperimentClient};
 use torqued::control::ControllerKind;
 use torqued::experiment::{self, series, spec_file};
-use torqued::wire::proto::v1 as pb;
 use torqued::reproduce::Run;
+use torqued::wire::proto::v1 as pb;
 
 use super::plots;
 

@@ -11,8 +11,8 @@ use serde::Deserialize;
 use toml::Spanned;
 
 use crate::canopen::busload::{CycleLoad, Verdict};
-use crate::epos4::cst::{self, Feedback};
 use crate::canopen::NodeId;
+use crate::epos4::cst::{self, Feedback};
 use crate::epos4::{DriveSetup, JointUnits};
 use crate::model::MAX_JOINTS;
 use crate::model_file::line_of;

@@ -21,15 +21,15 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use super::{Phase, Refusal, Report, Shared, StateSample, TorqueCommand};
-use crate::edge::bus::{BusError, CanBus};
-use crate::epos4::cst::Feedback;
 use crate::canopen::{heartbeat_frame, sync_frame, CanFrame, Message, NmtState, NodeId};
-use crate::cia402::{Command as Cw, State as DriveState, Statusword};
-use crate::drive::{BringUp, BringUpError, DriveConfig, Phase as BringUpPhase};
+use crate::cia402::{DeviceCommand, PowerState, Statusword};
+use crate::drive::{BringUp, BringUpError, BringUpPhase, DriveConfig};
+use crate::edge::bus::{BusError, CanBus};
 use crate::edge::config::{EdgeConfig, JointConfig};
+use crate::epos4::cst::Feedback;
 use crate::epos4::{cst, DriveSetup};
 use crate::model::MAX_JOINTS;
-use crate::safety::{Command, Envelope, Fault, Input, StopReason, Supervisor};
+use crate::safety::{TorqueSetpoint, Envelope, Fault, Input, StopReason, Supervisor};
 
 /// What the cycle needs from the config.
 #[derive(Debug, Clone, PartialEq)]
@@ -330,7 +330,7 @@ impl<B: CanBus> Cycle<B> {
         if self.phase == Phase::Running {
             for j in 0..self.n {
                 let sw = Statusword(self.drives[j].statusword);
-                if sw.state() != DriveState::OperationEnabled || !sw.follows_command() {
+                if sw.state() != PowerState::OperationEnabled || !sw.follows_command() {
                     return Some(Fault::LeftOperationEnabled { joint: j });
                 }
             }
@@ -389,13 +389,13 @@ impl<B: CanBus> Cycle<B> {
     /// edge of bit 7 when the drive is in Fault: the arm asked for it).
     fn enabling_controlword(d: &Drive) -> u16 {
         match Statusword(d.statusword).state() {
-            DriveState::Fault if d.controlword == Cw::FaultReset.controlword() => {
-                Cw::DisableVoltage.controlword()
+            PowerState::Fault if d.controlword == DeviceCommand::FaultReset.controlword() => {
+                DeviceCommand::DisableVoltage.controlword()
             }
-            DriveState::Fault => Cw::FaultReset.controlword(),
+            PowerState::Fault => DeviceCommand::FaultReset.controlword(),
             s => s
                 .next_towards_enabled()
-                .unwrap_or(Cw::SwitchOnAndEnable)
+                .unwrap_or(DeviceCommand::SwitchOnAndEnable)
                 .controlword(),
         }
     }
@@ -433,7 +433,7 @@ impl<B: CanBus> Cycle<B> {
             Some((v, c)) if v != self.command_seen => {
                 self.command_seen = v;
                 self.commanded = c.tau_nm;
-                Some(Command {
+                Some(TorqueSetpoint {
                     deadline_s: c.deadline_s,
                     tau_nm: c.tau_nm,
                 })
@@ -441,7 +441,7 @@ impl<B: CanBus> Cycle<B> {
             _ => None,
         };
         let mut tau = [0.0; MAX_JOINTS];
-        let mut controlword = [Cw::DisableVoltage.controlword(); MAX_JOINTS];
+        let mut controlword = [DeviceCommand::DisableVoltage.controlword(); MAX_JOINTS];
         match self.phase {
             Phase::Disarmed => {}
             Phase::Enabling => {
@@ -450,7 +450,7 @@ impl<B: CanBus> Cycle<B> {
                     self.stop(StopReason::Fault(f));
                 } else if (0..self.n).all(|j| {
                     let sw = Statusword(self.drives[j].statusword);
-                    sw.state() == DriveState::OperationEnabled && sw.follows_command()
+                    sw.state() == PowerState::OperationEnabled && sw.follows_command()
                 }) {
                     self.sup.arm();
                     self.phase = Phase::Running;
@@ -460,7 +460,7 @@ impl<B: CanBus> Cycle<B> {
                     let joint = (0..self.n)
                         .find(|&j| {
                             Statusword(self.drives[j].statusword).state()
-                                != DriveState::OperationEnabled
+                                != PowerState::OperationEnabled
                         })
                         .unwrap_or(0);
                     self.stop(StopReason::Fault(Fault::EnableTimeout { joint }));
@@ -473,7 +473,7 @@ impl<B: CanBus> Cycle<B> {
                     }
                     // Armed this cycle: hold Operation enabled; torque from the next command.
                     Phase::Running => {
-                        controlword = [Cw::SwitchOnAndEnable.controlword(); MAX_JOINTS]
+                        controlword = [DeviceCommand::SwitchOnAndEnable.controlword(); MAX_JOINTS]
                     }
                     _ => {}
                 }
@@ -494,7 +494,7 @@ impl<B: CanBus> Cycle<B> {
                     Some(why) => self.stop(why),
                     None => {
                         tau = out.tau_nm;
-                        controlword = [Cw::SwitchOnAndEnable.controlword(); MAX_JOINTS];
+                        controlword = [DeviceCommand::SwitchOnAndEnable.controlword(); MAX_JOINTS];
                     }
                 }
             }
@@ -502,7 +502,7 @@ impl<B: CanBus> Cycle<B> {
         }
         if matches!(self.phase, Phase::Stopped(_)) {
             tau = [0.0; MAX_JOINTS];
-            controlword = [Cw::QuickStop.controlword(); MAX_JOINTS];
+            controlword = [DeviceCommand::QuickStop.controlword(); MAX_JOINTS];
         }
 
         // 4. RPDOs, SYNC, heartbeat.
@@ -653,7 +653,7 @@ impl<B: CanBus> Cycle<B> {
         }
         self.stop(StopReason::Operator);
         for j in 0..self.n {
-            let f = cst::rpdo1(self.cfg.joints[j].node, Cw::QuickStop.controlword(), 0);
+            let f = cst::rpdo1(self.cfg.joints[j].node, DeviceCommand::QuickStop.controlword(), 0);
             self.send(&f);
         }
         self.send(&sync_frame());
@@ -780,8 +780,8 @@ pub fn answer(shared: &Shared, seq: u64, deadline_s: f64, tau_nm: [f64; MAX_JOIN
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::edge::config::EdgeConfig;
     use crate::edge::bus::sim::{SimBus, SimClock};
+    use crate::edge::config::EdgeConfig;
 
     fn config() -> CycleConfig {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/edge-sim.toml");
@@ -865,7 +865,7 @@ mod tests {
     fn all_quick_stopped(c: &mut Cycle<SimBus>) -> bool {
         (0..4).all(|j| {
             let d = c.bus_mut().drive_mut(j).unwrap();
-            d.torque_demand_per_mille() == 0 && d.state() != DriveState::OperationEnabled
+            d.torque_demand_per_mille() == 0 && d.state() != PowerState::OperationEnabled
         })
     }
 

@@ -22,8 +22,8 @@ use super::{Shared, StateSample, TorqueCommand};
 use crate::client::{Client, ClientConfig, ClientError, ControlStream};
 use crate::edge::config::EdgeConfig;
 use crate::model::MAX_JOINTS;
-use crate::wire::proto::v1 as pb;
 use crate::trajectory::Case;
+use crate::wire::proto::v1 as pb;
 
 /// How the link opens its session.
 #[derive(Debug, Clone)]

@@ -9,8 +9,8 @@ use crate::dynamics::Workspace;
 use crate::kinematics;
 use crate::linalg::JointArray;
 use crate::model::{ArmModel, MAX_JOINTS};
-use crate::wire::proto::v1 as pb;
 use crate::trajectory::{RefSample, Trajectory};
+use crate::wire::proto::v1 as pb;
 
 /// Why an agent's samples cannot be used.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -23,8 +23,8 @@ pub mod spec_file;
 pub mod store;
 
 use crate::figures::Figures;
-use crate::wire::proto::v1 as pb;
 use crate::wire::convert;
+use crate::wire::proto::v1 as pb;
 
 use store::{RunRow, StoreError};
 

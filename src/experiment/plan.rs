@@ -6,11 +6,11 @@ use crate::closed_loop::ClosedLoopConfig;
 use crate::control::{ControllerConfig, ControllerGains, ControllerKind};
 use crate::linalg::JointArray;
 use crate::model::{ArmModel, ModelScaling, MAX_JOINTS};
-use crate::wire::proto::v1 as pb;
-use crate::wire::arm_name::{check_arm_name, SIM_TARGET};
-use crate::wire::convert::{self, FieldError};
 use crate::sim::{Disturbance, HallConfig, SensorModel};
 use crate::trajectory::Case;
+use crate::wire::arm_name::{check_arm_name, SIM_TARGET};
+use crate::wire::convert::{self, FieldError};
+use crate::wire::proto::v1 as pb;
 
 /// The most controllers one experiment compares.
 pub const MAX_CONTROLLERS: usize = 8;

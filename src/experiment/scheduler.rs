@@ -9,9 +9,9 @@ use std::time::Duration;
 use tokio::sync::{broadcast, Notify};
 
 use super::plan;
-use crate::wire::arm_name::SIM_TARGET;
 use super::runner::{self, Outcome};
 use super::store::{now_ms, State, Store};
+use crate::wire::arm_name::SIM_TARGET;
 
 /// What the service and the workers share.
 pub struct Queue {

@@ -91,7 +91,6 @@ impl Drop for Registered {
     }
 }
 
-
 #[tonic::async_trait]
 impl AgentService for Agents {
     type RegisterStream =

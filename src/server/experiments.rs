@@ -16,7 +16,9 @@ use crate::experiment::store::{ListFilter, Record, State, StoreError};
 use crate::experiment::store::{PgStore, SqliteStore, Store};
 use crate::experiment::{self, plan, series};
 use crate::wire::proto::v1 as pb;
-use crate::wire::proto::v1::experiment_service_server::{ExperimentService, ExperimentServiceServer};
+use crate::wire::proto::v1::experiment_service_server::{
+    ExperimentService, ExperimentServiceServer,
+};
 
 use super::auth::{principal_of, Principal};
 use crate::wire::MAX_MESSAGE_BYTES;

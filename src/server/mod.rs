@@ -28,15 +28,14 @@ use tokio_stream::wrappers::TcpListenerStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
+use crate::session::Session;
+use crate::telemetry::{self as metrics, Metrics};
+use crate::wire::convert;
 use crate::wire::proto::v1 as pb;
 use crate::wire::proto::v1::control_service_server::{ControlService, ControlServiceServer};
-use crate::session::Session;
 use crate::wire::MAX_MESSAGE_BYTES;
-use crate::wire::convert;
 use auth::{principal_of, Authenticator, Tokens};
-use crate::telemetry::{self as metrics, Metrics};
 use registry::{Registry, SessionInfo};
-
 
 /// How many sessions a server hosts and how long an unattached one is kept.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -168,7 +167,9 @@ impl ControlService for Service {
             let cfg = convert::session_config(req)?;
             let model_name = cfg.model.name().to_string();
             let (session, warnings) = Session::new(cfg).map_err(|e| match e {
-                crate::session::SessionError::Rejected(r) => convert::invalid(&r.field, r.reason).into(),
+                crate::session::SessionError::Rejected(r) => {
+                    convert::invalid(&r.field, r.reason).into()
+                }
                 other => Status::invalid_argument(other.to_string()),
             })?;
             let info = self.registry.insert(session, &model_name, &caller)?;

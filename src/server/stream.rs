@@ -13,12 +13,12 @@ use std::time::Instant;
 use tokio_stream::Stream;
 use tonic::{Status, Streaming};
 
-use crate::telemetry::Metrics;
 use super::registry::{Registry, SessionInfo};
 use super::{event, session_message};
+use crate::session::{Command, Session, StateSample};
+use crate::telemetry::Metrics;
 use crate::wire::convert;
 use crate::wire::proto::v1 as pb;
-use crate::session::{Command, Session, StateSample};
 
 /// A session's core while a stream holds it.
 pub(super) struct Attached {

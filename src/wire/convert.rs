@@ -5,9 +5,9 @@ use crate::control::{
     FontsmStaGains,
 };
 use crate::model::ArmModel;
-use crate::wire::proto::v1 as pb;
 use crate::session::{Command, SessionConfig, UpdateMode, VelocitySource};
 use crate::trajectory::{SineJoint, Sinusoid, Trajectory, Waypoint, Waypoints};
+use crate::wire::proto::v1 as pb;
 
 /// A field of a message and what is wrong with it; the server answers it as INVALID_ARGUMENT
 /// with the message `field: reason`.

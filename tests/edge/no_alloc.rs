@@ -203,7 +203,7 @@ fn a_session_step_does_not_allocate_through_a_splice_and_a_gap() {
 
 #[test]
 fn a_safety_supervisor_cycle_does_not_allocate_through_misses_and_a_stop() {
-    use torqued::safety::{Command, Envelope, Input, Supervisor};
+    use torqued::safety::{Envelope, Input, Supervisor, TorqueSetpoint};
     let env = Envelope::uniform(4, 30.0, 3000.0, (-3.0, 3.0), 5.0);
     let mut s = Supervisor::new(env, 5, 0.002).unwrap();
     s.arm();
@@ -211,7 +211,7 @@ fn a_safety_supervisor_cycle_does_not_allocate_through_misses_and_a_stop() {
         for k in 0..2000u32 {
             let now_s = f64::from(k) * 0.002;
             // Every 7th cycle has no fresh command; the run ends in a stop (10 misses).
-            let command = (k % 7 != 0 && k < 1990).then_some(Command {
+            let command = (k % 7 != 0 && k < 1990).then_some(TorqueSetpoint {
                 deadline_s: now_s + 0.002,
                 tau_nm: [f64::from(k % 50); 7],
             });
@@ -227,7 +227,7 @@ fn a_safety_supervisor_cycle_does_not_allocate_through_misses_and_a_stop() {
     });
     assert_eq!(n, 0, "a supervisor cycle allocated {n} times");
     assert!(
-        matches!(s.state(), torqued::safety::State::Stopped(_)),
+        matches!(s.state(), torqued::safety::SupervisorState::Stopped(_)),
         "the run ends stopped"
     );
 }
@@ -235,9 +235,9 @@ fn a_safety_supervisor_cycle_does_not_allocate_through_misses_and_a_stop() {
 #[test]
 fn an_edge_agent_cycle_on_simulated_drives_does_not_allocate() {
     use std::sync::atomic::Ordering;
+    use torqued::edge::bus::sim::{SimBus, SimClock};
     use torqued::edge::cycle::{answer, bring_up, Cycle, CycleConfig};
     use torqued::edge::{Phase, Shared};
-    use torqued::edge::bus::sim::{SimBus, SimClock};
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/edge-sim.toml");
     let c = torqued::edge::config::EdgeConfig::load(std::path::Path::new(path)).unwrap();
     let cfg = CycleConfig::from_edge(&c);

@@ -11,14 +11,14 @@
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use torqued::edge::cycle::{bring_up, Cycle, CycleConfig};
-use torqued::edge::{link, Phase, Shared};
 use torqued::closed_loop::{self, ClosedLoopConfig};
 use torqued::control::{Controller, ControllerConfig, ControllerGains, ControllerKind};
+use torqued::edge::bus::sim::{SimBus, SimClock};
 use torqued::edge::config::EdgeConfig;
+use torqued::edge::cycle::{bring_up, Cycle, CycleConfig};
+use torqued::edge::{link, Phase, Shared};
 use torqued::model::ArmModel;
 use torqued::sim::SensorModel;
-use torqued::edge::bus::sim::{SimBus, SimClock};
 use torqued::trajectory::{Case, RefSample};
 
 const PERIOD_S: f64 = 0.002;

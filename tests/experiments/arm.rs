@@ -14,9 +14,9 @@ use tonic::Code;
 use torqued::client::{self, ClientConfig, ExperimentClient};
 use torqued::edge::config::EdgeConfig;
 use torqued::experiment::plan::paper_comparison;
-use torqued::wire::proto::v1 as pb;
 use torqued::server::experiments::{ExperimentOptions, Storage};
 use torqued::server::{self, ServeOptions};
+use torqued::wire::proto::v1 as pb;
 
 use crate::common;
 use common::experiments::{get, state, submit};

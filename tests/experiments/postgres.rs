@@ -19,9 +19,9 @@ use std::time::Duration;
 use torqued::client::{self, ClientConfig};
 use torqued::experiment::plan::paper_comparison;
 use torqued::experiment::store::{now_ms, PgStore, State, Store, INTERRUPTED};
-use torqued::wire::proto::v1 as pb;
 use torqued::server::experiments::{ExperimentOptions, Storage};
 use torqued::server::{self, ServeOptions};
+use torqued::wire::proto::v1 as pb;
 
 const NEEDS: &str = "needs PostgreSQL: eval \"$(bash tools/test-postgres.sh start DIR)\" sets TORQUED_TEST_POSTGRES_URL";
 

@@ -8,12 +8,12 @@ use std::time::Duration;
 use tonic::Code;
 use torqued::client::{self, ClientConfig, ExperimentClient};
 use torqued::experiment::plan::paper_comparison;
-use torqued::wire::proto::v1 as pb;
 use torqued::reproduce::{self, ReproduceConfig};
 use torqued::server::experiments::{ExperimentOptions, Storage};
 use torqued::server::{self, auth::Tokens, ServeOptions};
 use torqued::sim::SensorModel;
 use torqued::trajectory::Case;
+use torqued::wire::proto::v1 as pb;
 
 use crate::common;
 use common::experiments::{get, state, submit};

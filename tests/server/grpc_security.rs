@@ -204,7 +204,8 @@ async fn tls_serves_clients_that_trust_its_ca_and_refuses_plaintext() {
     if let Ok(mut c) = plain {
         let r = tokio::time::timeout(
             Duration::from_secs(20),
-            c.raw().echo(torqued::wire::proto::v1::EchoRequest::default()),
+            c.raw()
+                .echo(torqued::wire::proto::v1::EchoRequest::default()),
         )
         .await;
         assert!(!matches!(r, Ok(Ok(_))), "plaintext call answered over TLS");

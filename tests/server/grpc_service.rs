@@ -9,11 +9,11 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::Code;
 use torqued::control::{ControllerConfig, ControllerGains, ControllerKind};
 use torqued::model::ArmModel;
-use torqued::wire::proto::v1 as pb;
-use torqued::wire::proto::v1::control_service_client::ControlServiceClient;
 use torqued::server;
 use torqued::session::{Command, Session, SessionConfig, StateSample, VelocitySource};
 use torqued::trajectory::Case;
+use torqued::wire::proto::v1 as pb;
+use torqued::wire::proto::v1::control_service_client::ControlServiceClient;
 
 type Client = ControlServiceClient<tonic::transport::Channel>;
 

@@ -9,10 +9,10 @@ use std::sync::OnceLock;
 
 use proptest::prelude::*;
 use torqued::client::{preset_request, Client, ClientConfig, ControlStream};
-use torqued::wire::proto::v1 as pb;
 use torqued::server;
-use torqued::wire::convert;
 use torqued::session::{Command, RejectionKind, Session, StateSample};
+use torqued::wire::convert;
+use torqued::wire::proto::v1 as pb;
 
 const PERIOD_S: f64 = 1e-3;
 

@@ -7,11 +7,11 @@
 //! active-low ("quick stop not active").
 //!
 //! ```
-//! use torqued_canopen::cia402::{Command, State, Statusword};
+//! use torqued_canopen::cia402::{DeviceCommand, PowerState, Statusword};
 //! let sw = Statusword(0x0637); // operation enabled, voltage on, quick stop off, remote, target reached
-//! assert_eq!(sw.state(), State::OperationEnabled);
-//! assert_eq!(State::SwitchOnDisabled.next_towards_enabled(), Some(Command::Shutdown));
-//! assert_eq!(Command::SwitchOnAndEnable.controlword(), 0x000F);
+//! assert_eq!(sw.state(), PowerState::OperationEnabled);
+//! assert_eq!(PowerState::SwitchOnDisabled.next_towards_enabled(), Some(DeviceCommand::Shutdown));
+//! assert_eq!(DeviceCommand::SwitchOnAndEnable.controlword(), 0x000F);
 //! ```
 
 /// A raw statusword (object 0x6041).
@@ -20,7 +20,7 @@ pub struct Statusword(pub u16);
 
 /// The power states of the CiA 402 state machine.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum State {
+pub enum PowerState {
     NotReadyToSwitchOn,
     SwitchOnDisabled,
     ReadyToSwitchOn,
@@ -51,18 +51,18 @@ impl Statusword {
     pub const DRIVE_FOLLOWS: u16 = 1 << 12;
 
     /// The state the low seven bits encode (CiA 402 table; bits 4, 7 and above are ignored).
-    pub fn state(self) -> State {
+    pub fn state(self) -> PowerState {
         let w = self.0;
         match (w & 0x4F, w & 0x6F) {
-            (0x00, _) => State::NotReadyToSwitchOn,
-            (0x40, _) => State::SwitchOnDisabled,
-            (_, 0x21) => State::ReadyToSwitchOn,
-            (_, 0x23) => State::SwitchedOn,
-            (_, 0x27) => State::OperationEnabled,
-            (_, 0x07) => State::QuickStopActive,
-            (0x0F, _) => State::FaultReactionActive,
-            (0x08, _) => State::Fault,
-            _ => State::Unknown(w),
+            (0x00, _) => PowerState::NotReadyToSwitchOn,
+            (0x40, _) => PowerState::SwitchOnDisabled,
+            (_, 0x21) => PowerState::ReadyToSwitchOn,
+            (_, 0x23) => PowerState::SwitchedOn,
+            (_, 0x27) => PowerState::OperationEnabled,
+            (_, 0x07) => PowerState::QuickStopActive,
+            (0x0F, _) => PowerState::FaultReactionActive,
+            (0x08, _) => PowerState::Fault,
+            _ => PowerState::Unknown(w),
         }
     }
 
@@ -72,13 +72,13 @@ impl Statusword {
 
     /// In a cyclic synchronous mode: operation enabled and following the command value.
     pub fn follows_command(self) -> bool {
-        self.state() == State::OperationEnabled && self.has(Self::DRIVE_FOLLOWS)
+        self.state() == PowerState::OperationEnabled && self.has(Self::DRIVE_FOLLOWS)
     }
 }
 
 /// Controlword (object 0x6040) commands.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Command {
+pub enum DeviceCommand {
     /// → Ready to switch on (0x06).
     Shutdown,
     /// → Switched on (0x07).
@@ -92,37 +92,37 @@ pub enum Command {
     /// Operation enabled → Switched on (0x07).
     DisableOperation,
     /// Fault → Switch on disabled, on the **rising edge** of bit 7 (0x80): send
-    /// [`Command::DisableVoltage`] first, then this.
+    /// [`DeviceCommand::DisableVoltage`] first, then this.
     FaultReset,
 }
 
-impl Command {
+impl DeviceCommand {
     pub fn controlword(self) -> u16 {
         match self {
-            Command::Shutdown => 0x0006,
-            Command::SwitchOn | Command::DisableOperation => 0x0007,
-            Command::SwitchOnAndEnable => 0x000F,
-            Command::DisableVoltage => 0x0000,
-            Command::QuickStop => 0x0002,
-            Command::FaultReset => 0x0080,
+            DeviceCommand::Shutdown => 0x0006,
+            DeviceCommand::SwitchOn | DeviceCommand::DisableOperation => 0x0007,
+            DeviceCommand::SwitchOnAndEnable => 0x000F,
+            DeviceCommand::DisableVoltage => 0x0000,
+            DeviceCommand::QuickStop => 0x0002,
+            DeviceCommand::FaultReset => 0x0080,
         }
     }
 }
 
-impl State {
+impl PowerState {
     /// The command that moves this state one step towards Operation enabled; `None` when already
     /// there, or when only an explicit decision may continue (a fault needs a reset, which the
     /// agent never sends by itself; a quick stop ends in Switch on disabled by itself).
-    pub fn next_towards_enabled(self) -> Option<Command> {
+    pub fn next_towards_enabled(self) -> Option<DeviceCommand> {
         match self {
-            State::SwitchOnDisabled => Some(Command::Shutdown),
-            State::ReadyToSwitchOn | State::SwitchedOn => Some(Command::SwitchOnAndEnable),
-            State::OperationEnabled
-            | State::NotReadyToSwitchOn
-            | State::QuickStopActive
-            | State::FaultReactionActive
-            | State::Fault
-            | State::Unknown(_) => None,
+            PowerState::SwitchOnDisabled => Some(DeviceCommand::Shutdown),
+            PowerState::ReadyToSwitchOn | PowerState::SwitchedOn => Some(DeviceCommand::SwitchOnAndEnable),
+            PowerState::OperationEnabled
+            | PowerState::NotReadyToSwitchOn
+            | PowerState::QuickStopActive
+            | PowerState::FaultReactionActive
+            | PowerState::Fault
+            | PowerState::Unknown(_) => None,
         }
     }
 
@@ -130,7 +130,7 @@ impl State {
     pub fn may_produce_torque(self) -> bool {
         matches!(
             self,
-            State::OperationEnabled | State::QuickStopActive | State::FaultReactionActive
+            PowerState::OperationEnabled | PowerState::QuickStopActive | PowerState::FaultReactionActive
         )
     }
 }
@@ -187,38 +187,38 @@ mod tests {
     #[test]
     fn not_ready_to_switch_on() {
         for sw in both(0x0000) {
-            assert_eq!(sw.state(), State::NotReadyToSwitchOn, "{sw:?}");
+            assert_eq!(sw.state(), PowerState::NotReadyToSwitchOn, "{sw:?}");
         }
         // Bit 5 is "don't care" here.
-        assert_eq!(Statusword(0x0020).state(), State::NotReadyToSwitchOn);
+        assert_eq!(Statusword(0x0020).state(), PowerState::NotReadyToSwitchOn);
     }
 
     #[test]
     fn switch_on_disabled() {
         for sw in both(0x0040) {
-            assert_eq!(sw.state(), State::SwitchOnDisabled, "{sw:?}");
+            assert_eq!(sw.state(), PowerState::SwitchOnDisabled, "{sw:?}");
         }
-        assert_eq!(Statusword(0x0060).state(), State::SwitchOnDisabled);
+        assert_eq!(Statusword(0x0060).state(), PowerState::SwitchOnDisabled);
     }
 
     #[test]
     fn ready_to_switch_on() {
         for sw in both(0x0021) {
-            assert_eq!(sw.state(), State::ReadyToSwitchOn, "{sw:?}");
+            assert_eq!(sw.state(), PowerState::ReadyToSwitchOn, "{sw:?}");
         }
     }
 
     #[test]
     fn switched_on() {
         for sw in both(0x0023) {
-            assert_eq!(sw.state(), State::SwitchedOn, "{sw:?}");
+            assert_eq!(sw.state(), PowerState::SwitchedOn, "{sw:?}");
         }
     }
 
     #[test]
     fn operation_enabled_has_the_quick_stop_bit_set() {
         for sw in both(0x0027) {
-            assert_eq!(sw.state(), State::OperationEnabled, "{sw:?}");
+            assert_eq!(sw.state(), PowerState::OperationEnabled, "{sw:?}");
         }
         assert!(Statusword(0x0027).has(Statusword::QUICK_STOP));
         assert!(Statusword(0x1037).follows_command());
@@ -228,30 +228,30 @@ mod tests {
     #[test]
     fn quick_stop_active_has_it_clear() {
         for sw in both(0x0007) {
-            assert_eq!(sw.state(), State::QuickStopActive, "{sw:?}");
+            assert_eq!(sw.state(), PowerState::QuickStopActive, "{sw:?}");
         }
     }
 
     #[test]
     fn fault_reaction_active() {
         for sw in both(0x000F) {
-            assert_eq!(sw.state(), State::FaultReactionActive, "{sw:?}");
+            assert_eq!(sw.state(), PowerState::FaultReactionActive, "{sw:?}");
         }
-        assert_eq!(Statusword(0x002F).state(), State::FaultReactionActive);
+        assert_eq!(Statusword(0x002F).state(), PowerState::FaultReactionActive);
     }
 
     #[test]
     fn fault() {
         for sw in both(0x0008) {
-            assert_eq!(sw.state(), State::Fault, "{sw:?}");
+            assert_eq!(sw.state(), PowerState::Fault, "{sw:?}");
         }
-        assert_eq!(Statusword(0x0028).state(), State::Fault);
+        assert_eq!(Statusword(0x0028).state(), PowerState::Fault);
     }
 
     #[test]
     fn patterns_outside_the_table_are_unknown() {
         for w in [0x0001u16, 0x0003, 0x0041, 0x004F, 0x0025] {
-            assert_eq!(Statusword(w).state(), State::Unknown(w), "{w:#06x}");
+            assert_eq!(Statusword(w).state(), PowerState::Unknown(w), "{w:#06x}");
         }
     }
 
@@ -262,7 +262,7 @@ mod tests {
             let s = Statusword(w).state();
             let s2 = Statusword(w | 0xFF90).state();
             let same = match (s, s2) {
-                (State::Unknown(_), State::Unknown(_)) => true,
+                (PowerState::Unknown(_), PowerState::Unknown(_)) => true,
                 (a, b) => a == b,
             };
             assert!(same, "{w:#06x}: {s:?} vs {s2:?}");
@@ -272,24 +272,24 @@ mod tests {
     #[test]
     fn the_enabling_sequence_reaches_operation_enabled_and_stops_at_faults() {
         assert_eq!(
-            State::SwitchOnDisabled.next_towards_enabled(),
-            Some(Command::Shutdown)
+            PowerState::SwitchOnDisabled.next_towards_enabled(),
+            Some(DeviceCommand::Shutdown)
         );
-        assert_eq!(Command::Shutdown.controlword(), 0x06);
+        assert_eq!(DeviceCommand::Shutdown.controlword(), 0x06);
         assert_eq!(
-            State::ReadyToSwitchOn.next_towards_enabled(),
-            Some(Command::SwitchOnAndEnable)
+            PowerState::ReadyToSwitchOn.next_towards_enabled(),
+            Some(DeviceCommand::SwitchOnAndEnable)
         );
-        assert_eq!(Command::SwitchOnAndEnable.controlword(), 0x0F);
-        assert_eq!(State::OperationEnabled.next_towards_enabled(), None);
+        assert_eq!(DeviceCommand::SwitchOnAndEnable.controlword(), 0x0F);
+        assert_eq!(PowerState::OperationEnabled.next_towards_enabled(), None);
         assert_eq!(
-            State::Fault.next_towards_enabled(),
+            PowerState::Fault.next_towards_enabled(),
             None,
             "never reset by itself"
         );
-        assert_eq!(Command::QuickStop.controlword(), 0x02);
-        assert_eq!(Command::DisableVoltage.controlword(), 0x00);
-        assert_eq!(Command::FaultReset.controlword(), 0x80);
+        assert_eq!(DeviceCommand::QuickStop.controlword(), 0x02);
+        assert_eq!(DeviceCommand::DisableVoltage.controlword(), 0x00);
+        assert_eq!(DeviceCommand::FaultReset.controlword(), 0x80);
     }
 
     #[test]

@@ -4,7 +4,7 @@
 //! capability checks (vendor 0x1018.1, CST in 0x6502, rated torque 0x6076 against the config) →
 //! the setup writes ([`crate::epos4::DriveSetup`]) and the CST PDO layout
 //! ([`crate::epos4::cst::layout`]), **each written and read back** → the mode display 0x6061 = CST
-//! → NMT start → a heartbeat that says operational. Then the drive is [`Phase::Ready`]:
+//! → NMT start → a heartbeat that says operational. Then the drive is [`BringUpPhase::Ready`]:
 //! operational, configured, its power stage still off.
 //!
 //! Why wait for that heartbeat: a heartbeat the drive queued just before it saw the start still
@@ -13,7 +13,7 @@
 //! order, so once one says operational every later one is news. Enabling torque (the controlword sequence over RPDO1) belongs to the cyclic loop
 //! and its safety supervisor, not to this module.
 //!
-//! Any failure ends in [`Phase::Failed`] with an error naming the node and the step; an EMCY
+//! Any failure ends in [`BringUpPhase::Failed`] with an error naming the node and the step; an EMCY
 //! during bring-up fails it too. Nothing is retried here: the agent decides.
 //!
 //! The caller must deliver frames from the moment it calls [`BringUp::start`] (subscribe before
@@ -21,9 +21,9 @@
 
 use std::time::Duration;
 
-use crate::epos4::cst::Feedback;
 use crate::canopen::sdo::{abort_frame, Progress, SdoClient, SdoError, SdoWrite};
 use crate::canopen::{cob, CanFrame, Message, Nmt, NmtState, NodeId};
+use crate::epos4::cst::Feedback;
 use crate::epos4::{self, check, object, DriveSetup};
 
 /// One drive's bring-up parameters.
@@ -70,7 +70,7 @@ pub enum BringUpError {
 
 /// Where a bring-up is.
 #[derive(Debug, Clone, PartialEq)]
-pub enum Phase {
+pub enum BringUpPhase {
     /// Reset sent, waiting for the boot-up heartbeat.
     WaitingForBootUp,
     /// Working through the SDO plan: step `k` of `of`.
@@ -121,7 +121,7 @@ impl Op {
 #[derive(Debug, Clone)]
 pub struct BringUp {
     cfg: DriveConfig,
-    phase: Phase,
+    phase: BringUpPhase,
     sdo: SdoClient,
     plan: Vec<Op>,
     next: usize,
@@ -155,7 +155,7 @@ impl BringUp {
     /// Starts: returns the machine and the NMT reset to send.
     pub fn start(cfg: DriveConfig, now: Duration) -> (Self, CanFrame) {
         let b = Self {
-            phase: Phase::WaitingForBootUp,
+            phase: BringUpPhase::WaitingForBootUp,
             sdo: SdoClient::new(cfg.node, cfg.sdo_timeout),
             plan: plan(&cfg),
             next: 0,
@@ -167,7 +167,7 @@ impl BringUp {
         (b, Nmt::ResetCommunication.frame(Some(cfg.node)))
     }
 
-    pub fn phase(&self) -> &Phase {
+    pub fn phase(&self) -> &BringUpPhase {
         &self.phase
     }
 
@@ -182,18 +182,18 @@ impl BringUp {
     }
 
     fn fail(&mut self, e: BringUpError) {
-        self.phase = Phase::Failed(e);
+        self.phase = BringUpPhase::Failed(e);
     }
 
     /// Issues the next step's request, or finishes.
     fn advance(&mut self, now: Duration, out: &mut Vec<CanFrame>) {
         let Some(op) = self.plan.get(self.next) else {
             out.push(Nmt::Start.frame(Some(self.cfg.node)));
-            self.phase = Phase::Starting;
+            self.phase = BringUpPhase::Starting;
             self.started_at = now;
             return;
         };
-        self.phase = Phase::Configuring {
+        self.phase = BringUpPhase::Configuring {
             step: self.next + 1,
             of: self.plan.len(),
         };
@@ -233,7 +233,7 @@ impl BringUp {
     pub fn on_frame(&mut self, f: &CanFrame, now: Duration, out: &mut Vec<CanFrame>) {
         let node = self.cfg.node;
         match (&self.phase, Message::parse(f)) {
-            (Phase::Ready | Phase::Failed(_), _) => {}
+            (BringUpPhase::Ready | BringUpPhase::Failed(_), _) => {}
             (_, Message::Emcy { node: n, emcy }) if n == node && emcy.code != 0 => {
                 self.fail(BringUpError::Emcy {
                     node,
@@ -242,20 +242,20 @@ impl BringUp {
                 });
             }
             (
-                Phase::WaitingForBootUp,
+                BringUpPhase::WaitingForBootUp,
                 Message::Heartbeat {
                     node: n,
                     state: NmtState::BootUp,
                 },
             ) if n == node => self.advance(now, out),
-            (Phase::Starting, Message::Heartbeat { node: n, state }) if n == node => {
+            (BringUpPhase::Starting, Message::Heartbeat { node: n, state }) if n == node => {
                 if state == NmtState::Operational {
-                    self.phase = Phase::Ready;
+                    self.phase = BringUpPhase::Ready;
                 } else {
                     self.last_state = Some(state);
                 }
             }
-            (Phase::Configuring { .. }, Message::SdoResponse { node: n, frame }) if n == node => {
+            (BringUpPhase::Configuring { .. }, Message::SdoResponse { node: n, frame }) if n == node => {
                 let op = self.plan[self.next].clone();
                 match self.sdo.on_response(&frame, now) {
                     Ok(Some(Progress::Send(next))) => out.push(next),
@@ -287,7 +287,7 @@ impl BringUp {
     /// Advances the clock: boot-up and SDO timeouts. Appends any frames to send to `out`.
     pub fn poll(&mut self, now: Duration, out: &mut Vec<CanFrame>) {
         match &self.phase {
-            Phase::WaitingForBootUp => {
+            BringUpPhase::WaitingForBootUp => {
                 if now.saturating_sub(self.reset_at) > self.cfg.boot_timeout {
                     self.fail(BringUpError::NoBootUp {
                         node: self.cfg.node,
@@ -295,7 +295,7 @@ impl BringUp {
                     });
                 }
             }
-            Phase::Configuring { .. } => {
+            BringUpPhase::Configuring { .. } => {
                 if let Err(source) = self.sdo.poll(now) {
                     let op = &self.plan[self.next];
                     let (index, sub) = match op {
@@ -312,7 +312,7 @@ impl BringUp {
                     self.fail(BringUpError::Sdo { step, source });
                 }
             }
-            Phase::Starting => {
+            BringUpPhase::Starting => {
                 let timeout = self.start_timeout();
                 if now.saturating_sub(self.started_at) > timeout {
                     let last = match self.last_state {
@@ -326,7 +326,7 @@ impl BringUp {
                     });
                 }
             }
-            Phase::Ready | Phase::Failed(_) => {}
+            BringUpPhase::Ready | BringUpPhase::Failed(_) => {}
         }
     }
 }
@@ -458,7 +458,7 @@ mod tests {
 
     /// Runs the bring-up against the fake until it settles; returns the phase, the fake and
     /// every frame the master sent.
-    fn run(mut fake: FakeDrive) -> (Phase, FakeDrive, Vec<CanFrame>) {
+    fn run(mut fake: FakeDrive) -> (BringUpPhase, FakeDrive, Vec<CanFrame>) {
         let mut t = Duration::ZERO;
         let (mut b, reset) = BringUp::start(cfg(), t);
         let mut sent = vec![reset];
@@ -474,7 +474,7 @@ mod tests {
             b.poll(t, &mut out);
             sent.extend_from_slice(&out);
             pending = out;
-            if matches!(b.phase(), Phase::Ready | Phase::Failed(_)) && pending.is_empty() {
+            if matches!(b.phase(), BringUpPhase::Ready | BringUpPhase::Failed(_)) && pending.is_empty() {
                 break;
             }
         }
@@ -484,7 +484,7 @@ mod tests {
     #[test]
     fn a_healthy_drive_is_configured_read_back_and_started() {
         let (phase, fake, sent) = run(FakeDrive::new(NodeId::new(3).unwrap()));
-        assert_eq!(phase, Phase::Ready);
+        assert_eq!(phase, BringUpPhase::Ready);
         // The fake holds what the setup and layout wrote last to each object.
         let mut last = HashMap::new();
         let writes = cfg().setup.writes().into_iter();
@@ -515,7 +515,7 @@ mod tests {
         let mut fake = FakeDrive::new(NodeId::new(3).unwrap());
         fake.starts = false;
         let (phase, _, sent) = run(fake);
-        let Phase::Failed(e @ BringUpError::NotStarted { .. }) = phase else {
+        let BringUpPhase::Failed(e @ BringUpError::NotStarted { .. }) = phase else {
             panic!("{phase:?}")
         };
         assert_eq!(
@@ -535,7 +535,7 @@ mod tests {
         fake.boots = false;
         let (phase, _, sent) = run(fake);
         assert!(
-            matches!(phase, Phase::Failed(BringUpError::NoBootUp { .. })),
+            matches!(phase, BringUpPhase::Failed(BringUpError::NoBootUp { .. })),
             "{phase:?}"
         );
         assert_eq!(sent.len(), 1, "only the reset");
@@ -547,7 +547,7 @@ mod tests {
         fake.od
             .insert((0x1018, 1), 0x1234u32.to_le_bytes().to_vec());
         let (phase, _, sent) = run(fake);
-        let Phase::Failed(BringUpError::Check(msg)) = phase else {
+        let BringUpPhase::Failed(BringUpError::Check(msg)) = phase else {
             panic!("{phase:?}")
         };
         assert!(msg.starts_with("node 3: 0x1018.1"), "{msg}");
@@ -559,7 +559,7 @@ mod tests {
         let mut fake = FakeDrive::new(NodeId::new(3).unwrap());
         fake.ignore_writes.push((0x60C2, 1));
         let (phase, _, _) = run(fake);
-        let Phase::Failed(BringUpError::Check(msg)) = phase else {
+        let BringUpPhase::Failed(BringUpError::Check(msg)) = phase else {
             panic!("{phase:?}")
         };
         assert!(msg.contains("0x60c2.1 reads back"), "{msg}");
@@ -570,7 +570,7 @@ mod tests {
         let mut fake = FakeDrive::new(NodeId::new(3).unwrap());
         fake.abort_writes.insert((0x1016, 1), 0x0609_0030);
         let (phase, _, _) = run(fake);
-        let Phase::Failed(e) = phase else {
+        let BringUpPhase::Failed(e) = phase else {
             panic!("{phase:?}")
         };
         let msg = e.to_string();
@@ -586,7 +586,7 @@ mod tests {
         assert!(
             matches!(
                 phase,
-                Phase::Failed(BringUpError::Sdo {
+                BringUpPhase::Failed(BringUpError::Sdo {
                     source: SdoError::Timeout { .. },
                     ..
                 })
@@ -608,7 +608,7 @@ mod tests {
             vendor: [0; 5],
         };
         b.on_frame(&emcy.frame(cfg().node), Duration::ZERO, &mut out);
-        let Phase::Failed(e) = b.phase() else {
+        let BringUpPhase::Failed(e) = b.phase() else {
             panic!()
         };
         assert_eq!(
@@ -622,6 +622,6 @@ mod tests {
             Duration::ZERO,
             &mut out,
         );
-        assert_eq!(b.phase(), &Phase::WaitingForBootUp);
+        assert_eq!(b.phase(), &BringUpPhase::WaitingForBootUp);
     }
 }

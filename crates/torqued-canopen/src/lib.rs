@@ -8,6 +8,10 @@
 //! (slcan over TCP or serial, SocketCAN, the in-process simulated bus) live with the edge agent
 //! in `torqued::edge::bus`. [`canopen`] knows no particular drive; [`epos4`] builds on it.
 
+// No unwrap() in library code (CODE_STYLE.md): a value that cannot be absent says why with
+// expect(), everything else is an error the caller handles.
+#![cfg_attr(not(test), deny(clippy::unwrap_used))]
+
 pub mod canopen;
 pub mod cia402;
 pub mod drive;

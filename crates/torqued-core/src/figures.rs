@@ -1,7 +1,7 @@
 //! The paper's performance figures (Tables 7–9 and 12–14) from a recorded run.
 //!
 //! * **Convergence time** per joint: the first time after which |e| stays within the threshold
-//!   until the end (0.5° for joints 1–2 and 1° for joints 3–4 by default, NOTES item 13); `None`
+//!   until the end (0.5° for joints 1–2 and 1° for joints 3–4 by default, paper-notes item 13); `None`
 //!   if the last sample is still outside.
 //! * **Chattering index** |τ|max of eq. (31): max over t of |τ(t) − τ(t − t_p)|, t_p = 20 ms, over
 //!   the whole run and over t ≥ 1 s.
@@ -24,7 +24,7 @@ pub struct FiguresConfig {
 }
 
 impl FiguresConfig {
-    /// NOTES item 13: 0.5° for the first two (shoulder) joints, 1° for the rest; t_p = 20 ms.
+    /// paper-notes item 13: 0.5° for the first two (shoulder) joints, 1° for the rest; t_p = 20 ms.
     pub fn paper(dof: usize) -> Self {
         Self {
             convergence_threshold_rad: (0..dof)

@@ -3,7 +3,7 @@
 //!
 //! With step h and time origin at the first sample (the controller's start), the GL integral of
 //! order μ ∈ (0, 1) is `I_n = h^μ Σ_{j=0}^{n} w_j f_{n−j}` with `w_0 = 1`,
-//! `w_j = w_{j−1}(1 − (1 − μ)/j)`. NOTES item 6: one integral of order 1 − λ gives both operators
+//! `w_j = w_{j−1}(1 − (1 − μ)/j)`. paper-notes item 6: one integral of order 1 − λ gives both operators
 //! of the sliding manifold, `D^(λ−1) f = I_n` and `D^λ f = (I_n − I_{n−1}) / h` (exact for GL,
 //! because (1 − z)^λ = (1 − z)^(λ−1)(1 − z)).
 //!
@@ -230,7 +230,7 @@ impl FractionalIntegral {
     }
 }
 
-/// Both operators of the sliding manifold from one integral (NOTES item 6).
+/// Both operators of the sliding manifold from one integral (paper-notes item 6).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FractionalOutput {
     /// D^λ f at the newest sample.

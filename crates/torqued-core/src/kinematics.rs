@@ -87,7 +87,7 @@ mod tests {
 
     #[test]
     fn joint_four_moves_the_terminal_point() {
-        // NOTES item 8: with the literal α4 = 0 the tip would sit on joint 4's axis.
+        // paper-notes item 8: with the literal α4 = 0 the tip would sit on joint 4's axis.
         let arm = ArmModel::paper_arm();
         let mut ws = Workspace::new(&arm);
         let a = terminal_point(&arm, &mut ws, &[0.0, 0.0, 0.0, 0.0]);

@@ -21,6 +21,9 @@
 //! - [`session`]: one controller session without its transport; [`safety`]: the edge agent's
 //!   per-cycle envelope.
 
+// No unwrap() in library code (CODE_STYLE.md): a value that cannot be absent says why with
+// expect(), everything else is an error the caller handles.
+#![cfg_attr(not(test), deny(clippy::unwrap_used))]
 // Index loops mirror the equations (M_ij, q_i) and read better than zipped iterators here.
 #![allow(clippy::needless_range_loop)]
 

@@ -3,9 +3,9 @@
 //!
 //! Geometry is **modified (Craig) Denavit–Hartenberg**: frame *i* is reached from frame *i−1* by
 //! `RotX(α_{i−1}) · TransX(a_{i−1}) · RotZ(θ_i) · TransZ(d_i)` with `θ_i = q_i + θ-offset_i`, and
-//! joint *i* turns about `z_i` (NOTES item 7). The terminal (tool) frame is one more D-H row with
+//! joint *i* turns about `z_i` (paper-notes item 7). The terminal (tool) frame is one more D-H row with
 //! `q = 0`. Each link carries its mass, its centre of mass in its own D-H frame and its inertia
-//! tensor about the centre of mass, axes parallel to that frame (NOTES item 10).
+//! tensor about the centre of mass, axes parallel to that frame (paper-notes item 10).
 //!
 //! A model is built once (from a preset or a TOML file, see [`crate::model_file`]) and validated by
 //! [`ArmModel::new`]: an `ArmModel` that exists is a physically meaningful one.
@@ -228,11 +228,11 @@ impl ArmModel {
         })
     }
 
-    /// The model of the paper's arm: Tables 1–4 read as NOTES items 7–12 say.
+    /// The model of the paper's arm: Tables 1–4 read as paper-notes items 7–12 say.
     pub fn paper_arm() -> Self {
         let deg = f64::to_radians;
         // Literals in SI units so that `examples/paper-arm.toml` parses to the same bits.
-        // Table 4 is printed with Ixx, Iyy, Izz, Ixy, Iyz, Ixz; NOTES item 10: used as printed.
+        // Table 4 is printed with Ixx, Iyy, Izz, Ixy, Iyz, Ixz; paper-notes item 10: used as printed.
         let tensor = |xx: f64, yy: f64, zz: f64, xy: f64, yz: f64, xz: f64| {
             Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz)
         };
@@ -256,7 +256,7 @@ impl ArmModel {
                 com_m: Vector3::from(com_m),
                 inertia_kg_m2,
             },
-            // NOTES item 12: fc in N·m, fv in N·m·s/rad.
+            // paper-notes item 12: fc in N·m, fv in N·m·s/rad.
             friction: Friction {
                 coulomb_nm,
                 viscous_nm_s_per_rad,
@@ -288,7 +288,7 @@ impl ArmModel {
                 -90.0,
                 7.01649,
                 [-0.04e-3, 125.16e-3, 7.71e-3],
-                // NOTES item 9: Ixx read as 262,456,649.98e-9.
+                // paper-notes item 9: Ixx read as 262,456,649.98e-9.
                 tensor(
                     0.26245664998,
                     20.86362356e-3,
@@ -334,14 +334,14 @@ impl ArmModel {
                 (1.25, 1.0),
             ),
         ];
-        // NOTES item 8: the terminal row has α4 = 90°, not the printed 0°.
+        // paper-notes item 8: the terminal row has α4 = 90°, not the printed 0°.
         let tool = DhRow {
             alpha_rad: deg(90.0),
             a_m: 0.0,
             d_m: -0.441,
             theta_offset_rad: 0.0,
         };
-        // NOTES item 11: gravity along −z of the base frame.
+        // paper-notes item 11: gravity along −z of the base frame.
         Self::new("paper-arm", joints, Vector3::new(0.0, 0.0, -9.81), tool)
             .expect("the built-in paper-arm preset is valid (checked by tests)")
     }
@@ -460,7 +460,7 @@ mod tests {
         })
         .unwrap_err();
         assert!(e.reason.contains("positive definite"), "{e}");
-        // Rod two with the other reading of Table 4 (NOTES item 9) breaks the triangle inequality.
+        // Rod two with the other reading of Table 4 (paper-notes item 9) breaks the triangle inequality.
         let e = with_joint0(|j| {
             j.link.inertia_kg_m2 = Matrix3::from_diagonal(&Vector3::new(0.0262, 0.0209, 0.2498))
         })

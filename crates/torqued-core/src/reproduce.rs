@@ -1,7 +1,7 @@
 //! The paper's comparison: the three controllers on `paper-arm` in the simulator, their metrics,
 //! the paper's published figures beside them, and which of the paper's claims held.
 //!
-//! The claims (NOTES item 15) are relative: DFONTSM-STA converges fastest on every joint (it must
+//! The claims (paper-notes item 15) are relative: DFONTSM-STA converges fastest on every joint (it must
 //! settle on each joint, and no other controller sooner); it has the lowest terminal RMSE
 //! (distance); both super-twisting variants chatter less than FONTSM on every joint (whole run,
 //! as in the paper's tables; the detail also compares after the first second). Whatever the results, they are reported as computed: nothing is tuned

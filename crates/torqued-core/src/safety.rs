@@ -14,12 +14,12 @@
 //!   re-arms by itself: only [`Supervisor::arm`], an explicit operator action, does.
 //!
 //! ```
-//! use torqued_core::safety::{Envelope, Input, Supervisor, Command, State};
+//! use torqued_core::safety::{Envelope, Input, Supervisor, TorqueSetpoint, SupervisorState};
 //! let env = Envelope::uniform(4, 30.0, 3000.0, (-3.0, 3.0), 5.0);
 //! let mut s = Supervisor::new(env, 5, 0.002).unwrap();
-//! assert_eq!(s.state(), State::Disarmed);
+//! assert_eq!(s.state(), SupervisorState::Disarmed);
 //! s.arm();
-//! let cmd = Command { deadline_s: 0.004, tau_nm: [1.0; 7] };
+//! let cmd = TorqueSetpoint { deadline_s: 0.004, tau_nm: [1.0; 7] };
 //! let out = s.step(&Input { now_s: 0.002, q_rad: [0.0; 7], qd_rad_s: [0.0; 7], command: Some(cmd), fault: None });
 //! assert_eq!(out.tau_nm[0], 1.0);
 //! ```
@@ -198,7 +198,7 @@ impl std::fmt::Display for StopReason {
 
 /// Where the supervisor is.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub enum State {
+pub enum SupervisorState {
     /// No torque; waiting for an explicit arm.
     Disarmed,
     /// Torque commands are applied.
@@ -209,7 +209,7 @@ pub enum State {
 
 /// The newest torque command the gRPC side has handed over.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Command {
+pub struct TorqueSetpoint {
     /// On the session's clock, like `now_s`.
     pub deadline_s: f64,
     pub tau_nm: [f64; MAX_JOINTS],
@@ -222,7 +222,7 @@ pub struct Input {
     pub q_rad: [f64; MAX_JOINTS],
     pub qd_rad_s: [f64; MAX_JOINTS],
     /// A command received since the last cycle (`None`: nothing new).
-    pub command: Option<Command>,
+    pub command: Option<TorqueSetpoint>,
     pub fault: Option<Fault>,
 }
 
@@ -247,7 +247,7 @@ pub struct Supervisor {
     env: Envelope,
     max_misses: u32,
     period_s: f64,
-    state: State,
+    state: SupervisorState,
     misses: u32,
     /// The torque applied last cycle.
     last: [f64; MAX_JOINTS],
@@ -267,7 +267,7 @@ impl Supervisor {
             env,
             max_misses,
             period_s,
-            state: State::Disarmed,
+            state: SupervisorState::Disarmed,
             misses: 0,
             last: [0.0; MAX_JOINTS],
             held: [0.0; MAX_JOINTS],
@@ -283,13 +283,13 @@ impl Supervisor {
         self
     }
 
-    pub fn state(&self) -> State {
+    pub fn state(&self) -> SupervisorState {
         self.state
     }
 
     /// The explicit operator action that allows torque again (from Disarmed or Stopped).
     pub fn arm(&mut self) {
-        self.state = State::Running;
+        self.state = SupervisorState::Running;
         self.misses = 0;
         self.last = [0.0; MAX_JOINTS];
         self.held = [0.0; MAX_JOINTS];
@@ -297,11 +297,11 @@ impl Supervisor {
 
     /// An operator's stop.
     pub fn stop(&mut self) {
-        self.state = State::Stopped(StopReason::Operator);
+        self.state = SupervisorState::Stopped(StopReason::Operator);
     }
 
     fn halt(&mut self, why: StopReason) -> Output {
-        self.state = State::Stopped(why);
+        self.state = SupervisorState::Stopped(why);
         self.last = [0.0; MAX_JOINTS];
         Output {
             tau_nm: [0.0; MAX_JOINTS],
@@ -315,10 +315,10 @@ impl Supervisor {
     /// One cycle.
     pub fn step(&mut self, input: &Input) -> Output {
         let n = self.env.dof;
-        if self.state != State::Running {
+        if self.state != SupervisorState::Running {
             return Output {
                 tau_nm: [0.0; MAX_JOINTS],
-                quick_stop: matches!(self.state, State::Stopped(_)),
+                quick_stop: matches!(self.state, SupervisorState::Stopped(_)),
                 misses: self.misses,
                 stopped: None,
                 limited: [false; MAX_JOINTS],
@@ -408,7 +408,7 @@ mod tests {
         s
     }
 
-    fn input(now_s: f64, command: Option<Command>) -> Input {
+    fn input(now_s: f64, command: Option<TorqueSetpoint>) -> Input {
         Input {
             now_s,
             q_rad: [0.0; MAX_JOINTS],
@@ -418,8 +418,8 @@ mod tests {
         }
     }
 
-    fn cmd(deadline_s: f64, tau: f64) -> Command {
-        Command {
+    fn cmd(deadline_s: f64, tau: f64) -> TorqueSetpoint {
+        TorqueSetpoint {
             deadline_s,
             tau_nm: [tau; MAX_JOINTS],
         }
@@ -574,7 +574,7 @@ mod tests {
             i.fault = Some(f);
             let out = s.step(&i);
             assert_eq!(out.stopped, Some(StopReason::Fault(f)));
-            assert_eq!(s.state(), State::Stopped(StopReason::Fault(f)));
+            assert_eq!(s.state(), SupervisorState::Stopped(StopReason::Fault(f)));
             assert!(!StopReason::Fault(f).to_string().is_empty());
         }
     }

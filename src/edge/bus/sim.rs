@@ -21,8 +21,8 @@
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
-use crate::edge::bus::{BusError, CanBus};
 use crate::canopen::{cob, CanFrame, NodeId};
+use crate::edge::bus::{BusError, CanBus};
 use crate::epos4::emulator::Emulator;
 use crate::epos4::JointUnits;
 use crate::model::ArmModel;
@@ -160,7 +160,7 @@ impl SimBus {
         let powered = self
             .drives
             .iter()
-            .all(|d| d.state() == crate::cia402::State::OperationEnabled);
+            .all(|d| d.state() == crate::cia402::PowerState::OperationEnabled);
         if self.syncs > 0 && self.broken.is_none() {
             if !powered {
                 self.plant.hold();

@@ -27,7 +27,7 @@ use std::time::Duration;
 use super::object;
 use crate::canopen::pdo::{RPDO_COMM_BASE, RPDO_MAP_BASE, TPDO_COMM_BASE, TPDO_MAP_BASE};
 use crate::canopen::{cob, CanFrame, Emcy, Message, NmtState, NodeId};
-use crate::cia402::{Mode, State};
+use crate::cia402::{Mode, PowerState};
 
 /// A value in the dictionary and its size in bytes (1, 2 or 4).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -43,16 +43,16 @@ const ABORT_LENGTH: u32 = 0x0607_0010;
 const ABORT_COMMAND: u32 = 0x0504_0001;
 
 /// The statusword of each state (CiA 402 table; quick-stop bit 5 set where no quick stop is on).
-fn statusword_bits(s: State) -> u16 {
+fn statusword_bits(s: PowerState) -> u16 {
     match s {
-        State::NotReadyToSwitchOn | State::Unknown(_) => 0x0000,
-        State::SwitchOnDisabled => 0x0040,
-        State::ReadyToSwitchOn => 0x0031,
-        State::SwitchedOn => 0x0033,
-        State::OperationEnabled => 0x0037,
-        State::QuickStopActive => 0x0017,
-        State::FaultReactionActive => 0x001F,
-        State::Fault => 0x0008,
+        PowerState::NotReadyToSwitchOn | PowerState::Unknown(_) => 0x0000,
+        PowerState::SwitchOnDisabled => 0x0040,
+        PowerState::ReadyToSwitchOn => 0x0031,
+        PowerState::SwitchedOn => 0x0033,
+        PowerState::OperationEnabled => 0x0037,
+        PowerState::QuickStopActive => 0x0017,
+        PowerState::FaultReactionActive => 0x001F,
+        PowerState::Fault => 0x0008,
     }
 }
 
@@ -63,7 +63,7 @@ pub struct Emulator {
     rated_torque_unm: u32,
     od: BTreeMap<(u16, u8), Value>,
     nmt: NmtState,
-    state: State,
+    state: PowerState,
     controlword: u16,
     target_torque: i16,
     position_inc: i32,
@@ -87,7 +87,7 @@ impl Emulator {
             rated_torque_unm,
             od: BTreeMap::new(),
             nmt: NmtState::Stopped,
-            state: State::NotReadyToSwitchOn,
+            state: PowerState::NotReadyToSwitchOn,
             controlword: 0,
             target_torque: 0,
             position_inc: 0,
@@ -112,7 +112,7 @@ impl Emulator {
     }
 
     /// The CiA 402 state.
-    pub fn state(&self) -> State {
+    pub fn state(&self) -> PowerState {
         self.state
     }
 
@@ -169,9 +169,9 @@ impl Emulator {
         // PP, PV, HMM, CSP, CSV, CST.
         self.set(object::SUPPORTED_MODES, 0x0000_03A5, 4);
         self.state = if self.fault_present {
-            State::Fault
+            PowerState::Fault
         } else {
-            State::SwitchOnDisabled
+            PowerState::SwitchOnDisabled
         };
         self.controlword = 0;
         self.target_torque = 0;
@@ -235,7 +235,7 @@ impl Emulator {
     fn on_controlword(&mut self, cw: u16) {
         let rising_reset = cw & 0x80 != 0 && self.controlword & 0x80 == 0;
         self.controlword = cw;
-        use State::*;
+        use PowerState::*;
         let disable_voltage = cw & 0x02 == 0;
         let quick_stop = cw & 0x06 == 0x02;
         let shutdown = cw & 0x87 == 0x06;
@@ -266,7 +266,7 @@ impl Emulator {
     /// The statusword now.
     pub fn statusword(&self) -> u16 {
         let mut sw = statusword_bits(self.state) | crate::cia402::Statusword::REMOTE;
-        if self.state == State::OperationEnabled && self.mode_is_cst() {
+        if self.state == PowerState::OperationEnabled && self.mode_is_cst() {
             sw |= crate::cia402::Statusword::DRIVE_FOLLOWS;
         }
         sw
@@ -275,7 +275,7 @@ impl Emulator {
     /// The torque the power stage produces, per mille of the rated torque: the target in
     /// Operation enabled and CST, else nothing.
     pub fn torque_demand_per_mille(&self) -> i16 {
-        if self.state == State::OperationEnabled && self.mode_is_cst() {
+        if self.state == PowerState::OperationEnabled && self.mode_is_cst() {
             self.target_torque
         } else {
             0
@@ -307,7 +307,7 @@ impl Emulator {
     }
 
     fn emcy(&mut self, code: u16, out: &mut Vec<CanFrame>) {
-        self.state = State::Fault;
+        self.state = PowerState::Fault;
         self.target_torque = 0;
         self.set(object::ERROR_REGISTER, 0x01, 1);
         let e = Emcy {
@@ -466,8 +466,8 @@ impl Emulator {
 
     fn on_sync(&mut self, out: &mut Vec<CanFrame>) {
         self.syncs += 1;
-        if self.state == State::QuickStopActive {
-            self.state = State::SwitchOnDisabled;
+        if self.state == PowerState::QuickStopActive {
+            self.state = PowerState::SwitchOnDisabled;
         }
         for k in 0..4u16 {
             let cob_id = self
@@ -506,7 +506,7 @@ mod tests {
 
     #[test]
     fn every_statusword_decodes_to_its_state() {
-        use State::*;
+        use PowerState::*;
         for s in [
             NotReadyToSwitchOn,
             SwitchOnDisabled,
@@ -541,27 +541,27 @@ mod tests {
     fn the_power_state_machine_follows_the_controlword() {
         let (mut d, _) = booted();
         d.write(object::MODES_OF_OPERATION, 10, 1).unwrap();
-        assert_eq!(d.state(), State::SwitchOnDisabled);
+        assert_eq!(d.state(), PowerState::SwitchOnDisabled);
         cw(&mut d, 0x0F);
         assert_eq!(
             d.state(),
-            State::SwitchOnDisabled,
+            PowerState::SwitchOnDisabled,
             "enable needs shutdown first"
         );
         cw(&mut d, 0x06);
-        assert_eq!(d.state(), State::ReadyToSwitchOn);
+        assert_eq!(d.state(), PowerState::ReadyToSwitchOn);
         cw(&mut d, 0x0F);
-        assert_eq!(d.state(), State::OperationEnabled);
+        assert_eq!(d.state(), PowerState::OperationEnabled);
         assert!(Statusword(d.statusword()).follows_command());
         d.write(object::TARGET_TORQUE, 250, 2).unwrap();
         assert_eq!(d.torque_demand_per_mille(), 250);
         cw(&mut d, 0x02);
-        assert_eq!(d.state(), State::QuickStopActive);
+        assert_eq!(d.state(), PowerState::QuickStopActive);
         assert_eq!(d.torque_demand_per_mille(), 0);
         let mut out = vec![];
         d.nmt = NmtState::Operational;
         d.on_sync(&mut out);
-        assert_eq!(d.state(), State::SwitchOnDisabled);
+        assert_eq!(d.state(), PowerState::SwitchOnDisabled);
     }
 
     #[test]
@@ -571,15 +571,15 @@ mod tests {
         d.inject_fault(0x8611, &mut out);
         assert_eq!(out[0].id(), 0x082);
         assert_eq!(&out[0].data()[..3], &[0x11, 0x86, 0x01]);
-        assert_eq!(d.state(), State::Fault);
+        assert_eq!(d.state(), PowerState::Fault);
         cw(&mut d, 0x80);
-        assert_eq!(d.state(), State::Fault, "cause still present");
+        assert_eq!(d.state(), PowerState::Fault, "cause still present");
         d.clear_fault();
         cw(&mut d, 0x80);
-        assert_eq!(d.state(), State::Fault, "no rising edge");
+        assert_eq!(d.state(), PowerState::Fault, "no rising edge");
         cw(&mut d, 0x00);
         cw(&mut d, 0x80);
-        assert_eq!(d.state(), State::SwitchOnDisabled);
+        assert_eq!(d.state(), PowerState::SwitchOnDisabled);
     }
 
     #[test]
@@ -587,9 +587,7 @@ mod tests {
         let (mut d, _) = booted();
         let node = d.node();
         let mut out = vec![];
-        for w in
-            super::super::cst::layout(node, crate::epos4::cst::Feedback::Full).sdo_writes()
-        {
+        for w in super::super::cst::layout(node, crate::epos4::cst::Feedback::Full).sdo_writes() {
             let mut b = [0u8; 4];
             b[..w.data.len()].copy_from_slice(&w.data);
             d.write((w.index, w.sub), u32::from_le_bytes(b), w.data.len() as u8)
@@ -609,7 +607,7 @@ mod tests {
             Duration::ZERO,
             &mut out,
         );
-        assert_eq!(d.state(), State::OperationEnabled);
+        assert_eq!(d.state(), PowerState::OperationEnabled);
         assert_eq!(d.target_torque, -300);
     }
 
@@ -640,7 +638,7 @@ mod tests {
         d.tick(Duration::from_millis(1101), &mut out);
         assert_eq!(out.len(), 1);
         assert_eq!(&out[0].data()[..2], &[0x30, 0x81]);
-        assert_eq!(d.state(), State::Fault);
+        assert_eq!(d.state(), PowerState::Fault);
         assert_eq!(d.nmt_state(), NmtState::PreOperational);
     }
 }

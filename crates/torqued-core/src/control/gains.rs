@@ -1,7 +1,7 @@
 //! Per-joint gains of the three controllers, the paper's presets, validation and the stability
 //! check of Section 4.
 //!
-//! Names follow the equations, with NOTES items 2–4 applied: the tables' ρ2 is ρ3 of eqs. (10),
+//! Names follow the equations, with paper-notes items 2–4 applied: the tables' ρ2 is ρ3 of eqs. (10),
 //! (14), (30) (the gain of ∫ sgn(s) dt); the tables' k0 for FONTSM and FONTSM-STA is k of eqs.
 //! (29)/(30); FONTSM's exponent b is not given and defaults to 0.5.
 
@@ -100,7 +100,7 @@ pub struct GainError {
     pub reason: String,
 }
 
-/// The sufficient stability condition of Section 4 does not hold for a joint (NOTES item 5).
+/// The sufficient stability condition of Section 4 does not hold for a joint (paper-notes item 5).
 /// A warning only: the condition is sufficient, not necessary, and the paper's own simulation
 /// gains break it.
 #[derive(Debug, Clone, PartialEq)]
@@ -254,7 +254,7 @@ impl ControllerGains {
     pub const PRESETS: &'static [&'static str] = &["paper-sim", "paper-experiment"];
 
     /// `paper-sim` (Tables 5 and 6) or `paper-experiment` (Tables 10 and 11) for a 4-joint arm,
-    /// with FONTSM's b = 0.5 (NOTES item 4).
+    /// with FONTSM's b = 0.5 (paper-notes item 4).
     pub fn preset(kind: ControllerKind, name: &str) -> Option<Self> {
         let sim = match name {
             "paper-sim" => true,

@@ -6,13 +6,13 @@
 //! Per step, for each joint i (e = q_d − q, ė = q̇_d − q̇, x = sig(e)^α = |e|^α sgn(e)):
 //!
 //! * D^λ x and D^(λ−1) x from one fractional integral of order 1 − λ ([`crate::fractional`],
-//!   NOTES item 6), time origin at the controller's start;
+//!   paper-notes item 6), time origin at the controller's start;
 //! * the manifold s = ė + k·D^(λ−1) x, with k constant (FONTSM, FONTSM-STA) or k* of eq. (9);
 //! * the law τ = M(q)·v + C(q, q̇)q̇ + G(q) with M, C q̇, G from [`crate::dynamics`] at the measured
 //!   state and v = q̈_d + k D^λ x + [k̇* D^(λ−1) x] + reaching term: k2 sig(s)^b + k1 s (FONTSM) or
-//!   ρ1|s|^½ sgn(s) + ρ3 ∫ sgn(s) dt (the STA variants). Friction is not compensated (NOTES 12).
+//!   ρ1|s|^½ sgn(s) + ρ3 ∫ sgn(s) dt (the STA variants). Friction is not compensated (paper-notes item 12).
 //!
-//! **dk*/dt (NOTES item 1).** Differentiating eq. (9) gives
+//! **dk*/dt (paper-notes item 1).** Differentiating eq. (9) gives
 //! dk*/dt = **+** k0 ρ0 δ0 ακ e^(−ακ|e|) sgn(e) ė / (δ0 + ρ0 δ0 e^(−ακ|e|))². The paper's eq. (12)
 //! prints a leading minus; the default here is the correct sign, and
 //! [`DkSign::AsPrinted`] reproduces the paper's form.
@@ -31,7 +31,7 @@
 //! let arm = ArmModel::paper_arm();
 //! let gains = ControllerGains::preset(ControllerKind::DfontsmSta, "paper-sim").unwrap();
 //! let (mut ctl, warnings) = Controller::new(&arm, ControllerConfig::new(gains, 1e-3)).unwrap();
-//! assert_eq!(warnings.len(), 4); // NOTES item 5: the simulation gains break Section 4's condition
+//! assert_eq!(warnings.len(), 4); // paper-notes item 5: the simulation gains break Section 4's condition
 //! let mut out = ControlOutput::default();
 //! ctl.step(&RefSample::default(), &[0.0; 4], &[0.0; 4], &mut out);
 //! assert!(out.tau_nm[1] > 20.0); // gravity compensation of joint 2 at q = 0
@@ -56,7 +56,7 @@ use crate::trajectory::RefSample;
 /// The sign used for dk*/dt in DFONTSM-STA.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum DkSign {
-    /// The derivative of eq. (9) (NOTES item 1).
+    /// The derivative of eq. (9) (paper-notes item 1).
     #[default]
     Correct,
     /// Eq. (12) as printed, with its leading minus.
@@ -147,7 +147,7 @@ impl Controller {
     }
 
     /// Validates the configuration against the model and builds the controller. Returns the
-    /// stability warnings of Section 4 (never a refusal: NOTES item 5).
+    /// stability warnings of Section 4 (never a refusal: paper-notes item 5).
     pub fn new(
         model: &ArmModel,
         cfg: ControllerConfig,
@@ -269,7 +269,7 @@ impl Controller {
                     let decay = (-g.alpha_kappa * e.abs()).exp();
                     let den = g.delta0 + g.rho0 * g.delta0 * decay;
                     let k_star = g.k0 / den;
-                    // NOTES item 1: + sign (the derivative of eq. 9); the paper prints −.
+                    // paper-notes item 1: + sign (the derivative of eq. 9); the paper prints −.
                     let mut dk = g.k0 * g.rho0 * g.delta0 * g.alpha_kappa * decay * sign(e) * ed
                         / (den * den);
                     if self.cfg.dk_sign == DkSign::AsPrinted {

@@ -1,7 +1,7 @@
 //! The simulated arm: integrates eq. (1), M q̈ + c + g + f(q̇) = τ + τ_ext, with fixed-step RK4 on a
 //! sub-step under a zero-order hold of τ over the control period.
 //!
-//! **Coulomb friction (NOTES item 12).** The sign term of eq. (2) is discontinuous at q̇ = 0; an
+//! **Coulomb friction (paper-notes item 12).** The sign term of eq. (2) is discontinuous at q̇ = 0; an
 //! explicit integrator then flips the friction torque every sub-step near rest (numerical
 //! chattering). The plant uses `fc·tanh(q̇ / v_s)` instead, with `v_s`
 //! ([`PlantConfig::coulomb_smoothing_rad_s`], default 0.01 rad/s ≈ 0.57°/s). Near rest it acts as

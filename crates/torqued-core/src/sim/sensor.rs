@@ -1,7 +1,7 @@
 //! What the controller sees of the plant.
 //!
 //! * `ideal`: the true q and q̇.
-//! * `hall`: the paper's arm (NOTES item 14): q quantised to the joint resolution (0.3°, rounded to
+//! * `hall`: the paper's arm (paper-notes item 14): q quantised to the joint resolution (0.3°, rounded to
 //!   the nearest step), and q̇ estimated from the quantised q by a second-order Levant
 //!   differentiator ([`crate::differentiator`]). Estimator error figures: README, from
 //!   `cargo run --release --example hall_estimator`.

@@ -458,7 +458,7 @@ impl Case {
     pub const PRESETS: &'static [&'static str] = &["paper-benchmark", "offset-start"];
 
     /// `paper-benchmark`: q_d,i = A_i sin(2π·0.25 Hz·t), A = (0.5, 0.4, 0.6, 0.8) rad, 10 s, from
-    /// rest at q = 0 (NOTES item 13: the paper does not give its trajectory). `offset-start`: the
+    /// rest at q = 0 (paper-notes item 13: the paper does not give its trajectory). `offset-start`: the
     /// same from rest at q = −5° on every joint.
     pub fn preset(name: &str) -> Option<Case> {
         let sine = Sinusoid::new(
