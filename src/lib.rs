@@ -29,6 +29,7 @@ pub use torqued_canopen::{canopen, cia402, drive, epos4};
 pub mod client;
 pub mod edge;
 pub mod experiment;
+pub mod http;
 pub mod server;
 pub mod telemetry;
 pub mod wire;

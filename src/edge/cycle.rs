@@ -29,7 +29,7 @@ use crate::edge::config::{EdgeConfig, JointConfig};
 use crate::epos4::cst::Feedback;
 use crate::epos4::{cst, DriveSetup};
 use crate::model::MAX_JOINTS;
-use crate::safety::{TorqueSetpoint, Envelope, Fault, Input, StopReason, Supervisor};
+use crate::safety::{Envelope, Fault, Input, StopReason, Supervisor, TorqueSetpoint};
 
 /// What the cycle needs from the config.
 #[derive(Debug, Clone, PartialEq)]
@@ -653,7 +653,11 @@ impl<B: CanBus> Cycle<B> {
         }
         self.stop(StopReason::Operator);
         for j in 0..self.n {
-            let f = cst::rpdo1(self.cfg.joints[j].node, DeviceCommand::QuickStop.controlword(), 0);
+            let f = cst::rpdo1(
+                self.cfg.joints[j].node,
+                DeviceCommand::QuickStop.controlword(),
+                0,
+            );
             self.send(&f);
         }
         self.send(&sync_frame());

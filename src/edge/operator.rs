@@ -16,7 +16,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use super::{Phase, Shared};
-use crate::telemetry::{serve_routes, HttpReply, PROMETHEUS_TEXT};
+use crate::http::{not_found, reply};
+use crate::telemetry::PROMETHEUS_TEXT;
 
 /// The status as JSON.
 pub fn status_json(shared: &Shared) -> String {
@@ -109,21 +110,35 @@ pub fn metrics_text(shared: &Shared) -> String {
 
 /// Serves the endpoint until the task is dropped.
 pub async fn serve(listener: tokio::net::TcpListener, shared: Arc<Shared>) {
-    serve_routes(listener, move |method, path| match (method, path) {
-        ("GET", "/status") => HttpReply::ok("application/json", status_json(&shared)),
-        ("POST", "/arm") => {
-            shared.request_arm();
-            HttpReply::ok("application/json", status_json(&shared))
-        }
-        ("POST", "/stop") => {
-            shared.request_stop();
-            HttpReply::ok("application/json", status_json(&shared))
-        }
-        ("GET", "/metrics") => HttpReply::ok(PROMETHEUS_TEXT, metrics_text(&shared)),
-        _ => HttpReply::not_found("GET /status, POST /arm, POST /stop, GET /metrics\n"),
-    })
-    .await
+    use axum::routing::{get, post};
+    let json = |s: &Shared| reply("application/json", status_json(s));
+    let router = axum::Router::new()
+        .route("/status", get(move |st: State| async move { json(&st.0) }))
+        .route(
+            "/arm",
+            post(move |st: State| async move {
+                st.0.request_arm();
+                json(&st.0)
+            }),
+        )
+        .route(
+            "/stop",
+            post(move |st: State| async move {
+                st.0.request_stop();
+                json(&st.0)
+            }),
+        )
+        .route(
+            "/metrics",
+            get(|st: State| async move { reply(PROMETHEUS_TEXT, metrics_text(&st.0)) }),
+        )
+        .fallback(|| async { not_found("GET /status, POST /arm, POST /stop, GET /metrics\n") })
+        .with_state(shared);
+    crate::http::serve(listener, router).await
 }
+
+/// The agent's state, as the handlers receive it.
+type State = axum::extract::State<Arc<Shared>>;
 
 /// One request to an agent's endpoint (blocking, 5 s limits): the status line and the body.
 pub fn request(agent: &str, method: &str, path: &str) -> std::io::Result<(String, String)> {
@@ -137,7 +152,7 @@ pub fn request(agent: &str, method: &str, path: &str) -> std::io::Result<(String
     c.set_read_timeout(Some(Duration::from_secs(5)))?;
     write!(
         c,
-        "{method} {path} HTTP/1.1\r\nhost: {agent}\r\ncontent-length: 0\r\n\r\n"
+        "{method} {path} HTTP/1.1\r\nhost: {agent}\r\ncontent-length: 0\r\nconnection: close\r\n\r\n"
     )?;
     let mut text = String::new();
     c.read_to_string(&mut text)?;

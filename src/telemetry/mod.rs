@@ -16,66 +16,12 @@
 //! The round trip a client sees is the reply latency plus the transport both ways; `torqued
 //! loadgen` measures it from the client's side.
 
+mod histogram;
+
 use std::fmt::Write as _;
 use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
-use std::time::Duration;
 
-/// Upper bounds of the latency buckets, seconds (1 µs … 100 ms).
-const BOUNDS_S: [f64; 16] = [
-    1e-6, 2e-6, 5e-6, 1e-5, 2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2, 1e-1,
-];
-
-/// A histogram with [`BOUNDS_S`] buckets (and +Inf).
-pub struct Histogram {
-    counts: [AtomicU64; BOUNDS_S.len() + 1],
-    sum_ns: AtomicU64,
-}
-
-impl Default for Histogram {
-    fn default() -> Self {
-        Self {
-            counts: std::array::from_fn(|_| AtomicU64::new(0)),
-            sum_ns: AtomicU64::new(0),
-        }
-    }
-}
-
-impl Histogram {
-    pub fn observe(&self, d: Duration) {
-        let s = d.as_secs_f64();
-        let i = BOUNDS_S
-            .iter()
-            .position(|&b| s <= b)
-            .unwrap_or(BOUNDS_S.len());
-        self.counts[i].fetch_add(1, Ordering::Relaxed);
-        self.sum_ns
-            .fetch_add(d.as_nanos().min(u64::MAX as u128) as u64, Ordering::Relaxed);
-    }
-
-    /// Observations so far.
-    pub fn count(&self) -> u64 {
-        self.counts.iter().map(|c| c.load(Ordering::Relaxed)).sum()
-    }
-
-    /// Appends the histogram in the Prometheus text format.
-    pub fn render(&self, name: &str, help: &str, out: &mut String) {
-        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} histogram");
-        let mut cumulative = 0u64;
-        for (i, c) in self.counts.iter().enumerate() {
-            cumulative += c.load(Ordering::Relaxed);
-            match BOUNDS_S.get(i) {
-                Some(b) => {
-                    let _ = writeln!(out, "{name}_bucket{{le=\"{b:e}\"}} {cumulative}");
-                }
-                None => {
-                    let _ = writeln!(out, "{name}_bucket{{le=\"+Inf\"}} {cumulative}");
-                }
-            }
-        }
-        let sum = self.sum_ns.load(Ordering::Relaxed) as f64 * 1e-9;
-        let _ = writeln!(out, "{name}_sum {sum:e}\n{name}_count {cumulative}");
-    }
-}
+pub use histogram::Histogram;
 
 /// gRPC status codes 0..=16, for the per-code error counter.
 const CODE_NAMES: [&str; 17] = [
@@ -180,120 +126,29 @@ impl Metrics {
     }
 }
 
-/// Serves `GET /metrics` over HTTP/1.1 on `listener` until the task is dropped. Every other
-/// request gets 404.
+/// Serves `GET /metrics` on `listener` until the task is dropped; everything else is 404.
 pub async fn serve_http(
     listener: tokio::net::TcpListener,
-    render: impl Fn() -> String + Send + Sync + 'static,
+    render: impl Fn() -> String + Clone + Send + Sync + 'static,
 ) {
-    serve_routes(listener, move |method, path| match (method, path) {
-        ("GET", "/metrics") => HttpReply::ok(PROMETHEUS_TEXT, render()),
-        _ => HttpReply::not_found("only GET /metrics is served here\n"),
-    })
-    .await
+    let router = axum::Router::new()
+        .route(
+            "/metrics",
+            axum::routing::get(move || {
+                let render = render.clone();
+                async move { crate::http::reply(PROMETHEUS_TEXT, render()) }
+            }),
+        )
+        .fallback(|| async { crate::http::not_found("only GET /metrics is served here\n") });
+    crate::http::serve(listener, router).await
 }
 
 /// The content type of the Prometheus text format.
 pub const PROMETHEUS_TEXT: &str = "text/plain; version=0.0.4";
 
-/// An answer of [`serve_routes`]' handler.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct HttpReply {
-    pub status: &'static str,
-    pub content_type: &'static str,
-    pub body: String,
-}
-
-impl HttpReply {
-    pub fn ok(content_type: &'static str, body: String) -> Self {
-        Self {
-            status: "200 OK",
-            content_type,
-            body,
-        }
-    }
-
-    pub fn not_found(body: &str) -> Self {
-        Self {
-            status: "404 Not Found",
-            content_type: "text/plain",
-            body: body.to_string(),
-        }
-    }
-}
-
-/// A tiny HTTP/1.1 server for operators' endpoints: `handler(method, path)` answers each
-/// request (bodies are not read). One short-lived connection per request, the request head
-/// read with a 5 s limit.
-pub async fn serve_routes(
-    listener: tokio::net::TcpListener,
-    handler: impl Fn(&str, &str) -> HttpReply + Send + Sync + 'static,
-) {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let handler = std::sync::Arc::new(handler);
-    loop {
-        let Ok((mut conn, _)) = listener.accept().await else {
-            continue;
-        };
-        let handler = handler.clone();
-        tokio::spawn(async move {
-            let mut buf = [0u8; 2048];
-            let mut len = 0;
-            let read = tokio::time::timeout(Duration::from_secs(5), async {
-                while len < buf.len() {
-                    match conn.read(&mut buf[len..]).await {
-                        Ok(0) | Err(_) => break,
-                        Ok(n) => len += n,
-                    }
-                    if buf[..len].windows(4).any(|w| w == b"\r\n\r\n") {
-                        break;
-                    }
-                }
-            })
-            .await;
-            if read.is_err() {
-                return;
-            }
-            let head = String::from_utf8_lossy(&buf[..len]);
-            let mut words = head.split_whitespace();
-            let (method, path) = (words.next().unwrap_or(""), words.next().unwrap_or(""));
-            let reply = handler(method, path);
-            let head = format!(
-                "HTTP/1.1 {}\r\ncontent-type: {}\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
-                reply.status,
-                reply.content_type,
-                reply.body.len()
-            );
-            let _ = conn.write_all(head.as_bytes()).await;
-            let _ = conn.write_all(reply.body.as_bytes()).await;
-            let _ = conn.shutdown().await;
-        });
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn histogram_buckets_are_cumulative_and_count_every_observation() {
-        let h = Histogram::default();
-        for ns in [500, 1_500, 3_000, 700_000, 1_000_000_000] {
-            h.observe(Duration::from_nanos(ns));
-        }
-        assert_eq!(h.count(), 5);
-        let mut out = String::new();
-        h.render("x", "help", &mut out);
-        assert!(out.contains("x_bucket{le=\"1e-6\"} 1\n"), "{out}");
-        assert!(out.contains("x_bucket{le=\"2e-6\"} 2\n"), "{out}");
-        assert!(out.contains("x_bucket{le=\"5e-6\"} 3\n"), "{out}");
-        assert!(out.contains("x_bucket{le=\"1e-3\"} 4\n"), "{out}");
-        assert!(out.contains("x_bucket{le=\"1e-1\"} 4\n"), "{out}");
-        assert!(
-            out.contains("x_bucket{le=\"+Inf\"} 5\nx_sum 1.000705e0\nx_count 5\n"),
-            "{out}"
-        );
-    }
 
     #[test]
     fn errors_are_counted_by_code() {

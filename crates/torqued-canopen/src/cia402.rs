@@ -116,7 +116,9 @@ impl PowerState {
     pub fn next_towards_enabled(self) -> Option<DeviceCommand> {
         match self {
             PowerState::SwitchOnDisabled => Some(DeviceCommand::Shutdown),
-            PowerState::ReadyToSwitchOn | PowerState::SwitchedOn => Some(DeviceCommand::SwitchOnAndEnable),
+            PowerState::ReadyToSwitchOn | PowerState::SwitchedOn => {
+                Some(DeviceCommand::SwitchOnAndEnable)
+            }
             PowerState::OperationEnabled
             | PowerState::NotReadyToSwitchOn
             | PowerState::QuickStopActive
@@ -130,7 +132,9 @@ impl PowerState {
     pub fn may_produce_torque(self) -> bool {
         matches!(
             self,
-            PowerState::OperationEnabled | PowerState::QuickStopActive | PowerState::FaultReactionActive
+            PowerState::OperationEnabled
+                | PowerState::QuickStopActive
+                | PowerState::FaultReactionActive
         )
     }
 }

@@ -255,7 +255,9 @@ impl BringUp {
                     self.last_state = Some(state);
                 }
             }
-            (BringUpPhase::Configuring { .. }, Message::SdoResponse { node: n, frame }) if n == node => {
+            (BringUpPhase::Configuring { .. }, Message::SdoResponse { node: n, frame })
+                if n == node =>
+            {
                 let op = self.plan[self.next].clone();
                 match self.sdo.on_response(&frame, now) {
                     Ok(Some(Progress::Send(next))) => out.push(next),
@@ -474,7 +476,9 @@ mod tests {
             b.poll(t, &mut out);
             sent.extend_from_slice(&out);
             pending = out;
-            if matches!(b.phase(), BringUpPhase::Ready | BringUpPhase::Failed(_)) && pending.is_empty() {
+            if matches!(b.phase(), BringUpPhase::Ready | BringUpPhase::Failed(_))
+                && pending.is_empty()
+            {
                 break;
             }
         }
