@@ -353,9 +353,10 @@ impl EdgeConfig {
                 .validate(&format!("joint[{j}]"))
                 .map_err(|e| err(line, &e.field, e.reason))?;
             envelope.torque_limit_nm[j] = fj.torque_limit_nm;
-            envelope.torque_rate_nm_s[j] = fj.torque_rate_nm_s;
-            envelope.position_rad[j] = (fj.position_limits_rad[0], fj.position_limits_rad[1]);
-            envelope.velocity_rad_s[j] = fj.velocity_limit_rad_s;
+            envelope.torque_rate_limit_nm_s[j] = fj.torque_rate_nm_s;
+            envelope.position_limits_rad[j] =
+                (fj.position_limits_rad[0], fj.position_limits_rad[1]);
+            envelope.velocity_limit_rad_s[j] = fj.velocity_limit_rad_s;
             joints.push(JointConfig { node, units });
         }
         if let Err(reason) = envelope.validate() {
@@ -489,7 +490,7 @@ impl EdgeConfig {
                 let key = |k: &str| format!("experiments.{k}");
                 crate::wire::arm_name::check_arm_name(&x.arm)
                     .map_err(|r| err(line_of_key("arm"), &key("arm"), r))?;
-                let slowest = envelope.velocity_rad_s[..n]
+                let slowest = envelope.velocity_limit_rad_s[..n]
                     .iter()
                     .copied()
                     .fold(f64::INFINITY, f64::min);
@@ -509,7 +510,7 @@ impl EdgeConfig {
                 let rest = x.rest_q_rad.clone().unwrap_or_else(|| vec![0.0; n]);
                 let inside = rest.len() == n
                     && rest.iter().enumerate().all(|(j, q)| {
-                        let (lo, hi) = envelope.position_rad[j];
+                        let (lo, hi) = envelope.position_limits_rad[j];
                         q.is_finite() && *q > lo && *q < hi
                     });
                 if !inside {

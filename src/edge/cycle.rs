@@ -305,7 +305,7 @@ impl<B: CanBus> Cycle<B> {
         for j in 0..self.n {
             let d = &self.drives[j];
             if let Some(code) = d.emcy {
-                return Some(if code == 0x81FD {
+                return Some(if code == crate::epos4::emcy::CAN_BUS_OFF {
                     Fault::BusOff
                 } else {
                     Fault::DriveFault {

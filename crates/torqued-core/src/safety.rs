@@ -32,9 +32,9 @@ pub struct Envelope {
     pub dof: usize,
     pub torque_limit_nm: [f64; MAX_JOINTS],
     /// Largest change of applied torque per second, N·m/s.
-    pub torque_rate_nm_s: [f64; MAX_JOINTS],
-    pub position_rad: [(f64, f64); MAX_JOINTS],
-    pub velocity_rad_s: [f64; MAX_JOINTS],
+    pub torque_rate_limit_nm_s: [f64; MAX_JOINTS],
+    pub position_limits_rad: [(f64, f64); MAX_JOINTS],
+    pub velocity_limit_rad_s: [f64; MAX_JOINTS],
 }
 
 impl Envelope {
@@ -49,9 +49,9 @@ impl Envelope {
         Self {
             dof,
             torque_limit_nm: [torque_nm; MAX_JOINTS],
-            torque_rate_nm_s: [rate_nm_s; MAX_JOINTS],
-            position_rad: [position_rad; MAX_JOINTS],
-            velocity_rad_s: [velocity_rad_s; MAX_JOINTS],
+            torque_rate_limit_nm_s: [rate_nm_s; MAX_JOINTS],
+            position_limits_rad: [position_rad; MAX_JOINTS],
+            velocity_limit_rad_s: [velocity_rad_s; MAX_JOINTS],
         }
     }
 
@@ -70,17 +70,17 @@ impl Envelope {
                     "joint[{j}].torque_limit_nm: must be finite and > 0"
                 ));
             }
-            if !pos(self.torque_rate_nm_s[j]) {
+            if !pos(self.torque_rate_limit_nm_s[j]) {
                 return Err(format!(
                     "joint[{j}].torque_rate_nm_s: must be finite and > 0"
                 ));
             }
-            if !pos(self.velocity_rad_s[j]) {
+            if !pos(self.velocity_limit_rad_s[j]) {
                 return Err(format!(
                     "joint[{j}].velocity_limit_rad_s: must be finite and > 0"
                 ));
             }
-            let (lo, hi) = self.position_rad[j];
+            let (lo, hi) = self.position_limits_rad[j];
             if !(lo.is_finite() && hi.is_finite() && lo < hi) {
                 return Err(format!(
                     "joint[{j}].position_limits_rad: need finite min < max, got ({lo}, {hi})"
@@ -328,13 +328,13 @@ impl Supervisor {
             return self.halt(StopReason::Fault(f));
         }
         for j in 0..n {
-            let (lo, hi) = self.env.position_rad[j];
+            let (lo, hi) = self.env.position_limits_rad[j];
             let q = input.q_rad[j];
             if q.is_nan() || q < lo || q > hi {
                 return self.halt(StopReason::PositionLimit { joint: j, q_rad: q });
             }
             let qd = input.qd_rad_s[j];
-            if qd.is_nan() || qd.abs() > self.env.velocity_rad_s[j] {
+            if qd.is_nan() || qd.abs() > self.env.velocity_limit_rad_s[j] {
                 return self.halt(StopReason::VelocityLimit {
                     joint: j,
                     qd_rad_s: qd,
@@ -382,7 +382,7 @@ impl Supervisor {
         };
         for j in 0..n {
             let limit = self.env.torque_limit_nm[j];
-            let step = self.env.torque_rate_nm_s[j] * self.period_s;
+            let step = self.env.torque_rate_limit_nm_s[j] * self.period_s;
             let clamped = target[j].clamp(-limit, limit);
             let applied = clamped.clamp(self.last[j] - step, self.last[j] + step);
             out.limited[j] = applied != target[j];
@@ -582,7 +582,7 @@ mod tests {
     #[test]
     fn envelopes_are_validated_by_field() {
         let mut e = Envelope::uniform(4, 30.0, 1e3, (-3.0, 3.0), 5.0);
-        e.position_rad[2] = (1.0, -1.0);
+        e.position_limits_rad[2] = (1.0, -1.0);
         assert!(e
             .validate()
             .unwrap_err()

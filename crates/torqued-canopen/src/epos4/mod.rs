@@ -57,12 +57,20 @@ pub mod object {
 /// maxon's CANopen vendor id.
 pub const MAXON_VENDOR_ID: u32 = 0x0000_00FB;
 
+/// EMCY error codes the agent acts on (EPOS4 Firmware Specification, "Error code definition").
+pub mod emcy {
+    /// Heartbeat or life guard error: a consumer missed the master's heartbeat.
+    pub const HEARTBEAT_ERROR: u16 = 0x8130;
+    /// CAN bus off: the drive's CAN controller left the bus.
+    pub const CAN_BUS_OFF: u16 = 0x81FD;
+}
+
 /// An EMCY error code by name (the EPOS4 codes the agent reacts to; others get their class).
 pub fn emcy_name(code: u16) -> &'static str {
     match code {
         0x0000 => "no error / error reset",
-        0x8130 => "heartbeat or life guard error",
-        0x81FD => "CAN bus off",
+        emcy::HEARTBEAT_ERROR => "heartbeat or life guard error",
+        emcy::CAN_BUS_OFF => "CAN bus off",
         0x8120 => "CAN in error passive mode",
         0x8110 => "CAN overrun",
         0x8611 => "following error",
