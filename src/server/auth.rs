@@ -152,13 +152,12 @@ impl Tokens {
 #[derive(Clone)]
 pub struct Authenticator {
     tokens: Option<Arc<Tokens>>,
-    metrics: Arc<crate::telemetry::Metrics>,
 }
 
 impl Authenticator {
     /// `None`: no authentication, every caller is [`Principal::anonymous`].
-    pub fn new(tokens: Option<Arc<Tokens>>, metrics: Arc<crate::telemetry::Metrics>) -> Self {
-        Self { tokens, metrics }
+    pub fn new(tokens: Option<Arc<Tokens>>) -> Self {
+        Self { tokens }
     }
 }
 
@@ -171,8 +170,8 @@ impl tonic::service::Interceptor for Authenticator {
                     .metadata()
                     .get("authorization")
                     .and_then(|v| v.to_str().ok());
+                // Counted with every other error by `server::errors`.
                 tokens.authenticate(header).inspect_err(|e| {
-                    self.metrics.count_error(e.code());
                     tracing::debug!(reason = e.message(), "refused a call");
                 })?
             }

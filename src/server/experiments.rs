@@ -80,18 +80,13 @@ const CHUNK_BYTES: usize = 64 * 1024;
 /// How often a Watch reads the experiment again without an announcement.
 const WATCH_POLL: Duration = Duration::from_secs(1);
 
-fn internal(e: StoreError) -> Status {
-    tracing::error!(error = %e, "experiment store");
-    Status::internal(e.to_string())
-}
-
 async fn blocking<T: Send + 'static>(
     f: impl FnOnce() -> Result<T, StoreError> + Send + 'static,
 ) -> Result<T, Status> {
     tokio::task::spawn_blocking(f)
         .await
         .map_err(|e| Status::internal(format!("experiment store task: {e}")))?
-        .map_err(internal)
+        .map_err(super::errors::store)
 }
 
 impl Experiments {
@@ -344,7 +339,7 @@ impl ExperimentService for Experiments {
         let q = self.queue()?.clone();
         let id = rec.id.clone();
         let recording = tokio::task::spawn_blocking(move || {
-            let runs = q.store.runs(&id).map_err(internal)?;
+            let runs = q.store.runs(&id).map_err(super::errors::store)?;
             let row = runs.iter().find(|r| r.index == index).ok_or_else(|| {
                 Status::not_found(format!(
                     "run_index: experiment '{id}' has no finished run {index} ({} stored)",
@@ -353,7 +348,7 @@ impl ExperimentService for Experiments {
             })?;
             q.store
                 .series(&id, row.index)
-                .map_err(internal)?
+                .map_err(super::errors::store)?
                 .ok_or_else(|| Status::not_found(format!("run_index: no series for run {index}")))
         })
         .await

@@ -15,6 +15,7 @@
 pub mod agents;
 pub mod auth;
 pub mod config;
+pub mod errors;
 pub mod experiments;
 pub mod registry;
 mod stream;
@@ -109,14 +110,6 @@ impl Service {
         )
     }
 
-    /// Counts an error by its code on its way out.
-    fn counted<T>(&self, r: Result<T, Status>) -> Result<T, Status> {
-        if let Err(e) = &r {
-            self.metrics.count_error(e.code());
-        }
-        r
-    }
-
     /// The tonic service with this project's message size limits.
     pub fn into_server(self) -> ControlServiceServer<Self> {
         ControlServiceServer::new(self)
@@ -182,7 +175,7 @@ impl ControlService for Service {
                 warnings,
             }))
         })();
-        self.counted(result)
+        result
     }
 
     async fn get_session(
@@ -192,7 +185,7 @@ impl ControlService for Service {
         let result = principal_of(&request)
             .and_then(|caller| self.registry.get(&request.get_ref().session_id, &caller))
             .map(|info| Response::new(session_message(&info)));
-        self.counted(result)
+        result
     }
 
     async fn list_sessions(
@@ -208,7 +201,7 @@ impl ControlService for Service {
                 .collect();
             Response::new(pb::ListSessionsResponse { sessions })
         });
-        self.counted(result)
+        result
     }
 
     async fn close_session(
@@ -221,7 +214,7 @@ impl ControlService for Service {
             tracing::info!(session = %id, owner = %caller, "session closed");
             Ok(Response::new(pb::CloseSessionResponse {}))
         });
-        self.counted(result)
+        result
     }
 
     type ControlStream = ControlStream;
@@ -231,7 +224,7 @@ impl ControlService for Service {
         request: Request<Streaming<pb::ControlRequest>>,
     ) -> Result<Response<Self::ControlStream>, Status> {
         let result = self.attach(request).await;
-        self.counted(result)
+        result
     }
 
     type EchoStreamStream = Pin<Box<dyn Stream<Item = Result<pb::EchoResponse, Status>> + Send>>;
@@ -412,7 +405,7 @@ pub async fn serve_on(
         }
         let _ = workers_stop.send(true);
     };
-    let authenticator = Authenticator::new(tokens.map(Arc::new), metrics);
+    let authenticator = Authenticator::new(tokens.map(Arc::new));
     let authenticated = tonic::service::interceptor::InterceptedService::new(
         service.into_server(),
         authenticator.clone(),
@@ -432,6 +425,7 @@ pub async fn serve_on(
         builder = builder.tls_config(tls)?;
     }
     let served = builder
+        .layer(errors::CountErrorsLayer::new(metrics.clone()))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)

@@ -89,10 +89,9 @@ impl Attached {
         })
     }
 
-    /// Ends the stream with an error, counted.
+    /// Ends the stream with an error (counted by `server::errors` from the trailers).
     fn end_with(&mut self, status: Status) -> Option<Item> {
         self.ended = true;
-        self.metrics.count_error(status.code());
         Some(Err(status))
     }
 

@@ -304,3 +304,48 @@ async fn metrics_count_samples_rejections_and_errors() {
         .await
         .starts_with("HTTP/1.1 404"));
 }
+
+/// Every service's errors are counted, not only ControlService's: an ExperimentService call
+/// refused by the handler, an AgentService stream refused at its first message, and a call
+/// refused by the token interceptor.
+#[tokio::test]
+async fn errors_of_every_service_are_counted_once() {
+    use torqued::wire::proto::v1 as pb;
+    let metrics = std::sync::Arc::new(Metrics::default());
+    let addr = serve(ServeOptions {
+        tokens: Some(tokens()),
+        metrics: metrics.clone(),
+        ..Default::default()
+    })
+    .await;
+    let mut cfg = ClientConfig::plaintext(format!("http://{addr}"));
+    cfg.token = Some(TOKEN_A.to_string());
+    // No experiment store on this server: FAILED_PRECONDITION from the handler.
+    let mut experiments = torqued::client::experiments(&cfg).await.unwrap();
+    let err = experiments
+        .get(pb::GetExperimentRequest {
+            experiment_id: "exp-0".into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{err}");
+    assert_eq!(metrics.errors(Code::FailedPrecondition), 1);
+    // AgentService: the same refusal, for a stream.
+    let mut agents = torqued::client::agents(&cfg).await.unwrap();
+    let err = agents
+        .register(futures_util::stream::pending::<pb::AgentMessage>())
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{err}");
+    assert_eq!(metrics.errors(Code::FailedPrecondition), 2);
+    // A bad token on the experiment service: the interceptor's refusal, counted once.
+    cfg.token = Some("token-of-nobody-0123456789".into());
+    let mut experiments = torqued::client::experiments(&cfg).await.unwrap();
+    let err = experiments
+        .list(pb::ListExperimentsRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated, "{err}");
+    assert_eq!(metrics.errors(Code::Unauthenticated), 1);
+    assert_eq!(metrics.errors(Code::Internal), 0);
+}
