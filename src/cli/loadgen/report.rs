@@ -1,0 +1,113 @@
+//! What a load run measured: latency percentiles, per-phase counts, the JSON report and its
+//! printed form.
+
+use std::time::Duration;
+
+use hdrhistogram::Histogram;
+
+/// A latency summary, microseconds.
+#[derive(serde::Serialize, Debug, Clone, Copy)]
+pub(super) struct Percentiles {
+    pub(super) p50: f64,
+    pub(super) p90: f64,
+    pub(super) p99: f64,
+    pub(super) p999: f64,
+    pub(super) max: f64,
+}
+
+impl Percentiles {
+    pub(super) fn of(h: &Histogram<u64>) -> Self {
+        let us = |ns: u64| ns as f64 / 1e3;
+        Self {
+            p50: us(h.value_at_quantile(0.50)),
+            p90: us(h.value_at_quantile(0.90)),
+            p99: us(h.value_at_quantile(0.99)),
+            p999: us(h.value_at_quantile(0.999)),
+            max: us(h.max()),
+        }
+    }
+}
+
+/// One phase's counts, summed over its streams.
+pub(super) struct Phase {
+    pub(super) rtt: Histogram<u64>,
+    pub(super) sent: u64,
+    pub(super) received: u64,
+    pub(super) late: u64,
+    pub(super) reordered: u64,
+    pub(super) rejected: u64,
+    pub(super) elapsed: Duration,
+    pub(super) server_cpu_s: Option<f64>,
+    pub(super) own_cpu_s: Option<f64>,
+}
+
+impl Phase {
+    pub(super) fn percent(&self, cpu_s: Option<f64>) -> Option<f64> {
+        cpu_s.map(|s| 100.0 * s / self.elapsed.as_secs_f64())
+    }
+}
+
+#[derive(serde::Serialize)]
+pub(super) struct Report {
+    pub(super) target: String,
+    pub(super) sessions: usize,
+    pub(super) connections: usize,
+    pub(super) rate_hz: f64,
+    pub(super) duration_s: f64,
+    pub(super) rtt_us: Percentiles,
+    pub(super) echo_rtt_us: Percentiles,
+    /// rtt_us.p99 / echo_rtt_us.p99.
+    pub(super) p99_ratio: f64,
+    /// Control replies whose RTT exceeded one period (1 / rate).
+    pub(super) late: u64,
+    /// Control samples sent but never answered.
+    pub(super) lost: u64,
+    pub(super) reordered: u64,
+    pub(super) rejected: u64,
+    pub(super) sent: u64,
+    pub(super) received: u64,
+    /// Replies per second per session in the control phase.
+    pub(super) achieved_hz: f64,
+    /// The server's CPU time over the control phase, percent of one core (own server only).
+    pub(super) server_cpu_percent: Option<f64>,
+    /// The same over the echo phase.
+    pub(super) echo_server_cpu_percent: Option<f64>,
+    /// This load generator's own CPU time over the control phase, percent of one core.
+    pub(super) loadgen_cpu_percent: Option<f64>,
+    pub(super) echo_lost: u64,
+}
+
+pub(super) fn histogram() -> Histogram<u64> {
+    // 1 ns .. 60 s at 3 significant digits.
+    Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("valid bounds")
+}
+
+pub(super) fn print_report(r: &Report) {
+    let row = |name: &str, p: &Percentiles| {
+        println!(
+            "{name:<8} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
+            p.p50, p.p90, p.p99, p.p999, p.max
+        )
+    };
+    println!("RTT (µs)       p50       p90       p99     p99.9       max");
+    row("control", &r.rtt_us);
+    row("echo", &r.echo_rtt_us);
+    println!("control / echo at p99: {:.2}", r.p99_ratio);
+    println!(
+        "late (RTT > {:.0} µs): {} of {}   lost: {}   reordered: {}   rejected: {}",
+        1e6 / r.rate_hz,
+        r.late,
+        r.sent,
+        r.lost,
+        r.reordered,
+        r.rejected
+    );
+    println!("achieved: {:.1} Hz per session", r.achieved_hz);
+    let pct = |c: Option<f64>| c.map_or("not measured".to_string(), |c| format!("{c:.1} %"));
+    println!(
+        "CPU, % of one core: server {} (echo phase {}), loadgen {}",
+        pct(r.server_cpu_percent),
+        pct(r.echo_server_cpu_percent),
+        pct(r.loadgen_cpu_percent)
+    );
+}

@@ -1,0 +1,83 @@
+//! The `torqued serve` child a load run starts (a separate process: in-process, the server and
+//! the load would share one runtime and measure each other), and its CPU time from `/proc`.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+
+/// The server child: killed (SIGTERM, then SIGKILL) when dropped.
+pub(super) struct ServerChild {
+    pub(super) child: Child,
+    pub(super) addr: String,
+}
+
+impl ServerChild {
+    pub(super) fn start(sessions: usize) -> Result<Self> {
+        let exe = std::env::current_exe().context("locating the torqued binary")?;
+        let mut child = Command::new(exe)
+            .args(["serve", "--listen", "127.0.0.1:0", "--log", "warn"])
+            .args(["--max-sessions", &sessions.max(1).to_string()])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .context("starting `torqued serve`")?;
+        let stdout = child.stdout.take().context("the server's stdout")?;
+        let mut line = String::new();
+        BufReader::new(stdout)
+            .read_line(&mut line)
+            .context("reading the server's address")?;
+        let Some(addr) = line.trim().strip_prefix("torqued serve: listening on ") else {
+            let _ = child.kill();
+            bail!(
+                "the server printed '{}' instead of its address",
+                line.trim()
+            );
+        };
+        Ok(Self {
+            addr: addr.to_string(),
+            child,
+        })
+    }
+
+    /// User + system CPU seconds of the server so far.
+    pub(super) fn cpu_s(&self) -> Option<f64> {
+        cpu_s_of(&self.child.id().to_string())
+    }
+}
+
+/// User + system CPU seconds of a process so far (Linux /proc; `None` elsewhere).
+pub(super) fn cpu_s_of(pid: &str) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // Fields after the command name, which is in parentheses and may contain spaces.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / clock_ticks_per_s())
+}
+
+impl Drop for ServerChild {
+    fn drop(&mut self) {
+        let pid = self.child.id().to_string();
+        let _ = Command::new("kill").args(["-TERM", &pid]).status();
+        for _ in 0..200 {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+pub(super) fn clock_ticks_per_s() -> f64 {
+    Command::new("getconf")
+        .arg("CLK_TCK")
+        .output()
+        .ok()
+        .and_then(|o| String::from_utf8(o.stdout).ok())
+        .and_then(|s| s.trim().parse().ok())
+        .unwrap_or(100.0)
+}

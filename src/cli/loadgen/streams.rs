@@ -1,0 +1,341 @@
+//! The load itself: paced state samples (or echo payloads) on N streams, one pacing thread on an
+//! absolute schedule, a sender and a reader task per stream, RTTs against each seq's send time.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use hdrhistogram::Histogram;
+use prost::Message;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use torqued::client::{preset_request, Client};
+use torqued::wire::proto::v1 as pb;
+
+use super::report::{histogram, Phase};
+use super::server_child::{cpu_s_of, ServerChild};
+
+/// The sample sent at step k: the benchmark sinusoid with a small tracking error.
+pub(super) fn sample(k: u64, period_s: f64) -> (f64, [f64; 4], [f64; 4]) {
+    let t = k as f64 * period_s;
+    let w = 2.0 * std::f64::consts::PI * 0.25;
+    let amp = [0.5, 0.4, 0.6, 0.8];
+    let q = std::array::from_fn(|j| amp[j] * (w * t).sin() + 0.01 * (3.0 * t + j as f64).sin());
+    let qd = std::array::from_fn(|j| amp[j] * w * (w * t).cos());
+    (t, q, qd)
+}
+
+/// Send times of one stream, nanoseconds since the phase's start (0 = not sent).
+pub(super) fn send_log(n: u64) -> Arc<Vec<AtomicU64>> {
+    Arc::new((0..n).map(|_| AtomicU64::new(0)).collect())
+}
+
+pub(super) struct StreamResult {
+    pub(super) rtt: Histogram<u64>,
+    pub(super) received: u64,
+    pub(super) late: u64,
+    pub(super) reordered: u64,
+    pub(super) rejected: u64,
+}
+
+/// A stream of answers: `(seq, accepted)`, `None` at its end.
+pub(super) trait Replies {
+    async fn next_reply(&mut self) -> Result<Option<(u64, bool)>, tonic::Status>;
+}
+
+pub(super) struct ControlReplies(tonic::Streaming<pb::ControlResponse>);
+
+impl Replies for ControlReplies {
+    async fn next_reply(&mut self) -> Result<Option<(u64, bool)>, tonic::Status> {
+        loop {
+            match self.0.message().await?.and_then(|m| m.msg) {
+                None => return Ok(None),
+                Some(pb::control_response::Msg::Torque(t)) => return Ok(Some((t.seq, true))),
+                Some(pb::control_response::Msg::Event(e))
+                    if e.kind == pb::EventKind::SampleRejected as i32 =>
+                {
+                    return Ok(Some((e.seq, false)))
+                }
+                Some(_) => continue,
+            }
+        }
+    }
+}
+
+pub(super) struct EchoReplies(tonic::Streaming<pb::EchoResponse>);
+
+impl Replies for EchoReplies {
+    async fn next_reply(&mut self) -> Result<Option<(u64, bool)>, tonic::Status> {
+        Ok(self.0.message().await?.map(|m| (seq_of(&m.payload), true)))
+    }
+}
+
+/// The seq an echo payload carries in its first 8 bytes.
+pub(super) fn seq_of(payload: &[u8]) -> u64 {
+    let mut seq = [0u8; 8];
+    let len = payload.len().min(8);
+    seq[..len].copy_from_slice(&payload[..len]);
+    u64::from_le_bytes(seq)
+}
+
+/// Reads replies until `n` answers arrived or the stream went quiet for 2 s after the last send.
+pub(super) async fn read_replies(
+    replies: &mut impl Replies,
+    n: u64,
+    sent_at: &[AtomicU64],
+    start: Instant,
+    period: Duration,
+    done_sending: &tokio::sync::Notify,
+) -> Result<StreamResult> {
+    let mut r = StreamResult {
+        rtt: histogram(),
+        received: 0,
+        late: 0,
+        reordered: 0,
+        rejected: 0,
+    };
+    let mut expected = 0u64;
+    let mut sending = true;
+    while r.received + r.rejected < n {
+        let reply = if sending {
+            tokio::select! {
+                m = replies.next_reply() => m,
+                _ = done_sending.notified() => { sending = false; continue; }
+            }
+        } else {
+            match tokio::time::timeout(Duration::from_secs(2), replies.next_reply()).await {
+                Ok(m) => m,
+                Err(_) => break,
+            }
+        };
+        let Some((seq, accepted)) = reply? else { break };
+        let now = start.elapsed().as_nanos() as u64;
+        let Some(t0) = sent_at.get(seq as usize).map(|a| a.load(Ordering::Acquire)) else {
+            bail!("the server answered seq {seq}, which was never sent");
+        };
+        if seq != expected {
+            r.reordered += 1;
+        }
+        expected = seq + 1;
+        if !accepted {
+            r.rejected += 1;
+            continue;
+        }
+        let rtt = now.saturating_sub(t0).max(1);
+        r.rtt.record(rtt).context("recording an RTT")?;
+        if rtt > period.as_nanos() as u64 {
+            r.late += 1;
+        }
+        r.received += 1;
+    }
+    Ok(r)
+}
+
+/// Sends the ticks of every stream from one thread: tick k of stream i of m is due at
+/// t0 + (k + i/m)·period (an absolute schedule: a late wake-up does not lower the rate). A thread
+/// with `std::thread::sleep` paces to tens of microseconds; tokio's timer has 1 ms ticks, which
+/// would send every stream's sample in one burst per millisecond.
+pub(super) fn pace(t0: Instant, period: Duration, n: u64, ticks: Vec<mpsc::UnboundedSender<u64>>) {
+    let m = ticks.len() as f64;
+    for k in 0..n {
+        for (i, tx) in ticks.iter().enumerate() {
+            let due = t0 + period.mul_f64(k as f64 + i as f64 / m);
+            let now = Instant::now();
+            if due > now {
+                std::thread::sleep(due - now);
+            }
+            let _ = tx.send(k);
+        }
+    }
+}
+
+/// What a stream task is given: its ticks, the phase's clock, and the barrier at which every
+/// stream is ready before the pacing starts.
+pub(super) struct StreamCtx {
+    pub(super) n: u64,
+    pub(super) epoch: Instant,
+    pub(super) period: Duration,
+    pub(super) ticks: mpsc::UnboundedReceiver<u64>,
+    pub(super) ready: Arc<tokio::sync::Barrier>,
+}
+
+/// Logs the send time of tick k: nanoseconds since the epoch (0 means never sent).
+pub(super) fn log_send(sent_at: &[AtomicU64], k: u64, epoch: Instant) {
+    sent_at[k as usize].store(epoch.elapsed().as_nanos().max(1) as u64, Ordering::Release);
+}
+
+pub(super) async fn control_stream(mut client: Client, ctx: StreamCtx) -> Result<StreamResult> {
+    let StreamCtx {
+        n,
+        epoch,
+        period,
+        mut ticks,
+        ready,
+    } = ctx;
+    let opened = async {
+        let mut req = preset_request("paper-sim");
+        req.control_period_s = period.as_secs_f64();
+        let id = client
+            .create_session(req)
+            .await
+            .context("CreateSession")?
+            .session
+            .context("CreateSession returned no session")?
+            .id;
+        let stream = client.open(&id).await.context("opening Control")?;
+        anyhow::Ok((id, stream))
+    }
+    .await;
+    // Every stream passes the barrier, ready or not, so that a failure cannot hang the others.
+    ready.wait().await;
+    let (id, stream) = opened?;
+    let (sender, inbound) = stream.split();
+    let sent_at = send_log(n);
+    let done = Arc::new(tokio::sync::Notify::new());
+    let (log, notify) = (sent_at.clone(), done.clone());
+    let period_s = period.as_secs_f64();
+    let sending = tokio::spawn(async move {
+        while let Some(k) = ticks.recv().await {
+            let (t, q, qd) = sample(k, period_s);
+            log_send(&log, k, epoch);
+            if sender.send_state(k, t, &q, &qd).await.is_err() {
+                break;
+            }
+        }
+        notify.notify_one();
+        sender
+    });
+    let result = read_replies(
+        &mut ControlReplies(inbound),
+        n,
+        &sent_at,
+        epoch,
+        period,
+        &done,
+    )
+    .await;
+    let sender = sending.await.context("the sender task")?;
+    drop(sender);
+    let _ = client.close_session(&id).await;
+    result
+}
+
+pub(super) async fn echo_stream(mut client: Client, ctx: StreamCtx) -> Result<StreamResult> {
+    let StreamCtx {
+        n,
+        epoch,
+        period,
+        mut ticks,
+        ready,
+    } = ctx;
+    // The same bytes a state sample takes on the wire.
+    let (t, q, qd) = sample(1, period.as_secs_f64());
+    let payload = pb::ControlRequest {
+        msg: Some(pb::control_request::Msg::State(pb::StateSample {
+            seq: 1,
+            t_s: t,
+            q_rad: q.to_vec(),
+            qd_rad_s: qd.to_vec(),
+        })),
+    }
+    .encode_to_vec();
+    let (tx, rx) = mpsc::channel::<pb::EchoRequest>(256);
+    let opened = client
+        .raw()
+        .echo_stream(ReceiverStream::new(rx))
+        .await
+        .context("opening EchoStream");
+    ready.wait().await;
+    let inbound = opened?.into_inner();
+    let sent_at = send_log(n);
+    let done = Arc::new(tokio::sync::Notify::new());
+    let (log, notify) = (sent_at.clone(), done.clone());
+    let sending = tokio::spawn(async move {
+        while let Some(k) = ticks.recv().await {
+            log_send(&log, k, epoch);
+            // The seq rides in the first 8 bytes (an encoded sample is longer than that).
+            let mut p = payload.clone();
+            p[..8].copy_from_slice(&k.to_le_bytes());
+            if tx.send(pb::EchoRequest { payload: p }).await.is_err() {
+                break;
+            }
+        }
+        notify.notify_one();
+        tx
+    });
+    let result = read_replies(&mut EchoReplies(inbound), n, &sent_at, epoch, period, &done).await;
+    drop(sending.await.context("the sender task")?);
+    result
+}
+
+/// Runs one phase on `sessions` streams at once.
+pub(super) async fn phase(
+    clients: &[Client],
+    echo: bool,
+    n: u64,
+    period: Duration,
+    server: Option<&ServerChild>,
+) -> Result<Phase> {
+    let epoch = Instant::now();
+    let ready = Arc::new(tokio::sync::Barrier::new(clients.len() + 1));
+    let mut ticks = Vec::with_capacity(clients.len());
+    let tasks: Vec<_> = clients
+        .iter()
+        .map(|c| {
+            let (tx, rx) = mpsc::unbounded_channel();
+            ticks.push(tx);
+            let ctx = StreamCtx {
+                n,
+                epoch,
+                period,
+                ticks: rx,
+                ready: ready.clone(),
+            };
+            let c = c.clone();
+            tokio::spawn(async move {
+                if echo {
+                    echo_stream(c, ctx).await
+                } else {
+                    control_stream(c, ctx).await
+                }
+            })
+        })
+        .collect();
+    // Sessions are created and attached before the clock starts.
+    ready.wait().await;
+    let start = Instant::now() + Duration::from_millis(5);
+    let cpu0 = server.and_then(ServerChild::cpu_s);
+    let own0 = cpu_s_of("self");
+    let pacer = std::thread::spawn(move || pace(start, period, n, ticks));
+    let mut total = Phase {
+        rtt: histogram(),
+        sent: 0,
+        received: 0,
+        late: 0,
+        reordered: 0,
+        rejected: 0,
+        elapsed: Duration::ZERO,
+        server_cpu_s: None,
+        own_cpu_s: None,
+    };
+    for t in tasks {
+        let r = t.await.context("a stream task")??;
+        total.rtt.add(&r.rtt).context("merging histograms")?;
+        total.sent += n;
+        total.received += r.received;
+        total.late += r.late;
+        total.reordered += r.reordered;
+        total.rejected += r.rejected;
+    }
+    total.elapsed = start.elapsed();
+    if pacer.join().is_err() {
+        bail!("the pacing thread panicked");
+    }
+    total.server_cpu_s = server
+        .and_then(ServerChild::cpu_s)
+        .zip(cpu0)
+        .map(|(b, a)| b - a);
+    total.own_cpu_s = cpu_s_of("self").zip(own0).map(|(b, a)| b - a);
+    Ok(total)
+}
