@@ -43,7 +43,7 @@ use crate::control::{ControlOutput, Controller, ControllerConfig, ControllerErro
 use crate::differentiator::LevantDifferentiator;
 use crate::linalg::JointArray;
 use crate::model::{ArmModel, MAX_JOINTS};
-use crate::trajectory::reference::Reference;
+use crate::trajectory::reference::{Reference, MAX_PENDING_SPLICES};
 use crate::trajectory::{RefSample, Trajectory};
 
 /// Where a session's joint velocities come from.
@@ -315,7 +315,16 @@ impl Session {
                         });
                     }
                 }
-                self.reference.splice(trajectory, at_s, blend_s, self.n);
+                self.reference
+                    .splice(trajectory, at_s, blend_s)
+                    .map_err(|_| Rejection {
+                        kind: RejectionKind::OutOfOrder,
+                        field: "trajectory.splice_at_s".into(),
+                        reason: format!(
+                            "{MAX_PENDING_SPLICES} splices are already waiting for their time; \
+                             send this one once the next has taken effect"
+                        ),
+                    })?;
             }
         }
         self.ended_reported = false;
