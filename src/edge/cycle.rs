@@ -1,152 +1,52 @@
-//! The agent's cycle thread: bring-up, then one cycle per period.
+//! The agent's cycle thread: one cycle per period on drives that [`crate::edge::bring_up`]
+//! made operational, as read → update → write (the shape of ros2_control):
 //!
-//! One cycle k (at t_k = k · period, absolute-time sleeps):
-//! 1. take every frame that arrived (late TPDOs, heartbeats, EMCY) and the operator's requests;
-//! 2. the watchdogs: drive heartbeats, feedback PDOs, EMCY, NMT and CiA 402 states, the link;
-//! 3. the newest torque command, if it is new; the supervisor decides what to apply;
-//! 4. RPDO1 to every drive (controlword + target torque), then SYNC, then (when due) the
-//!    agent's heartbeat;
-//! 5. the TPDOs that answer this SYNC, waited for until half the period has gone;
-//! 6. publish the state sample (seq k, t_k) for the link and the report for the operator.
+//! ```text
+//! read     the frames that arrived since the last cycle (late TPDOs, heartbeats, EMCY), the
+//!          operator's requests and the link's newest torque command → plain-value `Inputs`
+//! update   `CycleLogic::update(now_s, &inputs) -> Outputs`: enabling, watchdogs, the safety
+//!          supervisor, controlwords and per-mille torques, the report (pure: no bus, no clock)
+//! write    RPDO1 to every drive (controlword + target torque), SYNC, the agent's heartbeat
+//! ```
+//!
+//! The drives answer the SYNC within the same cycle, so after the write the cycle collects
+//! those TPDOs (waiting until half the period has gone) and publishes them as the state sample
+//! (seq k, t_k) for the link; they are also what the next cycle's read hands to `update`.
 //!
 //! The torque computed from sample k is applied at cycle k + 1: every command carries the
 //! deadline t_k + 1.5 periods, so it counts at cycle k + 1 and never later. Nothing here
 //! allocates after the bring-up, locks, or waits for the network.
 //!
-//! With `lockstep` (sim only), step 6 is followed by a wait for the command answering sample
-//! k instead of the clock: the run is deterministic, whatever the machine's load.
+//! With `lockstep` (sim only), the publication is followed by a wait for the command answering
+//! sample k instead of the clock: the run is deterministic, whatever the machine's load.
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use super::{Phase, Refusal, Report, Shared, StateSample, TorqueCommand};
+use super::{Phase, Report, Shared, StateSample, TorqueCommand};
 use crate::canopen::{heartbeat_frame, sync_frame, CanFrame, Message, NmtState, NodeId};
-use crate::cia402::{DeviceCommand, PowerState, Statusword};
-use crate::drive::{BringUp, BringUpError, BringUpPhase, DriveConfig};
+use crate::cia402::DeviceCommand;
+use crate::edge::bring_up::Operational;
 use crate::edge::bus::{BusError, CanBus};
-use crate::edge::config::{EdgeConfig, JointConfig};
+use crate::edge::cycle_config::CycleConfig;
+use crate::edge::cycle_logic::{CycleLogic, DriveInputs, Events, Inputs, Outputs};
+use crate::edge::realtime::AbsoluteClock;
+use crate::epos4::cst;
 use crate::epos4::cst::Feedback;
-use crate::epos4::{cst, DriveSetup};
 use crate::model::MAX_JOINTS;
-use crate::safety::{Envelope, Fault, Input, StopReason, Supervisor, TorqueSetpoint};
+use crate::safety::{StopReason, TorqueSetpoint};
 
-/// What the cycle needs from the config.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CycleConfig {
-    pub period: Duration,
-    pub agent_node: NodeId,
-    pub joints: Vec<JointConfig>,
-    pub envelope: Envelope,
-    pub max_misses: u32,
-    pub feedback: Feedback,
-    pub setup: DriveSetup,
-    /// A drive whose heartbeat is older than this has failed.
-    pub drive_heartbeat_timeout: Duration,
-    /// The agent's own heartbeat period (a fraction of the drives' consumer timeout).
-    pub own_heartbeat_period: Duration,
-    pub enable_timeout: Duration,
-    pub lockstep: bool,
-    pub arm_on_start: bool,
-}
+/// How long a lockstep cycle waits for this SYNC's TPDOs: the simulated drives answer at once,
+/// but the machine may be loaded; the clock does not matter in lockstep.
+const LOCKSTEP_FEEDBACK_WINDOW: Duration = Duration::from_millis(100);
+/// How long a lockstep cycle waits for the server's answer before it cycles on: a stuck server
+/// must not stall the agent for ever (the supervisor counts the misses).
+const LOCKSTEP_ANSWER_LIMIT: Duration = Duration::from_secs(10);
 
-impl CycleConfig {
-    pub fn from_edge(c: &EdgeConfig) -> Self {
-        let period = Duration::from_millis(u64::from(c.cycle_ms));
-        Self {
-            period,
-            agent_node: c.agent_node,
-            joints: c.joints.clone(),
-            envelope: c.envelope,
-            max_misses: c.max_misses,
-            feedback: c.feedback,
-            setup: c.setup,
-            drive_heartbeat_timeout: Duration::from_millis(
-                3 * u64::from(c.setup.heartbeat_period_ms),
-            )
-            .max(3 * period),
-            own_heartbeat_period: Duration::from_millis(
-                (u64::from(c.setup.heartbeat_timeout_ms) / 4).max(1),
-            )
-            .max(period),
-            enable_timeout: Duration::from_millis(u64::from(c.enable_timeout_ms)),
-            lockstep: c.lockstep,
-            arm_on_start: c.arm_on_start,
-        }
-    }
-}
-
-/// Why the agent could not start cycling.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum CycleError {
-    #[error("bring-up: {0}")]
-    BringUp(#[from] BringUpError),
-    #[error("bus: {0}")]
-    Bus(#[from] BusError),
-}
-
-/// Brings every drive up (reset → boot-up → checks → setup and mapping, read back → start),
-/// all at once on the one bus. `progress` hears each drive that is ready.
-pub fn bring_up(
-    bus: &mut dyn CanBus,
-    cfg: &CycleConfig,
-    progress: &mut dyn FnMut(NodeId, &BringUpPhase),
-) -> Result<(), CycleError> {
-    let started = Instant::now();
-    let mut machines = Vec::with_capacity(cfg.joints.len());
-    let mut resets = Vec::with_capacity(cfg.joints.len());
-    for j in &cfg.joints {
-        let (m, reset) = BringUp::start(
-            DriveConfig {
-                node: j.node,
-                setup: cfg.setup,
-                feedback: cfg.feedback,
-                motor_rated_torque_nm: j.units.motor_rated_torque_nm,
-                boot_timeout: Duration::from_secs(5),
-                sdo_timeout: Duration::from_millis(200),
-            },
-            started.elapsed(),
-        );
-        machines.push(m);
-        resets.push(reset);
-    }
-    // Every machine listens before the first reset goes out, so no boot-up is missed.
-    for r in &resets {
-        bus.send(r)?;
-    }
-    let mut out = Vec::new();
-    let mut announced = vec![false; machines.len()];
-    loop {
-        let frame = bus.recv(Duration::from_millis(1))?;
-        let now = started.elapsed();
-        for m in &mut machines {
-            if let Some(f) = &frame {
-                m.on_frame(f, now, &mut out);
-            }
-            m.poll(now, &mut out);
-        }
-        for f in out.drain(..) {
-            bus.send(&f)?;
-        }
-        for (k, m) in machines.iter().enumerate() {
-            match m.phase() {
-                BringUpPhase::Failed(e) => return Err(CycleError::BringUp(e.clone())),
-                BringUpPhase::Ready if !announced[k] => {
-                    announced[k] = true;
-                    progress(m.node(), m.phase());
-                }
-                _ => {}
-            }
-        }
-        if announced.iter().all(|a| *a) {
-            return Ok(());
-        }
-    }
-}
-
-/// What the agent knows of one drive.
+/// What the frames said of one drive, between cycles.
 #[derive(Debug, Clone, Copy, Default)]
-struct Drive {
+struct DriveImage {
     statusword: u16,
     position_inc: i32,
     velocity_rpm: i32,
@@ -154,16 +54,14 @@ struct Drive {
     /// TPDOs of the current SYNC received.
     got_tpdo1: bool,
     got_tpdo2: bool,
-    /// A TPDO1 arrived since the last liveness check (late ones count: the drive is alive).
+    /// A TPDO1 arrived in this cycle so far (late ones count: the drive is alive).
     heard: bool,
-    /// Consecutive cycles without any TPDO1.
-    silent_cycles: u32,
+    /// `heard`, as of the end of the last cycle (what the next update is told).
+    answered: bool,
     last_heartbeat_s: f64,
     nmt: Option<NmtState>,
-    /// An EMCY with a non-zero code since the last arm.
+    /// The first EMCY with a non-zero code since the last read.
     emcy: Option<u16>,
-    /// The last controlword sent (for the fault-reset edge).
-    controlword: u16,
 }
 
 /// The cycle's state; [`Cycle::step`] is one cycle.
@@ -171,38 +69,37 @@ pub struct Cycle<B: CanBus> {
     bus: B,
     cfg: CycleConfig,
     shared: Arc<Shared>,
-    sup: Supervisor,
-    drives: [Drive; MAX_JOINTS],
+    logic: CycleLogic,
+    drives: [DriveImage; MAX_JOINTS],
     n: usize,
-    phase: Phase,
-    enabling_since_s: f64,
-    refusal: Option<Refusal>,
+    /// The joints' state from the TPDOs that answered the last SYNC.
     q_rad: [f64; MAX_JOINTS],
     qd_rad_s: [f64; MAX_JOINTS],
     prev_q_rad: Option<[f64; MAX_JOINTS]>,
     arm_seen: u64,
     stop_seen: u64,
     command_seen: u64,
-    commanded: [f64; MAX_JOINTS],
-    misses: u32,
     next_heartbeat_s: f64,
-    bus_fault: bool,
-    auto_armed: bool,
+    /// The transport failed since the last read (the logic latches it until an arm).
+    bus_error: bool,
+    /// A transport failure was logged since the last arm: once, so a dead bus does not flood
+    /// the log.
+    bus_error_logged: bool,
     k: u64,
     period_s: f64,
 }
 
 impl<B: CanBus> Cycle<B> {
-    /// After [`bring_up`]: every drive operational, configured, power stage off.
-    pub fn new(bus: B, cfg: CycleConfig, shared: Arc<Shared>) -> Result<Self, String> {
-        let period_s = cfg.period.as_secs_f64();
-        // The session gets the same torque limits: a command well beyond them is a server that
-        // does not honour the envelope, not rounding.
-        let sup = Supervisor::new(cfg.envelope, cfg.max_misses, period_s)?.stop_beyond(1.01);
+    /// Every drive operational, configured, power stage off: disarmed until an arm.
+    pub fn new(up: Operational<B>, shared: Arc<Shared>) -> Result<Self, String> {
+        let (bus, cfg) = up.into_parts();
+        let logic = CycleLogic::new(&cfg)?;
         let n = cfg.joints.len();
-        let mut drives = [Drive::default(); MAX_JOINTS];
+        let mut drives = [DriveImage::default(); MAX_JOINTS];
         for d in &mut drives[..n] {
             d.nmt = Some(NmtState::Operational);
+            // No cycle has ended yet: nothing to hold against a drive in the first one.
+            d.answered = true;
         }
         shared.report.publish(
             &Report {
@@ -219,24 +116,19 @@ impl<B: CanBus> Cycle<B> {
         Ok(Self {
             bus,
             n,
-            sup,
+            logic,
             drives,
-            phase: Phase::Disarmed,
-            enabling_since_s: 0.0,
-            refusal: None,
             q_rad: [0.0; MAX_JOINTS],
             qd_rad_s: [0.0; MAX_JOINTS],
             prev_q_rad: None,
             arm_seen: shared.arm_requests.load(Ordering::Acquire),
             stop_seen: shared.stop_requests.load(Ordering::Acquire),
             command_seen: shared.command.version(),
-            commanded: [0.0; MAX_JOINTS],
-            misses: 0,
             next_heartbeat_s: 0.0,
-            bus_fault: false,
-            auto_armed: false,
+            bus_error: false,
+            bus_error_logged: false,
             k: 0,
-            period_s,
+            period_s: cfg.period.as_secs_f64(),
             shared,
             cfg,
         })
@@ -248,7 +140,179 @@ impl<B: CanBus> Cycle<B> {
     }
 
     pub fn phase(&self) -> Phase {
-        self.phase
+        self.logic.phase()
+    }
+
+    /// One cycle at `now_s` (the cycle's nominal time, k · period).
+    pub fn step(&mut self, now_s: f64) {
+        let inputs = self.read(now_s);
+        let outputs = self.logic.update(now_s, &inputs);
+        self.log_and_count(&outputs.events);
+        self.write(now_s, &outputs);
+        self.collect_feedback(now_s);
+        self.publish(now_s, &outputs.report);
+    }
+
+    /// Read: what arrived since the last cycle, and the operator's and the link's news.
+    fn read(&mut self, now_s: f64) -> Inputs {
+        loop {
+            match self.bus.recv(Duration::ZERO) {
+                Ok(Some(f)) => self.on_frame(&f, now_s),
+                Ok(None) => break,
+                Err(e) => {
+                    self.on_bus_error(&e);
+                    break;
+                }
+            }
+        }
+        if self.k == 0 {
+            // Heartbeat ages count on the cycle's clock, which starts now (the bring-up has just
+            // heard every drive say operational).
+            for d in &mut self.drives[..self.n] {
+                d.last_heartbeat_s = now_s;
+            }
+        }
+        let stops = self.shared.stop_requests.load(Ordering::Acquire);
+        let stop_requested = stops != self.stop_seen;
+        self.stop_seen = stops;
+        let arms = self.shared.arm_requests.load(Ordering::Acquire);
+        let arm_requested = arms != self.arm_seen;
+        self.arm_seen = arms;
+        let command = match self.shared.latest_command() {
+            Some((v, c)) if v != self.command_seen => {
+                self.command_seen = v;
+                Some(TorqueSetpoint {
+                    deadline_s: c.deadline_s,
+                    tau_nm: c.tau_nm,
+                })
+            }
+            _ => None,
+        };
+        let mut inputs = Inputs {
+            cycle: self.k,
+            drives: [DriveInputs::default(); MAX_JOINTS],
+            command,
+            link_up: self.shared.link_up.load(Ordering::Acquire),
+            arm_requested,
+            stop_requested,
+            bus_error: std::mem::take(&mut self.bus_error),
+        };
+        for j in 0..self.n {
+            let d = &mut self.drives[j];
+            inputs.drives[j] = DriveInputs {
+                statusword: d.statusword,
+                q_rad: self.q_rad[j],
+                qd_rad_s: self.qd_rad_s[j],
+                tau_actual_nm: self.cfg.joints[j]
+                    .units
+                    .per_mille_to_torque_nm(d.torque_per_mille),
+                nmt: d.nmt,
+                heartbeat_age_s: now_s - d.last_heartbeat_s,
+                emcy_code: d.emcy.take(),
+                answered: d.answered,
+            };
+        }
+        inputs
+    }
+
+    /// What the update decided that the log and the counters must hear, in its order.
+    fn log_and_count(&mut self, events: &Events) {
+        if events.stopped_on_request {
+            self.count_stop(StopReason::Operator);
+        }
+        if events.arming {
+            // The arm acknowledged any transport failure: a new one is news again.
+            self.bus_error_logged = false;
+            tracing::info!("arming: enabling every drive");
+        }
+        if events.armed {
+            tracing::info!("armed: every drive in Operation enabled, torque on");
+        }
+        if events.missed {
+            self.shared.stats.misses.fetch_add(1, Ordering::Relaxed);
+        }
+        if let Some(why) = events.stopped {
+            self.count_stop(why);
+        }
+    }
+
+    fn count_stop(&self, why: StopReason) {
+        self.shared.stats.stops.fetch_add(1, Ordering::Relaxed);
+        tracing::warn!(reason = %why, "quick stop");
+    }
+
+    /// Write: RPDOs, SYNC, and (when due) the agent's heartbeat.
+    fn write(&mut self, now_s: f64, outputs: &Outputs) {
+        for j in 0..self.n {
+            let f = cst::rpdo1(
+                self.cfg.joints[j].node,
+                outputs.controlword[j],
+                outputs.torque_per_mille[j],
+            );
+            self.send(&f);
+        }
+        self.send(&sync_frame());
+        if now_s >= self.next_heartbeat_s {
+            self.send(&heartbeat_frame(self.cfg.agent_node, NmtState::Operational));
+            self.next_heartbeat_s = now_s + self.cfg.own_heartbeat_period.as_secs_f64();
+        }
+    }
+
+    /// The TPDOs that answer this cycle's SYNC, waited for until half the period has gone;
+    /// then the joints' state they give.
+    fn collect_feedback(&mut self, now_s: f64) {
+        // Only what arrives after the SYNC answers it.
+        for d in &mut self.drives[..self.n] {
+            d.got_tpdo1 = false;
+            d.got_tpdo2 = false;
+        }
+        let want_tpdo2 = self.cfg.feedback == Feedback::Full;
+        let window = if self.cfg.lockstep {
+            LOCKSTEP_FEEDBACK_WINDOW
+        } else {
+            self.cfg.period / 2
+        };
+        let until = Instant::now() + window;
+        while !self.drives[..self.n]
+            .iter()
+            .all(|d| d.got_tpdo1 && (d.got_tpdo2 || !want_tpdo2))
+        {
+            let left = until.saturating_duration_since(Instant::now());
+            match self.bus.recv(left) {
+                Ok(Some(f)) => self.on_frame(&f, now_s),
+                Ok(None) => break,
+                Err(e) => {
+                    self.on_bus_error(&e);
+                    break;
+                }
+            }
+        }
+        for j in 0..self.n {
+            let d = &mut self.drives[j];
+            d.answered = d.heard;
+            d.heard = false;
+            let u = &self.cfg.joints[j].units;
+            self.q_rad[j] = u.increments_to_rad(d.position_inc);
+            self.qd_rad_s[j] = match (want_tpdo2, self.prev_q_rad) {
+                (true, _) => u.rpm_to_rad_s(d.velocity_rpm),
+                (false, Some(prev)) => (self.q_rad[j] - prev[j]) / self.period_s,
+                (false, None) => 0.0,
+            };
+        }
+        self.prev_q_rad = Some(self.q_rad);
+    }
+
+    /// The state sample for the link and the report for the operator; the cycle is done.
+    fn publish(&mut self, now_s: f64, report: &Report) {
+        self.shared.publish_state(&StateSample {
+            seq: self.k,
+            t_s: now_s,
+            q_rad: self.q_rad,
+            qd_rad_s: self.qd_rad_s,
+        });
+        self.shared.report.publish(&report.words());
+        self.shared.stats.cycles.fetch_add(1, Ordering::Relaxed);
+        self.k += 1;
     }
 
     fn joint_of(&self, node: NodeId) -> Option<usize> {
@@ -297,294 +361,6 @@ impl<B: CanBus> Cycle<B> {
         }
     }
 
-    /// The first fault there is, in a fixed order (so a report names the root cause first).
-    fn fault(&self, now_s: f64) -> Option<Fault> {
-        if self.bus_fault {
-            return Some(Fault::BusOff);
-        }
-        for j in 0..self.n {
-            let d = &self.drives[j];
-            if let Some(code) = d.emcy {
-                return Some(if code == crate::epos4::emcy::CAN_BUS_OFF {
-                    Fault::BusOff
-                } else {
-                    Fault::DriveFault {
-                        joint: j,
-                        emcy_code: code,
-                    }
-                });
-            }
-            if d.nmt != Some(NmtState::Operational) {
-                return Some(Fault::LeftOperational { joint: j });
-            }
-            if now_s - d.last_heartbeat_s > self.cfg.drive_heartbeat_timeout.as_secs_f64() {
-                return Some(Fault::HeartbeatLost { joint: j });
-            }
-            if d.silent_cycles > 3 {
-                return Some(Fault::FeedbackLost { joint: j });
-            }
-        }
-        if !self.shared.link_up.load(Ordering::Acquire) {
-            return Some(Fault::ServerLost);
-        }
-        if self.phase == Phase::Running {
-            for j in 0..self.n {
-                let sw = Statusword(self.drives[j].statusword);
-                if sw.state() != PowerState::OperationEnabled || !sw.follows_command() {
-                    return Some(Fault::LeftOperationEnabled { joint: j });
-                }
-            }
-        }
-        None
-    }
-
-    fn stop(&mut self, why: StopReason) {
-        if !matches!(self.phase, Phase::Stopped(_)) {
-            self.shared.stats.stops.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!(reason = %why, "quick stop");
-        }
-        self.sup.stop();
-        self.phase = Phase::Stopped(why);
-    }
-
-    fn on_requests(&mut self, now_s: f64) {
-        let stops = self.shared.stop_requests.load(Ordering::Acquire);
-        if stops != self.stop_seen {
-            self.stop_seen = stops;
-            self.stop(StopReason::Operator);
-        }
-        let arms = self.shared.arm_requests.load(Ordering::Acquire);
-        if arms == self.arm_seen {
-            return;
-        }
-        self.arm_seen = arms;
-        if matches!(self.phase, Phase::Running | Phase::Enabling) {
-            return;
-        }
-        let silent_s = self.cfg.drive_heartbeat_timeout.as_secs_f64();
-        if let Some(j) = (0..self.n).find(|&j| self.drives[j].nmt != Some(NmtState::Operational)) {
-            self.refusal = Some(Refusal::DriveNotOperational { joint: j });
-        } else if let Some(j) =
-            (0..self.n).find(|&j| now_s - self.drives[j].last_heartbeat_s > silent_s)
-        {
-            // Enabling would stop at once for the same reason: say so instead.
-            self.refusal = Some(Refusal::DriveSilent { joint: j });
-        } else if !self.shared.link_up.load(Ordering::Acquire) {
-            self.refusal = Some(Refusal::NoServer);
-        } else {
-            self.refusal = None;
-            // The arm is the operator's acknowledgement of what stopped the arm.
-            for d in &mut self.drives[..self.n] {
-                d.emcy = None;
-                d.silent_cycles = 0;
-            }
-            self.bus_fault = false;
-            self.phase = Phase::Enabling;
-            self.enabling_since_s = now_s;
-            tracing::info!("arming: enabling every drive");
-        }
-    }
-
-    /// The controlword that walks a drive towards Operation enabled (a fault reset on a rising
-    /// edge of bit 7 when the drive is in Fault: the arm asked for it).
-    fn enabling_controlword(d: &Drive) -> u16 {
-        match Statusword(d.statusword).state() {
-            PowerState::Fault if d.controlword == DeviceCommand::FaultReset.controlword() => {
-                DeviceCommand::DisableVoltage.controlword()
-            }
-            PowerState::Fault => DeviceCommand::FaultReset.controlword(),
-            s => s
-                .next_towards_enabled()
-                .unwrap_or(DeviceCommand::SwitchOnAndEnable)
-                .controlword(),
-        }
-    }
-
-    /// One cycle at `now_s` (the cycle's nominal time, k · period).
-    pub fn step(&mut self, now_s: f64) {
-        // 1. What arrived since the last cycle.
-        loop {
-            match self.bus.recv(Duration::ZERO) {
-                Ok(Some(f)) => self.on_frame(&f, now_s),
-                Ok(None) => break,
-                Err(e) => {
-                    self.on_bus_error(&e);
-                    break;
-                }
-            }
-        }
-        if self.k == 0 {
-            for d in &mut self.drives[..self.n] {
-                d.last_heartbeat_s = now_s;
-            }
-        }
-        if self.cfg.arm_on_start && !self.auto_armed && self.shared.link_up.load(Ordering::Acquire)
-        {
-            self.auto_armed = true;
-            self.shared.request_arm();
-        }
-        self.on_requests(now_s);
-
-        // 2. Watchdogs.
-        let fault = self.fault(now_s);
-
-        // 3. The newest command, if new.
-        let command = match self.shared.latest_command() {
-            Some((v, c)) if v != self.command_seen => {
-                self.command_seen = v;
-                self.commanded = c.tau_nm;
-                Some(TorqueSetpoint {
-                    deadline_s: c.deadline_s,
-                    tau_nm: c.tau_nm,
-                })
-            }
-            _ => None,
-        };
-        let mut tau = [0.0; MAX_JOINTS];
-        let mut controlword = [DeviceCommand::DisableVoltage.controlword(); MAX_JOINTS];
-        match self.phase {
-            Phase::Disarmed => {}
-            Phase::Enabling => {
-                if let Some(f) = fault.filter(|f| !matches!(f, Fault::LeftOperationEnabled { .. }))
-                {
-                    self.stop(StopReason::Fault(f));
-                } else if (0..self.n).all(|j| {
-                    let sw = Statusword(self.drives[j].statusword);
-                    sw.state() == PowerState::OperationEnabled && sw.follows_command()
-                }) {
-                    self.sup.arm();
-                    self.phase = Phase::Running;
-                    self.misses = 0;
-                    tracing::info!("armed: every drive in Operation enabled, torque on");
-                } else if now_s - self.enabling_since_s > self.cfg.enable_timeout.as_secs_f64() {
-                    let joint = (0..self.n)
-                        .find(|&j| {
-                            Statusword(self.drives[j].statusword).state()
-                                != PowerState::OperationEnabled
-                        })
-                        .unwrap_or(0);
-                    self.stop(StopReason::Fault(Fault::EnableTimeout { joint }));
-                }
-                match self.phase {
-                    Phase::Enabling => {
-                        for j in 0..self.n {
-                            controlword[j] = Self::enabling_controlword(&self.drives[j]);
-                        }
-                    }
-                    // Armed this cycle: hold Operation enabled; torque from the next command.
-                    Phase::Running => {
-                        controlword = [DeviceCommand::SwitchOnAndEnable.controlword(); MAX_JOINTS]
-                    }
-                    _ => {}
-                }
-            }
-            Phase::Running => {
-                let out = self.sup.step(&Input {
-                    now_s,
-                    q_rad: self.q_rad,
-                    qd_rad_s: self.qd_rad_s,
-                    command,
-                    fault,
-                });
-                self.misses = out.misses;
-                if out.misses > 0 {
-                    self.shared.stats.misses.fetch_add(1, Ordering::Relaxed);
-                }
-                match out.stopped {
-                    Some(why) => self.stop(why),
-                    None => {
-                        tau = out.tau_nm;
-                        controlword = [DeviceCommand::SwitchOnAndEnable.controlword(); MAX_JOINTS];
-                    }
-                }
-            }
-            Phase::Stopped(_) => {}
-        }
-        if matches!(self.phase, Phase::Stopped(_)) {
-            tau = [0.0; MAX_JOINTS];
-            controlword = [DeviceCommand::QuickStop.controlword(); MAX_JOINTS];
-        }
-
-        // 4. RPDOs, SYNC, heartbeat.
-        let mut applied = [0.0; MAX_JOINTS];
-        for j in 0..self.n {
-            let units = &self.cfg.joints[j].units;
-            let pm = units.torque_to_per_mille(tau[j]).value;
-            // What the drive will actually produce, for the report.
-            applied[j] = units.per_mille_to_torque_nm(pm);
-            self.drives[j].controlword = controlword[j];
-            let f = cst::rpdo1(self.cfg.joints[j].node, controlword[j], pm);
-            self.send(&f);
-        }
-        for d in &mut self.drives[..self.n] {
-            d.got_tpdo1 = false;
-            d.got_tpdo2 = false;
-        }
-        self.send(&sync_frame());
-        if now_s >= self.next_heartbeat_s {
-            self.send(&heartbeat_frame(self.cfg.agent_node, NmtState::Operational));
-            self.next_heartbeat_s = now_s + self.cfg.own_heartbeat_period.as_secs_f64();
-        }
-
-        // 5. This SYNC's TPDOs.
-        let want_tpdo2 = self.cfg.feedback == Feedback::Full;
-        let window = if self.cfg.lockstep {
-            Duration::from_millis(100)
-        } else {
-            self.cfg.period / 2
-        };
-        let until = Instant::now() + window;
-        while !self.drives[..self.n]
-            .iter()
-            .all(|d| d.got_tpdo1 && (d.got_tpdo2 || !want_tpdo2))
-        {
-            let left = until.saturating_duration_since(Instant::now());
-            match self.bus.recv(left) {
-                Ok(Some(f)) => self.on_frame(&f, now_s),
-                Ok(None) => break,
-                Err(e) => {
-                    self.on_bus_error(&e);
-                    break;
-                }
-            }
-        }
-        for j in 0..self.n {
-            let d = &mut self.drives[j];
-            d.silent_cycles = if d.heard { 0 } else { d.silent_cycles + 1 };
-            d.heard = false;
-            let u = &self.cfg.joints[j].units;
-            self.q_rad[j] = u.increments_to_rad(d.position_inc);
-            self.qd_rad_s[j] = match (want_tpdo2, self.prev_q_rad) {
-                (true, _) => u.rpm_to_rad_s(d.velocity_rpm),
-                (false, Some(prev)) => (self.q_rad[j] - prev[j]) / self.period_s,
-                (false, None) => 0.0,
-            };
-        }
-        self.prev_q_rad = Some(self.q_rad);
-
-        // 6. Publish.
-        self.shared.publish_state(&StateSample {
-            seq: self.k,
-            t_s: now_s,
-            q_rad: self.q_rad,
-            qd_rad_s: self.qd_rad_s,
-        });
-        self.shared.report.publish(
-            &Report {
-                phase: self.phase,
-                refusal: self.refusal,
-                cycle: self.k,
-                misses: self.misses,
-                dof: self.n,
-                applied_nm: applied,
-                commanded_nm: self.commanded,
-            }
-            .words(),
-        );
-        self.shared.stats.cycles.fetch_add(1, Ordering::Relaxed);
-        self.k += 1;
-    }
-
     fn send(&mut self, f: &CanFrame) {
         if let Err(e) = self.bus.send(f) {
             self.on_bus_error(&e);
@@ -593,10 +369,11 @@ impl<B: CanBus> Cycle<B> {
 
     fn on_bus_error(&mut self, e: &BusError) {
         self.shared.stats.bus_errors.fetch_add(1, Ordering::Relaxed);
-        if !self.bus_fault {
+        if !self.bus_error_logged {
             tracing::error!(error = %e, "CAN transport failed");
         }
-        self.bus_fault = true;
+        self.bus_error_logged = true;
+        self.bus_error = true;
     }
 
     /// Waits (lockstep) for the command answering the last published sample, up to `limit`.
@@ -648,10 +425,12 @@ impl<B: CanBus> Cycle<B> {
             let now_s = self.k as f64 * self.period_s;
             self.step(now_s);
             if self.cfg.lockstep {
-                self.wait_for_answer(Duration::from_secs(10));
+                self.wait_for_answer(LOCKSTEP_ANSWER_LIMIT);
             }
         }
-        self.stop(StopReason::Operator);
+        if self.logic.stop(StopReason::Operator) {
+            self.count_stop(StopReason::Operator);
+        }
         for j in 0..self.n {
             let f = cst::rpdo1(
                 self.cfg.joints[j].node,
@@ -668,110 +447,6 @@ impl<B: CanBus> Cycle<B> {
     }
 }
 
-/// Sleeps to absolute times on CLOCK_MONOTONIC (`clock_nanosleep` with `TIMER_ABSTIME`), so
-/// late wake-ups do not accumulate into drift.
-struct AbsoluteClock {
-    start: libc::timespec,
-}
-
-fn now_monotonic() -> libc::timespec {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: a valid out-pointer; CLOCK_MONOTONIC always exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts
-}
-
-fn ts_ns(ts: &libc::timespec) -> i128 {
-    i128::from(ts.tv_sec) * 1_000_000_000 + i128::from(ts.tv_nsec)
-}
-
-impl AbsoluteClock {
-    fn start() -> Self {
-        Self {
-            start: now_monotonic(),
-        }
-    }
-
-    /// Sleeps until `start + offset`; returns how late it woke (zero if the time had passed
-    /// and it did not sleep, then the lateness is how far past it is).
-    fn sleep_until(&mut self, offset: Duration) -> Duration {
-        let target_ns = ts_ns(&self.start) + offset.as_nanos() as i128;
-        let target = libc::timespec {
-            tv_sec: (target_ns / 1_000_000_000) as libc::time_t,
-            tv_nsec: (target_ns % 1_000_000_000) as libc::c_long,
-        };
-        loop {
-            // SAFETY: valid pointers; a null remainder is allowed with TIMER_ABSTIME.
-            let r = unsafe {
-                libc::clock_nanosleep(
-                    libc::CLOCK_MONOTONIC,
-                    libc::TIMER_ABSTIME,
-                    &target,
-                    std::ptr::null_mut(),
-                )
-            };
-            if r != libc::EINTR {
-                break;
-            }
-        }
-        let late = ts_ns(&now_monotonic()) - target_ns;
-        Duration::from_nanos(late.max(0) as u64)
-    }
-}
-
-/// Applies the real-time settings to the calling thread; returns a warning per setting the
-/// host refused (the agent runs on, and says so).
-pub fn apply_realtime(rt: &crate::edge::config::Realtime) -> Vec<String> {
-    let mut warnings = Vec::new();
-    let errno = || std::io::Error::last_os_error().to_string();
-    if rt.lock_memory {
-        // SAFETY: plain syscall with flags.
-        if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
-            warnings.push(format!(
-                "mlockall refused ({}): page faults may delay cycles; give the agent \
-                 CAP_IPC_LOCK or a memlock ulimit",
-                errno()
-            ));
-        }
-    }
-    if let Some(cpu) = rt.cpu_core {
-        // SAFETY: a zeroed cpu_set_t is empty; CPU_SET stays inside it for cpu < CPU_SETSIZE.
-        let r = unsafe {
-            let mut set: libc::cpu_set_t = std::mem::zeroed();
-            if cpu < libc::CPU_SETSIZE as usize {
-                libc::CPU_SET(cpu, &mut set);
-                libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
-            } else {
-                -1
-            }
-        };
-        if r != 0 {
-            warnings.push(format!(
-                "pinning the cycle to core {cpu} refused ({})",
-                errno()
-            ));
-        }
-    }
-    if rt.priority > 0 {
-        let param = libc::sched_param {
-            sched_priority: i32::from(rt.priority),
-        };
-        // SAFETY: a valid sched_param for the calling thread (pid 0).
-        if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
-            warnings.push(format!(
-                "SCHED_FIFO priority {} refused ({}): the cycle runs under the normal \
-                 scheduler; give the agent CAP_SYS_NICE or an rtprio ulimit",
-                rt.priority,
-                errno()
-            ));
-        }
-    }
-    warnings
-}
-
 /// The command a link publishes for sample `seq` (for tests that play the server).
 pub fn answer(shared: &Shared, seq: u64, deadline_s: f64, tau_nm: [f64; MAX_JOINTS]) {
     shared.publish_command(&TorqueCommand {
@@ -784,8 +459,12 @@ pub fn answer(shared: &Shared, seq: u64, deadline_s: f64, tau_nm: [f64; MAX_JOIN
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cia402::PowerState;
+    use crate::edge::bring_up::bring_up;
     use crate::edge::bus::sim::{SimBus, SimClock};
     use crate::edge::config::EdgeConfig;
+    use crate::edge::Refusal;
+    use crate::safety::Fault;
 
     fn config() -> CycleConfig {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/edge-sim.toml");
@@ -794,9 +473,8 @@ mod tests {
     }
 
     /// A cycle on simulated drives, brought up, with the link "up" (the test plays the server).
-    fn cycle() -> (Cycle<SimBus>, Arc<Shared>) {
-        let cfg = config();
-        let mut bus = SimBus::for_joints(
+    fn cycle_with(cfg: CycleConfig) -> (Cycle<SimBus>, Arc<Shared>) {
+        let bus = SimBus::for_joints(
             crate::model::ArmModel::paper_arm(),
             &cfg.joints,
             &[0.0; 4],
@@ -805,11 +483,11 @@ mod tests {
         )
         .unwrap();
         let mut ready = vec![];
-        bring_up(&mut bus, &cfg, &mut |n, _| ready.push(n)).unwrap();
+        let up = bring_up(bus, cfg, &mut |n, _| ready.push(n)).unwrap();
         assert_eq!(ready.len(), 4);
         let shared = Shared::new();
         shared.link_up.store(true, Ordering::Release);
-        (Cycle::new(bus, cfg, shared.clone()).unwrap(), shared)
+        (Cycle::new(up, shared.clone()).unwrap(), shared)
     }
 
     /// Runs `cycles` cycles; before each, answers the last sample with `tau` (if given).
@@ -824,7 +502,11 @@ mod tests {
     }
 
     fn armed() -> (Cycle<SimBus>, Arc<Shared>) {
-        let (mut c, shared) = cycle();
+        armed_with(config())
+    }
+
+    fn armed_with(cfg: CycleConfig) -> (Cycle<SimBus>, Arc<Shared>) {
+        let (mut c, shared) = cycle_with(cfg);
         run(&mut c, &shared, 3, None);
         assert_eq!(c.phase(), Phase::Disarmed, "never armed by itself");
         shared.request_arm();
@@ -922,9 +604,10 @@ mod tests {
 
     #[test]
     fn a_drive_fault_stops_the_arm_and_an_arm_needs_the_cause_gone() {
-        let (mut c, shared) = armed();
+        let mut cfg = config();
         // Short, so the unpowered arm has no time to fall beyond its limits meanwhile.
-        c.cfg.enable_timeout = Duration::from_millis(40);
+        cfg.enable_timeout = Duration::from_millis(40);
+        let (mut c, shared) = armed_with(cfg);
         c.bus_mut().inject_fault(2, 0x8611);
         run(&mut c, &shared, 1, Some([0.0; MAX_JOINTS]));
         assert_eq!(

@@ -4,12 +4,15 @@
 //! its config.
 //!
 //! Three parts, joined only by lock-free slots ([`crate::edge::handoff::Latest`]) and atomics:
-//! - [`cycle`]: the cycle thread (read → supervise → write, ros2_control style): bring-up, the
-//!   CiA 402 enabling, SYNC/RPDO/heartbeat, the watchdogs and [`crate::safety::Supervisor`].
+//! - the cycle thread: the OS real-time settings ([`realtime`]), the bring-up of every drive
+//!   ([`bring_up`], which yields the [`bring_up::Operational`] bus a cycle needs), then
+//!   [`cycle`], one cycle per period as read → update → write (ros2_control style):
+//!   SYNC/RPDO/heartbeat on the bus around the pure [`cycle_logic`] (the CiA 402 enabling, the
+//!   watchdogs and [`crate::safety::Supervisor`]), configured by [`cycle_config`].
 //!   It never waits for the network: it takes the newest torque command there is.
 //! - [`link`]: the async gRPC side: a session on the server, one Control stream, reconnects
 //!   with backoff. It never touches the bus.
-//! - [`control`]: the operator's endpoint (HTTP on loopback): `GET /status`, `POST /arm`,
+//! - [`operator`]: the operator's endpoint (HTTP on loopback): `GET /status`, `POST /arm`,
 //!   `POST /stop`, `GET /metrics`.
 //! - [`experiments`] (with an `[experiments]` section): the arm registered with the server's
 //!   `AgentService`; assigned runs go through their own sessions, handed over to the link.
@@ -17,13 +20,17 @@
 //! A stop (any fault, a lost server, K missed deadlines, a limit, an operator) is a quick stop
 //! of every drive; torque comes back only after an explicit arm (`torqued edge arm`).
 
+pub mod bring_up;
 pub mod bus;
 pub mod config;
 pub mod cycle;
+pub mod cycle_config;
+pub mod cycle_logic;
 pub mod experiments;
 pub mod handoff;
 pub mod link;
 pub mod operator;
+pub mod realtime;
 mod report;
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -186,7 +193,7 @@ pub enum AgentError {
     #[error("opening the bus: {0}")]
     Bus(#[from] crate::edge::bus::BusError),
     #[error("{0}")]
-    Cycle(#[from] cycle::CycleError),
+    BringUp(#[from] bring_up::NotOperational),
     #[error("control endpoint {addr}: {source}")]
     Control {
         addr: String,
@@ -224,7 +231,7 @@ pub fn spawn_cycle(
     shared: Arc<Shared>,
 ) -> Result<std::thread::JoinHandle<()>, AgentError> {
     use crate::edge::config::Transport;
-    let cycle_cfg = cycle::CycleConfig::from_edge(cfg);
+    let cycle_cfg = cycle_config::CycleConfig::from_edge(cfg);
     match &cfg.transport {
         Transport::Sim => {
             let clock = if cfg.lockstep {
@@ -258,8 +265,8 @@ pub fn spawn_cycle(
 }
 
 fn start_thread<B: crate::edge::bus::CanBus + 'static>(
-    mut bus: B,
-    cfg: cycle::CycleConfig,
+    bus: B,
+    cfg: cycle_config::CycleConfig,
     rt: crate::edge::config::Realtime,
     shared: Arc<Shared>,
 ) -> Result<std::thread::JoinHandle<()>, AgentError> {
@@ -267,15 +274,15 @@ fn start_thread<B: crate::edge::bus::CanBus + 'static>(
     let handle = std::thread::Builder::new()
         .name("torqued-cycle".into())
         .spawn(move || {
-            for w in cycle::apply_realtime(&rt) {
+            for w in realtime::apply(&rt) {
                 tracing::warn!("{w}");
             }
-            let up = cycle::bring_up(&mut bus, &cfg, &mut |node, _| {
+            let up = bring_up::bring_up(bus, cfg, &mut |node, _| {
                 tracing::info!(%node, "drive ready: configured, mapping read back, operational");
             });
             let started = up
                 .map_err(AgentError::from)
-                .and_then(|()| cycle::Cycle::new(bus, cfg, shared).map_err(AgentError::Config));
+                .and_then(|up| cycle::Cycle::new(up, shared).map_err(AgentError::Config));
             match started {
                 Ok(c) => {
                     let _ = ready_tx.send(Ok(()));

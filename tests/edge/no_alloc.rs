@@ -235,13 +235,15 @@ fn a_safety_supervisor_cycle_does_not_allocate_through_misses_and_a_stop() {
 #[test]
 fn an_edge_agent_cycle_on_simulated_drives_does_not_allocate() {
     use std::sync::atomic::Ordering;
+    use torqued::edge::bring_up::bring_up;
     use torqued::edge::bus::sim::{SimBus, SimClock};
-    use torqued::edge::cycle::{answer, bring_up, Cycle, CycleConfig};
+    use torqued::edge::cycle::{answer, Cycle};
+    use torqued::edge::cycle_config::CycleConfig;
     use torqued::edge::{Phase, Shared};
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/edge-sim.toml");
     let c = torqued::edge::config::EdgeConfig::load(std::path::Path::new(path)).unwrap();
     let cfg = CycleConfig::from_edge(&c);
-    let mut bus = SimBus::for_joints(
+    let bus = SimBus::for_joints(
         ArmModel::paper_arm(),
         &cfg.joints,
         &[0.0; 4],
@@ -249,11 +251,11 @@ fn an_edge_agent_cycle_on_simulated_drives_does_not_allocate() {
         SimClock::Virtual,
     )
     .unwrap();
-    bring_up(&mut bus, &cfg, &mut |_, _| {}).unwrap();
     let h = cfg.period.as_secs_f64();
+    let up = bring_up(bus, cfg, &mut |_, _| {}).unwrap();
     let shared = Shared::new();
     shared.link_up.store(true, Ordering::Release);
-    let mut cycle = Cycle::new(bus, cfg, shared.clone()).unwrap();
+    let mut cycle = Cycle::new(up, shared.clone()).unwrap();
     let mut k = 0u64;
     let step = |cycle: &mut Cycle<SimBus>, k: &mut u64| {
         if let Some(s) = shared.latest_state() {

@@ -13,9 +13,11 @@ use std::time::{Duration, Instant};
 
 use torqued::closed_loop::{self, ClosedLoopConfig};
 use torqued::control::{Controller, ControllerConfig, ControllerGains, ControllerKind};
+use torqued::edge::bring_up::bring_up;
 use torqued::edge::bus::sim::{SimBus, SimClock};
 use torqued::edge::config::EdgeConfig;
-use torqued::edge::cycle::{bring_up, Cycle, CycleConfig};
+use torqued::edge::cycle::Cycle;
+use torqued::edge::cycle_config::CycleConfig;
 use torqued::edge::{link, Phase, Shared};
 use torqued::model::ArmModel;
 use torqued::sim::SensorModel;
@@ -129,7 +131,7 @@ fn the_sim_twin_tracks_the_benchmark_as_well_as_the_closed_loop() {
     let cfg = config(&format!("http://{addr}"));
     let cycle_cfg = CycleConfig::from_edge(&cfg);
     assert_eq!(cycle_cfg.period, Duration::from_secs_f64(PERIOD_S));
-    let mut bus = SimBus::for_joints(
+    let bus = SimBus::for_joints(
         ArmModel::paper_arm(),
         &cfg.joints,
         &[0.0; 4],
@@ -137,9 +139,9 @@ fn the_sim_twin_tracks_the_benchmark_as_well_as_the_closed_loop() {
         SimClock::Virtual,
     )
     .unwrap();
-    bring_up(&mut bus, &cycle_cfg, &mut |_, _| {}).unwrap();
+    let up = bring_up(bus, cycle_cfg, &mut |_, _| {}).unwrap();
     let shared = Shared::new();
-    let mut cycle = Cycle::new(bus, cycle_cfg, shared.clone()).unwrap();
+    let mut cycle = Cycle::new(up, shared.clone()).unwrap();
     let client = torqued::edge::client_config(&cfg).unwrap();
     rt.spawn(link::run(
         link::LinkConfig::from_edge(&cfg, client),
