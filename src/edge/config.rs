@@ -4,6 +4,11 @@
 //!
 //! `torqued edge run`, `check` and `bus-load --config` read it. Every key is commented in
 //! `examples/edge-epos4.toml` and `examples/edge-sim.toml`, and tabulated in `docs/edge.md`.
+//!
+//! Every value an error can be about is a `Spanned` field, so its line comes from the parser
+//! ([`crate::config_file`]); a key left out points at its table. Each section has its own
+//! checking function, in the order the file documents them; the few rules that join two
+//! sections (the bus load, the sim-only keys, the experiment poses) run after both are checked.
 
 use std::path::Path;
 
@@ -12,74 +17,63 @@ use toml::Spanned;
 
 use crate::canopen::busload::{CycleLoad, Verdict};
 use crate::canopen::NodeId;
+use crate::config_file::{KeyError, Source};
 use crate::epos4::cst::{self, Feedback};
 use crate::epos4::{DriveSetup, JointUnits};
 use crate::model::MAX_JOINTS;
-use crate::model_file::line_of;
 use crate::safety::Envelope;
+
+// The defaults of the keys a file may leave out (documented in examples/edge-*.toml).
+const DEFAULT_MAX_MISSES: u32 = 5;
+const DEFAULT_HEARTBEAT_TIMEOUT_MS: u16 = 100;
+const DEFAULT_HEARTBEAT_PERIOD_MS: u16 = 50;
+const DEFAULT_ENABLE_TIMEOUT_MS: u32 = 1000;
+const DEFAULT_CONTROL_LISTEN: &str = "127.0.0.1:9310";
+const DEFAULT_GAINS: &str = "paper-experiment";
+const DEFAULT_TRAJECTORY: &str = "hold";
+const DEFAULT_BITRATE_BIT_S: u32 = 1_000_000;
+const DEFAULT_SPEED_LIMIT_RAD_S: f64 = 0.5;
+const DEFAULT_SETTLE_S: f64 = 0.5;
+
+fn default_misses() -> u32 {
+    DEFAULT_MAX_MISSES
+}
+fn default_gains() -> String {
+    DEFAULT_GAINS.into()
+}
+fn default_feedback() -> Feedback {
+    Feedback::Full
+}
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct FileAgent {
-    node_id: u8,
-    cycle_hz: f64,
+    node_id: Spanned<u8>,
+    cycle_hz: Spanned<f64>,
     #[serde(default = "default_misses")]
     max_misses: u32,
-    #[serde(default = "default_hb_timeout")]
-    heartbeat_timeout_ms: u16,
-    #[serde(default = "default_hb_period")]
-    heartbeat_period_ms: u16,
-    #[serde(default = "default_enable_timeout")]
-    enable_timeout_ms: u32,
-    #[serde(default = "default_control_listen")]
-    control_listen: String,
-    #[serde(default)]
-    rt_priority: u8,
+    heartbeat_timeout_ms: Option<Spanned<u16>>,
+    heartbeat_period_ms: Option<Spanned<u16>>,
+    enable_timeout_ms: Option<Spanned<u32>>,
+    control_listen: Option<Spanned<String>>,
+    rt_priority: Option<Spanned<u8>>,
     cpu_core: Option<usize>,
     #[serde(default)]
     lock_memory: bool,
-    #[serde(default)]
-    lockstep: bool,
-    #[serde(default)]
-    arm_on_start: bool,
-}
-
-fn default_enable_timeout() -> u32 {
-    1000
-}
-fn default_control_listen() -> String {
-    "127.0.0.1:9310".into()
-}
-
-fn default_misses() -> u32 {
-    5
-}
-fn default_hb_timeout() -> u16 {
-    100
-}
-fn default_hb_period() -> u16 {
-    50
+    lockstep: Option<Spanned<bool>>,
+    arm_on_start: Option<Spanned<bool>>,
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct FileServer {
-    url: String,
+    url: Spanned<String>,
     token: Option<String>,
     #[serde(default = "default_gains")]
     gains: String,
-    #[serde(default = "default_trajectory")]
-    trajectory: String,
+    trajectory: Option<Spanned<String>>,
     ca_file: Option<String>,
     domain: Option<String>,
-}
-
-fn default_trajectory() -> String {
-    "hold".into()
-}
-
-fn default_gains() -> String {
-    "paper-experiment".into()
 }
 
 /// Where the CAN frames go.
@@ -99,26 +93,18 @@ pub enum Transport {
 #[serde(deny_unknown_fields)]
 struct FileBus {
     /// sim, socketcan, slcan-tcp or slcan-serial.
-    transport: String,
+    transport: Spanned<String>,
     interface: Option<String>,
     address: Option<String>,
     device: Option<String>,
-    #[serde(default = "default_bitrate")]
-    bitrate: u32,
+    bitrate: Option<Spanned<u32>>,
     #[serde(default = "default_feedback")]
     feedback: Feedback,
     /// Run above 80 % bus load anyway.
     #[serde(default)]
     force: bool,
     /// sim only: where the simulated arm starts, rad (default all 0).
-    initial_q_rad: Option<Vec<f64>>,
-}
-
-fn default_bitrate() -> u32 {
-    1_000_000
-}
-fn default_feedback() -> Feedback {
-    Feedback::Full
+    initial_q_rad: Option<Spanned<Vec<f64>>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -141,19 +127,10 @@ struct FileJoint {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct FileExperiments {
-    arm: String,
-    #[serde(default = "default_speed_limit")]
-    speed_limit_rad_s: f64,
-    rest_q_rad: Option<Vec<f64>>,
-    #[serde(default = "default_settle")]
-    settle_s: f64,
-}
-
-fn default_speed_limit() -> f64 {
-    0.5
-}
-fn default_settle() -> f64 {
-    0.5
+    arm: Spanned<String>,
+    speed_limit_rad_s: Option<Spanned<f64>>,
+    rest_q_rad: Option<Spanned<Vec<f64>>>,
+    settle_s: Option<Spanned<f64>>,
 }
 
 /// The agent's part in remote experiments (`[experiments]`): it registers its arm with the
@@ -175,7 +152,7 @@ pub struct ExperimentArm {
 struct FileEdge {
     agent: FileAgent,
     server: FileServer,
-    experiments: Option<FileExperiments>,
+    experiments: Option<Spanned<FileExperiments>>,
     bus: Spanned<FileBus>,
     joint: Vec<Spanned<FileJoint>>,
 }
@@ -238,337 +215,102 @@ pub struct EdgeConfig {
 }
 
 /// A config that cannot be used: `file:line: key: reason`.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{path}:{line}: {key}: {reason}")]
-pub struct EdgeConfigError {
-    pub path: String,
-    pub line: usize,
-    pub key: String,
-    pub reason: String,
+pub type EdgeConfigError = KeyError;
+
+/// `[agent]`, checked.
+struct Agent {
+    node: NodeId,
+    cycle_hz: f64,
+    cycle_ms: u8,
+    max_misses: u32,
+    heartbeat_timeout_ms: u16,
+    heartbeat_period_ms: u16,
+    enable_timeout_ms: u32,
+    control_listen: String,
+    realtime: Realtime,
+}
+
+/// `[server]`, checked.
+struct Server {
+    url: String,
+    trajectory: String,
+}
+
+/// `[bus]`, checked.
+struct Bus {
+    transport: Transport,
+    bitrate_bit_s: u32,
+}
+
+/// The value of an optional key, or its default.
+fn or_default<T: Clone>(value: Option<&Spanned<T>>, default: T) -> T {
+    value.map_or(default, |v| v.get_ref().clone())
 }
 
 impl EdgeConfig {
     pub fn load(path: &Path) -> Result<Self, EdgeConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|e| EdgeConfigError {
-            path: path.display().to_string(),
+        let shown = path.display().to_string();
+        let text = crate::config_file::read(path).map_err(|e| KeyError {
+            path: shown.clone(),
             line: 1,
             key: "file".into(),
-            reason: format!("cannot read: {e}"),
+            reason: format!("cannot read: {}", e.source),
         })?;
-        Self::parse(&text, &path.display().to_string())
+        Self::parse(&text, &shown)
     }
 
     pub fn parse(text: &str, path: &str) -> Result<Self, EdgeConfigError> {
-        let err = |line: usize, key: &str, reason: String| EdgeConfigError {
-            path: path.to_string(),
-            line,
-            key: key.to_string(),
-            reason,
-        };
-        let line_of_key = |key: &str| {
-            text.lines()
-                .position(|l| l.trim_start().starts_with(key))
-                .map_or(1, |i| i + 1)
-        };
-        let f: FileEdge = toml::from_str(text).map_err(|e| {
-            err(
-                e.span().map_or(1, |s| line_of(text, s.start)),
-                "syntax",
-                e.message().to_string(),
-            )
-        })?;
-        let agent_node = NodeId::new(f.agent.node_id)
-            .map_err(|e| err(line_of_key("node_id"), "agent.node_id", e.to_string()))?;
-        let period_ms = 1000.0 / f.agent.cycle_hz;
-        if !(f.agent.cycle_hz.is_finite()
-            && (period_ms - period_ms.round()).abs() < 1e-9
-            && (1.0..=255.0).contains(&period_ms.round()))
-        {
-            return Err(err(
-                line_of_key("cycle_hz"),
-                "agent.cycle_hz",
-                format!(
-                    "{} Hz: the period must be a whole number of ms in 1..=255 (the EPOS4's \
-                     interpolation period 0x60C2 counts ms): 1000, 500, 250, 200, 100 …",
-                    f.agent.cycle_hz
-                ),
-            ));
-        }
-        if f.agent.heartbeat_timeout_ms == 0 || f.agent.heartbeat_period_ms == 0 {
-            return Err(err(
-                line_of_key("heartbeat"),
-                "agent.heartbeat_*_ms",
-                "must be > 0".into(),
-            ));
-        }
-        if !f.server.url.starts_with("http://") && !f.server.url.starts_with("https://") {
-            return Err(err(
-                line_of_key("url"),
-                "server.url",
-                format!(
-                    "'{}' is not http://HOST:PORT or https://HOST:PORT",
-                    f.server.url
-                ),
-            ));
-        }
-        let n = f.joint.len();
-        if !(1..=MAX_JOINTS).contains(&n) {
-            return Err(err(
-                1,
-                "joint",
-                format!("{n} [[joint]] tables; between 1 and {MAX_JOINTS} are supported"),
-            ));
-        }
-        let mut envelope = Envelope::uniform(n, 1.0, 1.0, (-1.0, 1.0), 1.0);
-        let mut joints = Vec::with_capacity(n);
-        for (j, spanned) in f.joint.iter().enumerate() {
-            let line = line_of(text, spanned.span().start);
-            let fj = spanned.get_ref();
-            let key = |k: &str| format!("joint[{j}].{k}");
-            let node = NodeId::new(fj.node).map_err(|e| err(line, &key("node"), e.to_string()))?;
-            if node == agent_node {
-                return Err(err(
-                    line,
-                    &key("node"),
-                    format!("{node} is the agent's own node id"),
-                ));
-            }
-            if let Some(other) = joints.iter().position(|o: &JointConfig| o.node == node) {
-                return Err(err(
-                    line,
-                    &key("node"),
-                    format!("{node} is already joint[{other}]'s"),
-                ));
-            }
-            let units = JointUnits {
-                gear_ratio: fj.gear_ratio,
-                gearbox_efficiency: fj.gearbox_efficiency,
-                increments_per_motor_turn: fj.increments_per_motor_turn,
-                direction: fj.direction,
-                zero_offset_increments: fj.zero_offset_increments,
-                motor_rated_torque_nm: fj.motor_rated_torque_nm,
-                torque_limit_nm: fj.torque_limit_nm,
-            };
-            units
-                .validate(&format!("joint[{j}]"))
-                .map_err(|e| err(line, &e.field, e.reason))?;
-            envelope.torque_limit_nm[j] = fj.torque_limit_nm;
-            envelope.torque_rate_limit_nm_s[j] = fj.torque_rate_nm_s;
-            envelope.position_limits_rad[j] =
-                (fj.position_limits_rad[0], fj.position_limits_rad[1]);
-            envelope.velocity_limit_rad_s[j] = fj.velocity_limit_rad_s;
-            joints.push(JointConfig { node, units });
-        }
-        if let Err(reason) = envelope.validate() {
-            let j = reason
-                .strip_prefix("joint[")
-                .and_then(|r| r.split(']').next())
-                .and_then(|d| d.parse::<usize>().ok())
-                .unwrap_or(0);
-            let line = f.joint.get(j).map_or(1, |s| line_of(text, s.span().start));
-            let (key, why) = reason.split_once(": ").unwrap_or(("joint", &reason));
-            return Err(err(line, key, why.to_string()));
-        }
-        let bus_line = line_of(text, f.bus.span().start);
-        let bus = f.bus.into_inner();
-        let need = |v: Option<String>, k: &str| {
-            v.ok_or_else(|| {
-                err(
-                    bus_line,
-                    &format!("bus.{k}"),
-                    format!("required for transport = \"{}\"", bus.transport),
-                )
-            })
-        };
-        let transport = match bus.transport.as_str() {
-            "sim" => Transport::Sim,
-            "socketcan" => Transport::Socketcan {
-                interface: need(bus.interface.clone(), "interface")?,
-            },
-            "slcan-tcp" => Transport::SlcanTcp {
-                address: need(bus.address.clone(), "address")?,
-            },
-            "slcan-serial" => Transport::SlcanSerial {
-                device: need(bus.device.clone(), "device")?,
-            },
-            other => {
-                return Err(err(
-                    bus_line,
-                    "bus.transport",
-                    format!("'{other}': one of sim, socketcan, slcan-tcp, slcan-serial"),
-                ))
-            }
-        };
-        if crate::canopen::slcan::bitrate_command(bus.bitrate).is_none() {
-            return Err(err(
-                bus_line,
-                "bus.bitrate",
-                format!("{} bit/s is not a CAN bit rate (10k … 1M)", bus.bitrate),
-            ));
-        }
-        let load = cst::cycle_load(n, bus.feedback);
-        if load.verdict(f.agent.cycle_hz, f64::from(bus.bitrate)) == Verdict::Refuse && !bus.force {
-            return Err(err(
-                bus_line,
-                "bus",
-                format!(
-                    "{:.1} % worst-case load at {} Hz on {} bit/s (above 80 %): lower \
-                     agent.cycle_hz, set feedback = \"minimal\", split the bus, or set force = true",
-                    100.0 * load.fraction(f.agent.cycle_hz, f64::from(bus.bitrate)),
-                    f.agent.cycle_hz,
-                    bus.bitrate
-                ),
-            ));
-        }
-        let sim = transport == Transport::Sim;
-        for (set, key) in [
-            (f.agent.lockstep, "agent.lockstep"),
-            (f.agent.arm_on_start, "agent.arm_on_start"),
-            (bus.initial_q_rad.is_some(), "bus.initial_q_rad"),
-        ] {
-            if set && !sim {
-                let k = key.rsplit('.').next().unwrap_or(key);
-                return Err(err(
-                    line_of_key(k),
-                    key,
-                    "only with transport = \"sim\" (a real arm is armed by an operator, \
-                     on the clock)"
-                        .into(),
-                ));
-            }
-        }
-        let sim_initial_q_rad = bus.initial_q_rad.clone().unwrap_or_else(|| vec![0.0; n]);
-        if sim_initial_q_rad.len() != n || sim_initial_q_rad.iter().any(|q| !q.is_finite()) {
-            return Err(err(
-                line_of_key("initial_q_rad"),
-                "bus.initial_q_rad",
-                format!("{n} finite angles, one per [[joint]]"),
-            ));
-        }
-        if f.agent.rt_priority > 99 {
-            return Err(err(
-                line_of_key("rt_priority"),
-                "agent.rt_priority",
-                format!(
-                    "{}: SCHED_FIFO priorities are 1..=99 (0 = off)",
-                    f.agent.rt_priority
-                ),
-            ));
-        }
-        if f.agent.enable_timeout_ms == 0 {
-            return Err(err(
-                line_of_key("enable_timeout_ms"),
-                "agent.enable_timeout_ms",
-                "must be > 0".into(),
-            ));
-        }
-        if f.agent
-            .control_listen
-            .parse::<std::net::SocketAddr>()
-            .is_err()
-        {
-            return Err(err(
-                line_of_key("control_listen"),
-                "agent.control_listen",
-                format!("'{}' is not HOST:PORT", f.agent.control_listen),
-            ));
-        }
-        let traj = f.server.trajectory.as_str();
-        if traj != "hold" && !crate::trajectory::Case::PRESETS.contains(&traj) {
-            return Err(err(
-                line_of_key("trajectory"),
-                "server.trajectory",
-                format!(
-                    "'{traj}': hold, or one of {}",
-                    crate::trajectory::Case::PRESETS.join(", ")
-                ),
-            ));
-        }
-        let experiments = match &f.experiments {
-            None => None,
-            Some(x) => {
-                let key = |k: &str| format!("experiments.{k}");
-                crate::wire::arm_name::check_arm_name(&x.arm)
-                    .map_err(|r| err(line_of_key("arm"), &key("arm"), r))?;
-                let slowest = envelope.velocity_limit_rad_s[..n]
-                    .iter()
-                    .copied()
-                    .fold(f64::INFINITY, f64::min);
-                if !(x.speed_limit_rad_s.is_finite()
-                    && x.speed_limit_rad_s > 0.0
-                    && x.speed_limit_rad_s < slowest)
-                {
-                    return Err(err(
-                        line_of_key("speed_limit_rad_s"),
-                        &key("speed_limit_rad_s"),
-                        format!(
-                            "{} rad/s: must be > 0 and below every joint's velocity_limit_rad_s ({slowest})",
-                            x.speed_limit_rad_s
-                        ),
-                    ));
-                }
-                let rest = x.rest_q_rad.clone().unwrap_or_else(|| vec![0.0; n]);
-                let inside = rest.len() == n
-                    && rest.iter().enumerate().all(|(j, q)| {
-                        let (lo, hi) = envelope.position_limits_rad[j];
-                        q.is_finite() && *q > lo && *q < hi
-                    });
-                if !inside {
-                    return Err(err(
-                        line_of_key("rest_q_rad"),
-                        &key("rest_q_rad"),
-                        format!("{n} angles, each inside its joint's position_limits_rad"),
-                    ));
-                }
-                if !(x.settle_s.is_finite() && (0.0..=60.0).contains(&x.settle_s)) {
-                    return Err(err(
-                        line_of_key("settle_s"),
-                        &key("settle_s"),
-                        format!("{} s: must be in [0, 60]", x.settle_s),
-                    ));
-                }
-                Some(ExperimentArm {
-                    arm: x.arm.clone(),
-                    speed_limit_rad_s: x.speed_limit_rad_s,
-                    rest_q_rad: rest,
-                    settle_s: x.settle_s,
-                })
-            }
-        };
-        let cycle_ms = period_ms.round() as u8;
+        let src = Source::new(path, text);
+        let f: FileEdge = src
+            .parse()
+            .map_err(|e| src.at_line(e.line, "syntax", e.message))?;
+        let agent = agent(&src, &f.agent)?;
+        let server = server(&src, &f.server)?;
+        let (joints, envelope) = joints(&src, &f.joint, agent.node)?;
+        let bus = bus(&src, &f.bus, agent.cycle_hz, joints.len())?;
+        let sim_initial_q_rad = sim_only(&src, &f.agent, &f.bus, &bus.transport, joints.len())?;
+        let experiments = f
+            .experiments
+            .as_ref()
+            .map(|x| experiments(&src, x, &envelope))
+            .transpose()?;
+        let FileServer {
+            token,
+            gains,
+            ca_file,
+            domain,
+            ..
+        } = f.server;
+        let file_bus = f.bus.into_inner();
         Ok(Self {
             experiments,
-            enable_timeout_ms: f.agent.enable_timeout_ms,
-            control_listen: f.agent.control_listen,
-            realtime: Realtime {
-                priority: f.agent.rt_priority,
-                cpu_core: f.agent.cpu_core,
-                lock_memory: f.agent.lock_memory,
-            },
-            lockstep: f.agent.lockstep,
-            arm_on_start: f.agent.arm_on_start,
-            ca_file: f.server.ca_file,
-            domain: f.server.domain,
-            trajectory: f.server.trajectory,
+            enable_timeout_ms: agent.enable_timeout_ms,
+            control_listen: agent.control_listen,
+            realtime: agent.realtime,
+            lockstep: or_default(f.agent.lockstep.as_ref(), false),
+            arm_on_start: or_default(f.agent.arm_on_start.as_ref(), false),
+            ca_file,
+            domain,
+            trajectory: server.trajectory,
             sim_initial_q_rad,
-            agent_node,
-            cycle_hz: f.agent.cycle_hz,
-            cycle_ms,
-            max_misses: f.agent.max_misses,
-            server_url: f.server.url,
-            token: f.server.token,
-            gains: f.server.gains,
-            transport,
-            bitrate: bus.bitrate,
-            feedback: bus.feedback,
-            force: bus.force,
+            agent_node: agent.node,
+            cycle_hz: agent.cycle_hz,
+            cycle_ms: agent.cycle_ms,
+            max_misses: agent.max_misses,
+            server_url: server.url,
+            token,
+            gains,
+            transport: bus.transport,
+            bitrate: bus.bitrate_bit_s,
+            feedback: file_bus.feedback,
+            force: file_bus.force,
             joints,
             envelope,
             setup: DriveSetup {
-                master_node: agent_node,
-                heartbeat_timeout_ms: f.agent.heartbeat_timeout_ms,
-                heartbeat_period_ms: f.agent.heartbeat_period_ms,
-                cycle_ms,
+                master_node: agent.node,
+                heartbeat_timeout_ms: agent.heartbeat_timeout_ms,
+                heartbeat_period_ms: agent.heartbeat_period_ms,
+                cycle_ms: agent.cycle_ms,
             },
         })
     }
@@ -577,6 +319,344 @@ impl EdgeConfig {
     pub fn bus_load(&self) -> CycleLoad {
         cst::cycle_load(self.joints.len(), self.feedback)
     }
+}
+
+/// `[agent]`: the agent's node, the cycle, the heartbeats and the cycle thread.
+fn agent(src: &Source<'_>, a: &FileAgent) -> Result<Agent, KeyError> {
+    let node = NodeId::new(*a.node_id.get_ref())
+        .map_err(|e| src.at(&a.node_id, "agent.node_id", e.to_string()))?;
+    let cycle_hz = *a.cycle_hz.get_ref();
+    let period_ms = 1000.0 / cycle_hz;
+    if !(cycle_hz.is_finite()
+        && (period_ms - period_ms.round()).abs() < 1e-9
+        && (1.0..=255.0).contains(&period_ms.round()))
+    {
+        return Err(src.at(
+            &a.cycle_hz,
+            "agent.cycle_hz",
+            format!(
+                "{cycle_hz} Hz: the period must be a whole number of ms in 1..=255 (the EPOS4's \
+                 interpolation period 0x60C2 counts ms): 1000, 500, 250, 200, 100 …"
+            ),
+        ));
+    }
+    let heartbeat_timeout_ms = or_default(
+        a.heartbeat_timeout_ms.as_ref(),
+        DEFAULT_HEARTBEAT_TIMEOUT_MS,
+    );
+    let heartbeat_period_ms =
+        or_default(a.heartbeat_period_ms.as_ref(), DEFAULT_HEARTBEAT_PERIOD_MS);
+    // The defaults are > 0, so a zero was written: point at the one that is.
+    for heartbeat_ms in [&a.heartbeat_timeout_ms, &a.heartbeat_period_ms]
+        .into_iter()
+        .flatten()
+    {
+        if *heartbeat_ms.get_ref() == 0 {
+            return Err(src.at(heartbeat_ms, "agent.heartbeat_*_ms", "must be > 0"));
+        }
+    }
+    let rt_priority = or_default(a.rt_priority.as_ref(), 0);
+    if let Some(p) = a.rt_priority.as_ref().filter(|p| *p.get_ref() > 99) {
+        return Err(src.at(
+            p,
+            "agent.rt_priority",
+            format!("{rt_priority}: SCHED_FIFO priorities are 1..=99 (0 = off)"),
+        ));
+    }
+    let enable_timeout_ms = or_default(a.enable_timeout_ms.as_ref(), DEFAULT_ENABLE_TIMEOUT_MS);
+    if let Some(t) = a.enable_timeout_ms.as_ref().filter(|t| *t.get_ref() == 0) {
+        return Err(src.at(t, "agent.enable_timeout_ms", "must be > 0"));
+    }
+    let control_listen = or_default(a.control_listen.as_ref(), DEFAULT_CONTROL_LISTEN.into());
+    if let Some(c) = a.control_listen.as_ref() {
+        if c.get_ref().parse::<std::net::SocketAddr>().is_err() {
+            return Err(src.at(
+                c,
+                "agent.control_listen",
+                format!("'{control_listen}' is not HOST:PORT"),
+            ));
+        }
+    }
+    Ok(Agent {
+        node,
+        cycle_hz,
+        cycle_ms: period_ms.round() as u8,
+        max_misses: a.max_misses,
+        heartbeat_timeout_ms,
+        heartbeat_period_ms,
+        enable_timeout_ms,
+        control_listen,
+        realtime: Realtime {
+            priority: rt_priority,
+            cpu_core: a.cpu_core,
+            lock_memory: a.lock_memory,
+        },
+    })
+}
+
+/// `[server]`: where the session is opened, and its initial reference.
+fn server(src: &Source<'_>, s: &FileServer) -> Result<Server, KeyError> {
+    let url = s.url.get_ref();
+    if !url.starts_with("http://") && !url.starts_with("https://") {
+        return Err(src.at(
+            &s.url,
+            "server.url",
+            format!("'{url}' is not http://HOST:PORT or https://HOST:PORT"),
+        ));
+    }
+    let trajectory = or_default(s.trajectory.as_ref(), DEFAULT_TRAJECTORY.into());
+    if let Some(t) = s.trajectory.as_ref() {
+        let traj = t.get_ref().as_str();
+        if traj != "hold" && !crate::trajectory::Case::PRESETS.contains(&traj) {
+            return Err(src.at(
+                t,
+                "server.trajectory",
+                format!(
+                    "'{traj}': hold, or one of {}",
+                    crate::trajectory::Case::PRESETS.join(", ")
+                ),
+            ));
+        }
+    }
+    Ok(Server {
+        url: url.clone(),
+        trajectory,
+    })
+}
+
+/// `[[joint]]`: per joint its drive, its units and its envelope. A joint's errors point at its
+/// `[[joint]]` header: the key names the joint by index, and the header is where that index is
+/// told apart (the tables are alike).
+fn joints(
+    src: &Source<'_>,
+    tables: &[Spanned<FileJoint>],
+    agent_node: NodeId,
+) -> Result<(Vec<JointConfig>, Envelope), KeyError> {
+    let n = tables.len();
+    if !(1..=MAX_JOINTS).contains(&n) {
+        // One too many: the first table beyond the limit.
+        let line = tables.get(MAX_JOINTS).map_or(1, |t| src.line_of(t));
+        return Err(src.at_line(
+            line,
+            "joint",
+            format!("{n} [[joint]] tables; between 1 and {MAX_JOINTS} are supported"),
+        ));
+    }
+    let mut envelope = Envelope::uniform(n, 1.0, 1.0, (-1.0, 1.0), 1.0);
+    let mut joints = Vec::with_capacity(n);
+    for (j, table) in tables.iter().enumerate() {
+        let line = src.line_of(table);
+        let fj = table.get_ref();
+        let key = |k: &str| format!("joint[{j}].{k}");
+        let node =
+            NodeId::new(fj.node).map_err(|e| src.at_line(line, key("node"), e.to_string()))?;
+        if node == agent_node {
+            return Err(src.at_line(
+                line,
+                key("node"),
+                format!("{node} is the agent's own node id"),
+            ));
+        }
+        if let Some(other) = joints.iter().position(|o: &JointConfig| o.node == node) {
+            return Err(src.at_line(
+                line,
+                key("node"),
+                format!("{node} is already joint[{other}]'s"),
+            ));
+        }
+        let units = JointUnits {
+            gear_ratio: fj.gear_ratio,
+            gearbox_efficiency: fj.gearbox_efficiency,
+            increments_per_motor_turn: fj.increments_per_motor_turn,
+            direction: fj.direction,
+            zero_offset_increments: fj.zero_offset_increments,
+            motor_rated_torque_nm: fj.motor_rated_torque_nm,
+            torque_limit_nm: fj.torque_limit_nm,
+        };
+        units
+            .validate(&format!("joint[{j}]"))
+            .map_err(|e| src.at_line(line, e.field, e.reason))?;
+        envelope.torque_limit_nm[j] = fj.torque_limit_nm;
+        envelope.torque_rate_limit_nm_s[j] = fj.torque_rate_nm_s;
+        envelope.position_limits_rad[j] = (fj.position_limits_rad[0], fj.position_limits_rad[1]);
+        envelope.velocity_limit_rad_s[j] = fj.velocity_limit_rad_s;
+        joints.push(JointConfig { node, units });
+    }
+    envelope.validate().map_err(|e| {
+        // The count was checked above, so a `dof` error cannot reach here; line 1 if it did.
+        let line = e
+            .joint
+            .and_then(|j| tables.get(j))
+            .map_or(1, |t| src.line_of(t));
+        src.at_line(line, e.field(), e.reason)
+    })?;
+    Ok((joints, envelope))
+}
+
+/// `[bus]`: the transport, its bit rate, and whether the cycle fits on it.
+fn bus(
+    src: &Source<'_>,
+    table: &Spanned<FileBus>,
+    cycle_hz: f64,
+    joint_count: usize,
+) -> Result<Bus, KeyError> {
+    let bus_line = src.line_of(table);
+    let b = table.get_ref();
+    let kind = b.transport.get_ref();
+    // A transport's own key that was left out: at the [bus] header, where it belongs.
+    let need = |v: &Option<String>, k: &str| {
+        v.clone().ok_or_else(|| {
+            src.at_line(
+                bus_line,
+                format!("bus.{k}"),
+                format!("required for transport = \"{kind}\""),
+            )
+        })
+    };
+    let transport = match kind.as_str() {
+        "sim" => Transport::Sim,
+        "socketcan" => Transport::Socketcan {
+            interface: need(&b.interface, "interface")?,
+        },
+        "slcan-tcp" => Transport::SlcanTcp {
+            address: need(&b.address, "address")?,
+        },
+        "slcan-serial" => Transport::SlcanSerial {
+            device: need(&b.device, "device")?,
+        },
+        other => {
+            return Err(src.at(
+                &b.transport,
+                "bus.transport",
+                format!("'{other}': one of sim, socketcan, slcan-tcp, slcan-serial"),
+            ))
+        }
+    };
+    let bitrate_bit_s = or_default(b.bitrate.as_ref(), DEFAULT_BITRATE_BIT_S);
+    if crate::canopen::slcan::bitrate_command(bitrate_bit_s).is_none() {
+        return Err(src.at_line(
+            src.line_or(b.bitrate.as_ref(), bus_line),
+            "bus.bitrate",
+            format!("{bitrate_bit_s} bit/s is not a CAN bit rate (10k … 1M)"),
+        ));
+    }
+    let load = cst::cycle_load(joint_count, b.feedback);
+    let bitrate = f64::from(bitrate_bit_s);
+    if load.verdict(cycle_hz, bitrate) == Verdict::Refuse && !b.force {
+        return Err(src.at_line(
+            bus_line,
+            "bus",
+            format!(
+                "{:.1} % worst-case load at {cycle_hz} Hz on {bitrate_bit_s} bit/s (above 80 %): \
+                 lower agent.cycle_hz, set feedback = \"minimal\", split the bus, or set \
+                 force = true",
+                100.0 * load.fraction(cycle_hz, bitrate),
+            ),
+        ));
+    }
+    Ok(Bus {
+        transport,
+        bitrate_bit_s,
+    })
+}
+
+/// The keys that only a simulated bus may set; the simulated arm's initial angles.
+fn sim_only(
+    src: &Source<'_>,
+    a: &FileAgent,
+    table: &Spanned<FileBus>,
+    transport: &Transport,
+    joint_count: usize,
+) -> Result<Vec<f64>, KeyError> {
+    let b = table.get_ref();
+    if *transport != Transport::Sim {
+        let on = |v: &Option<Spanned<bool>>| v.as_ref().filter(|v| *v.get_ref()).map(|v| v.span());
+        for (set, key) in [
+            (on(&a.lockstep), "agent.lockstep"),
+            (on(&a.arm_on_start), "agent.arm_on_start"),
+            (
+                b.initial_q_rad.as_ref().map(|v| v.span()),
+                "bus.initial_q_rad",
+            ),
+        ] {
+            if let Some(span) = set {
+                return Err(src.at_line(
+                    src.line(span),
+                    key,
+                    "only with transport = \"sim\" (a real arm is armed by an operator, on the \
+                     clock)",
+                ));
+            }
+        }
+    }
+    let q_rad = or_default(b.initial_q_rad.as_ref(), vec![0.0; joint_count]);
+    if q_rad.len() != joint_count || q_rad.iter().any(|q| !q.is_finite()) {
+        return Err(src.at_line(
+            src.line_or(b.initial_q_rad.as_ref(), src.line_of(table)),
+            "bus.initial_q_rad",
+            format!("{joint_count} finite angles, one per [[joint]]"),
+        ));
+    }
+    Ok(q_rad)
+}
+
+/// `[experiments]`: the arm's name, and the moves between runs inside the joints' envelope.
+fn experiments(
+    src: &Source<'_>,
+    table: &Spanned<FileExperiments>,
+    envelope: &Envelope,
+) -> Result<ExperimentArm, KeyError> {
+    let table_line = src.line_of(table);
+    let x = table.get_ref();
+    let n = envelope.dof;
+    let key = |k: &str| format!("experiments.{k}");
+    crate::wire::arm_name::check_arm_name(x.arm.get_ref())
+        .map_err(|r| src.at(&x.arm, key("arm"), r))?;
+    let slowest_rad_s = envelope.velocity_limit_rad_s[..n]
+        .iter()
+        .copied()
+        .fold(f64::INFINITY, f64::min);
+    let speed_limit_rad_s = or_default(x.speed_limit_rad_s.as_ref(), DEFAULT_SPEED_LIMIT_RAD_S);
+    if !(speed_limit_rad_s.is_finite()
+        && speed_limit_rad_s > 0.0
+        && speed_limit_rad_s < slowest_rad_s)
+    {
+        return Err(src.at_line(
+            src.line_or(x.speed_limit_rad_s.as_ref(), table_line),
+            key("speed_limit_rad_s"),
+            format!(
+                "{speed_limit_rad_s} rad/s: must be > 0 and below every joint's \
+                 velocity_limit_rad_s ({slowest_rad_s})"
+            ),
+        ));
+    }
+    let rest_q_rad = or_default(x.rest_q_rad.as_ref(), vec![0.0; n]);
+    let inside = rest_q_rad.len() == n
+        && rest_q_rad.iter().enumerate().all(|(j, q)| {
+            let (lo, hi) = envelope.position_limits_rad[j];
+            q.is_finite() && *q > lo && *q < hi
+        });
+    if !inside {
+        return Err(src.at_line(
+            src.line_or(x.rest_q_rad.as_ref(), table_line),
+            key("rest_q_rad"),
+            format!("{n} angles, each inside its joint's position_limits_rad"),
+        ));
+    }
+    let settle_s = or_default(x.settle_s.as_ref(), DEFAULT_SETTLE_S);
+    if !(settle_s.is_finite() && (0.0..=60.0).contains(&settle_s)) {
+        return Err(src.at_line(
+            src.line_or(x.settle_s.as_ref(), table_line),
+            key("settle_s"),
+            format!("{settle_s} s: must be in [0, 60]"),
+        ));
+    }
+    Ok(ExperimentArm {
+        arm: x.arm.get_ref().clone(),
+        speed_limit_rad_s,
+        rest_q_rad,
+        settle_s,
+    })
 }
 
 #[cfg(test)]
@@ -677,6 +757,111 @@ mod tests {
         assert_eq!(
             (e.key.as_str(), e.line),
             ("syntax", line_with(&bad, "gear_ratoi"))
+        );
+    }
+
+    /// The 1-based line of the first line of `text` that contains `s`.
+    fn line_with(text: &str, s: &str) -> usize {
+        text.lines().position(|l| l.contains(s)).unwrap() + 1
+    }
+
+    #[test]
+    fn an_invalid_arm_is_reported_at_its_line_not_at_arm_on_start() {
+        // [agent]'s arm_on_start comes first and starts with "arm".
+        let bad = replace(
+            &example("edge-sim.toml"),
+            "arm = \"sim-arm\"",
+            "arm = \"sim\"",
+        );
+        assert!(line_with(&bad, "arm_on_start") < line_with(&bad, "arm = \"sim\""));
+        let e = EdgeConfig::parse(&bad, "e.toml").unwrap_err();
+        assert_eq!(
+            (e.key.as_str(), e.line),
+            ("experiments.arm", line_with(&bad, "arm = \"sim\""))
+        );
+    }
+
+    #[test]
+    fn a_heartbeat_is_reported_at_its_own_line_not_at_the_other_heartbeat() {
+        // heartbeat_timeout_ms comes first and shares "heartbeat" with heartbeat_period_ms.
+        let bad = replace(
+            &example("edge-epos4.toml"),
+            "heartbeat_period_ms = 50",
+            "heartbeat_period_ms = 0",
+        );
+        let e = EdgeConfig::parse(&bad, "e.toml").unwrap_err();
+        assert_eq!(
+            (e.key.as_str(), e.line, e.reason.as_str()),
+            (
+                "agent.heartbeat_*_ms",
+                line_with(&bad, "heartbeat_period_ms = 0"),
+                "must be > 0"
+            )
+        );
+    }
+
+    #[test]
+    fn a_left_out_key_whose_default_does_not_fit_points_at_its_table() {
+        // Rest at the default 0 rad, outside joint[0]'s [0.1, 2].
+        let bad = replace(
+            &example("edge-sim.toml"),
+            "rest_q_rad = [0.0, 0.0, 0.0, 0.0]",
+            "",
+        )
+        .replacen(
+            "position_limits_rad = [-2.0, 2.0]",
+            "position_limits_rad = [0.1, 2.0]",
+            1,
+        );
+        let e = EdgeConfig::parse(&bad, "e.toml").unwrap_err();
+        assert_eq!(
+            (e.key.as_str(), e.line),
+            ("experiments.rest_q_rad", line_with(&bad, "[experiments]"))
+        );
+    }
+
+    #[test]
+    fn bus_errors_point_at_the_key_or_at_the_bus_table() {
+        let base = example("edge-epos4.toml");
+        let bad = replace(&base, "bitrate = 1000000", "bitrate = 1000001");
+        let e = EdgeConfig::parse(&bad, "e.toml").unwrap_err();
+        assert_eq!(
+            (e.key.as_str(), e.line),
+            ("bus.bitrate", line_with(&bad, "bitrate = 1000001"))
+        );
+        let bad = replace(&base, "interface = \"can0\"", "");
+        let e = EdgeConfig::parse(&bad, "e.toml").unwrap_err();
+        assert_eq!(
+            (e.key.as_str(), e.line, e.reason.as_str()),
+            (
+                "bus.interface",
+                line_with(&bad, "[bus]"),
+                "required for transport = \"socketcan\""
+            )
+        );
+    }
+
+    #[test]
+    fn an_envelope_error_points_at_its_joint() {
+        let base = example("edge-epos4.toml");
+        // joint[2]'s table: the third [[joint]] header.
+        let header = base
+            .lines()
+            .enumerate()
+            .filter(|(_, l)| *l == "[[joint]]")
+            .nth(2)
+            .unwrap()
+            .0
+            + 1;
+        let bad = replace(
+            &base,
+            "torque_rate_nm_s = 1000.0",
+            "torque_rate_nm_s = -1.0",
+        );
+        let e = EdgeConfig::parse(&bad, "e.toml").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            format!("e.toml:{header}: joint[2].torque_rate_nm_s: must be finite and > 0")
         );
     }
 }

@@ -32,8 +32,8 @@ use std::path::Path;
 use serde::Deserialize;
 use toml::Spanned;
 
+use crate::config_file::{self, Source};
 use crate::control::ControllerKind;
-use crate::model_file::line_of;
 use crate::wire::proto::v1 as pb;
 
 use super::plan;
@@ -109,7 +109,7 @@ impl FileSineJoint {
 #[serde(deny_unknown_fields)]
 struct FileSim {
     #[serde(default)]
-    sensor: Option<String>,
+    sensor: Option<Spanned<String>>,
     #[serde(default)]
     mismatch: Option<FileMismatch>,
     #[serde(default)]
@@ -186,27 +186,24 @@ mod gains {
 
 /// Reads, converts and checks a spec file.
 pub fn load(path: &Path) -> Result<pb::ExperimentSpec, SpecFileError> {
-    let text = std::fs::read_to_string(path).map_err(|source| SpecFileError::Read {
-        path: path.display().to_string(),
-        source,
+    let text = config_file::read(path).map_err(|e| SpecFileError::Read {
+        path: e.path,
+        source: e.source,
     })?;
     parse(&text, path)
 }
 
 /// Converts and checks spec text; `path` names it in errors and anchors `model_file`.
 pub fn parse(text: &str, path: &Path) -> Result<pb::ExperimentSpec, SpecFileError> {
+    let shown = path.display().to_string();
+    let src = Source::new(&shown, text);
     let at = |line: usize, message: String| SpecFileError::Invalid {
-        path: path.display().to_string(),
+        path: shown.clone(),
         line,
         message,
     };
-    let line = |span: std::ops::Range<usize>| line_of(text, span.start);
-    let f: FileSpec = toml::from_str(text).map_err(|e| {
-        at(
-            e.span().map_or(1, |s| line_of(text, s.start)),
-            e.message().to_string(),
-        )
-    })?;
+    let line = |span: std::ops::Range<usize>| src.line(span);
+    let f: FileSpec = src.parse().map_err(|e| at(e.line, e.message))?;
     let mut lines: Vec<(&str, usize)> = vec![
         ("spec.name", line(f.name.span())),
         ("spec.target", line(f.target.span())),
@@ -275,23 +272,29 @@ pub fn parse(text: &str, path: &Path) -> Result<pb::ExperimentSpec, SpecFileErro
     });
     let not_before_unix_ms = match &f.not_before {
         None => 0,
-        Some(d) => unix_ms(d.get_ref())
-            .map_err(|reason| at(line(d.span()), format!("not_before: {reason}")))?,
+        Some(d) => {
+            lines.push(("spec.not_before_unix_ms", line(d.span())));
+            unix_ms(d.get_ref())
+                .map_err(|reason| at(line(d.span()), format!("not_before: {reason}")))?
+        }
     };
     let sim = match &f.sim {
         None => None,
         Some(s) => {
             lines.push(("spec.sim", line(s.span())));
             let s = s.get_ref();
-            let sensor = match s.sensor.as_deref() {
-                None | Some("ideal") => pb::SensorKind::Ideal,
-                Some("hall") => pb::SensorKind::Hall,
-                Some(other) => {
-                    return Err(at(
-                        line_of_key(text, "sensor"),
-                        format!("sim.sensor: unknown sensor '{other}' (ideal, hall)"),
-                    ))
-                }
+            let sensor = match &s.sensor {
+                None => pb::SensorKind::Ideal,
+                Some(named) => match named.get_ref().as_str() {
+                    "ideal" => pb::SensorKind::Ideal,
+                    "hall" => pb::SensorKind::Hall,
+                    other => {
+                        return Err(at(
+                            line(named.span()),
+                            format!("sim.sensor: unknown sensor '{other}' (ideal, hall)"),
+                        ))
+                    }
+                },
             };
             Some(pb::SimSpec {
                 sensor: sensor as i32,
@@ -351,11 +354,17 @@ pub fn parse(text: &str, path: &Path) -> Result<pb::ExperimentSpec, SpecFileErro
                 .and_then(|i| i.parse::<usize>().ok())
                 .and_then(|i| controller_lines.get(i).copied())
         } else {
+            // The longest key that is the field or its parent: `spec.case` for
+            // `spec.case.custom.duration_s`, never `spec.case` for a `spec.case_x`.
             lines
                 .iter()
-                .filter(|(field, _)| e.field.starts_with(field))
+                .filter(|(key, _)| {
+                    e.field.strip_prefix(key).is_some_and(|rest| {
+                        rest.is_empty() || rest.starts_with('.') || rest.starts_with('[')
+                    })
+                })
+                .max_by_key(|(key, _)| key.len())
                 .map(|(_, l)| *l)
-                .next()
         };
         let shown = e
             .field
@@ -365,12 +374,6 @@ pub fn parse(text: &str, path: &Path) -> Result<pb::ExperimentSpec, SpecFileErro
         at(l.unwrap_or(1), format!("{shown}: {}", e.reason))
     })?;
     Ok(spec)
-}
-
-fn line_of_key(text: &str, key: &str) -> usize {
-    text.lines()
-        .position(|l| l.trim_start().starts_with(key))
-        .map_or(1, |i| i + 1)
 }
 
 fn controller(c: &FileController) -> Result<pb::ControllerSpec, String> {
@@ -580,6 +583,39 @@ gains = "paper-sim"
             err(&missing).contains("controllers[1].joints[0]: missing field `rho3`"),
             "{}",
             err(&missing)
+        );
+    }
+
+    #[test]
+    fn a_sensor_is_located_by_its_span_not_by_a_line_that_starts_with_it() {
+        // A multi-line name whose second line starts with "sensor", before the [sim] table.
+        let text = PAPER
+            .replace(
+                "name = \"paper comparison\"",
+                "name = \"\"\"paper comparison\nsensor noise\"\"\"",
+            )
+            .replace("sensor = \"hall\"", "sensor = \"halll\"");
+        assert_eq!(
+            err(&text),
+            "x.toml:10: sim.sensor: unknown sensor 'halll' (ideal, hall)"
+        );
+        // An inline table: no line starts with the key at all.
+        let text = PAPER.replace("[sim]\nsensor = \"hall\"", "sim = { sensor = \"halll\" }");
+        assert_eq!(
+            err(&text),
+            "x.toml:8: sim.sensor: unknown sensor 'halll' (ideal, hall)"
+        );
+    }
+
+    #[test]
+    fn a_start_time_before_1970_is_reported_at_its_line() {
+        let text = PAPER.replace(
+            "duration_s = 2.0",
+            "duration_s = 2.0\nnot_before = 1969-12-31T23:00:00Z",
+        );
+        assert_eq!(
+            err(&text),
+            "x.toml:7: not_before_unix_ms: must be ≥ 0 (0: as soon as possible)"
         );
     }
 }

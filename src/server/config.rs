@@ -20,7 +20,7 @@ use toml::Spanned;
 
 use super::auth::Tokens;
 use super::Limits;
-use crate::model_file::line_of;
+use crate::config_file::{self, Source};
 
 /// The address served when nothing else is said: loopback, so the quickstart needs no TLS.
 pub const DEFAULT_LISTEN: &str = "127.0.0.1:50051";
@@ -118,20 +118,24 @@ pub enum ConfigError {
 impl ConfigFile {
     /// Reads and parses a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.display().to_string(),
-            source,
+        let text = config_file::read(path).map_err(|e| ConfigError::Read {
+            path: e.path,
+            source: e.source,
         })?;
         Self::parse(&text, path)
     }
 
     /// Parses config text; `path` is used in messages and to resolve relative TLS paths.
     pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        let file: FileConfig = toml::from_str(text).map_err(|e| ConfigError::Syntax {
-            path: path.display().to_string(),
-            line: e.span().map_or(1, |s| line_of(text, s.start)),
-            message: e.message().to_string(),
-        })?;
+        let shown = path.display().to_string();
+        let file: FileConfig =
+            Source::new(&shown, text)
+                .parse()
+                .map_err(|e| ConfigError::Syntax {
+                    path: e.path,
+                    line: e.line,
+                    message: e.message,
+                })?;
         Ok(Self {
             path: path.to_path_buf(),
             text: text.to_string(),
@@ -139,11 +143,12 @@ impl ConfigFile {
         })
     }
 
+    /// `file:line: key` of a value in the file.
     fn at<T>(&self, v: &Spanned<T>, key: &str) -> String {
         format!(
             "{}:{}: {key}",
             self.path.display(),
-            line_of(&self.text, v.span().start)
+            config_file::line(&self.text, v.span())
         )
     }
 
@@ -341,10 +346,17 @@ impl Settings {
                     .map(|p| f.relative(p))
             })
         });
-        let database_url = over.database_url.clone().or_else(|| {
-            fe.and_then(|e| e.database_url.as_ref())
-                .map(|u| u.get_ref().clone())
-        });
+        // Where the URL came from, for its own error: the flag, or its line in the file.
+        let database_url = match (&over.database_url, file) {
+            (Some(url), _) => Some((url.clone(), "--database-url (TORQUED_DATABASE_URL)".into())),
+            (None, Some(f)) => f
+                .file
+                .experiments
+                .database_url
+                .as_ref()
+                .map(|u| (u.get_ref().clone(), f.at(u, "experiments.database_url"))),
+            (None, None) => None,
+        };
         let lease = seconds(
             None,
             "",
@@ -362,10 +374,10 @@ impl Settings {
                 ))
             }
             (Some(data_dir), None) => Some(Storage::Sqlite { data_dir }),
-            (None, Some(url)) => {
+            (None, Some((url, origin))) => {
                 if !(url.starts_with("postgres://") || url.starts_with("postgresql://")) {
                     return Err(invalid(
-                        "--database-url (TORQUED_DATABASE_URL) / experiments.database_url",
+                        origin,
                         format!("must start with postgres:// or postgresql://, got '{url}'"),
                     ));
                 }
@@ -555,5 +567,38 @@ mod tests {
             ..Default::default()
         };
         assert!(Settings::resolve(None, &metrics).is_err());
+    }
+
+    #[test]
+    fn a_key_sharing_a_prefix_is_reported_at_its_own_line() {
+        let text = "[server]\nmax_sessions = 8\nmax_sessions_per_principal = 0\n";
+        let e = Settings::resolve(Some(&parse(text)), &Overrides::default()).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "/etc/torqued/torqued.toml:3: server.max_sessions_per_principal: must be in \
+             1..=100000, got 0"
+        );
+    }
+
+    #[test]
+    fn a_database_url_names_the_file_line_or_the_flag_it_came_from() {
+        let f = parse("[experiments]\nworkers = 2\ndatabase_url = \"mysql://db/x\"\n");
+        let e = Settings::resolve(Some(&f), &Overrides::default())
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "/etc/torqued/torqued.toml:3: experiments.database_url: must start with \
+             postgres:// or postgresql://, got 'mysql://db/x'"
+        );
+        let over = Overrides {
+            database_url: Some("mysql://db/y".into()),
+            ..Default::default()
+        };
+        let e = Settings::resolve(Some(&f), &over).unwrap_err().to_string();
+        assert!(
+            e.starts_with("--database-url (TORQUED_DATABASE_URL): must start with"),
+            "{e}"
+        );
     }
 }

@@ -55,39 +55,63 @@ impl Envelope {
         }
     }
 
-    /// Checks every limit; the error names the field.
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks every limit; the error names the joint and the limit.
+    pub fn validate(&self) -> Result<(), EnvelopeError> {
         if !(1..=MAX_JOINTS).contains(&self.dof) {
-            return Err(format!(
-                "dof: must be in 1..={MAX_JOINTS}, got {}",
-                self.dof
-            ));
+            return Err(EnvelopeError {
+                joint: None,
+                key: "dof",
+                reason: format!("must be in 1..={MAX_JOINTS}, got {}", self.dof),
+            });
         }
         for j in 0..self.dof {
+            let bad = |key: &'static str, reason: String| EnvelopeError {
+                joint: Some(j),
+                key,
+                reason,
+            };
             let pos = |v: f64| v.is_finite() && v > 0.0;
             if !pos(self.torque_limit_nm[j]) {
-                return Err(format!(
-                    "joint[{j}].torque_limit_nm: must be finite and > 0"
-                ));
+                return Err(bad("torque_limit_nm", "must be finite and > 0".into()));
             }
             if !pos(self.torque_rate_limit_nm_s[j]) {
-                return Err(format!(
-                    "joint[{j}].torque_rate_nm_s: must be finite and > 0"
-                ));
+                return Err(bad("torque_rate_nm_s", "must be finite and > 0".into()));
             }
             if !pos(self.velocity_limit_rad_s[j]) {
-                return Err(format!(
-                    "joint[{j}].velocity_limit_rad_s: must be finite and > 0"
-                ));
+                return Err(bad("velocity_limit_rad_s", "must be finite and > 0".into()));
             }
             let (lo, hi) = self.position_limits_rad[j];
             if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-                return Err(format!(
-                    "joint[{j}].position_limits_rad: need finite min < max, got ({lo}, {hi})"
+                return Err(bad(
+                    "position_limits_rad",
+                    format!("need finite min < max, got ({lo}, {hi})"),
                 ));
             }
         }
         Ok(())
+    }
+}
+
+/// A limit of an [`Envelope`] that cannot be used. Structured so that a config loader can point
+/// at the joint's table without reading the message back.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{}: {reason}", self.field())]
+pub struct EnvelopeError {
+    /// The joint whose limit it is; `None` for the joint count (`dof`).
+    pub joint: Option<usize>,
+    /// The limit as the edge config spells it (`torque_rate_nm_s` is
+    /// [`Envelope::torque_rate_limit_nm_s`]).
+    pub key: &'static str,
+    pub reason: String,
+}
+
+impl EnvelopeError {
+    /// `joint[j].key`, or `key` for the joint count.
+    pub fn field(&self) -> String {
+        match self.joint {
+            Some(j) => format!("joint[{j}].{}", self.key),
+            None => self.key.to_string(),
+        }
     }
 }
 
@@ -259,7 +283,7 @@ pub struct Supervisor {
 
 impl Supervisor {
     pub fn new(env: Envelope, max_misses: u32, period_s: f64) -> Result<Self, String> {
-        env.validate()?;
+        env.validate().map_err(|e| e.to_string())?;
         if !(period_s.is_finite() && period_s > 0.0) {
             return Err(format!("period_s: must be > 0, got {period_s}"));
         }
@@ -583,17 +607,26 @@ mod tests {
     fn envelopes_are_validated_by_field() {
         let mut e = Envelope::uniform(4, 30.0, 1e3, (-3.0, 3.0), 5.0);
         e.position_limits_rad[2] = (1.0, -1.0);
-        assert!(e
-            .validate()
-            .unwrap_err()
-            .starts_with("joint[2].position_limits_rad"));
+        let err = e.validate().unwrap_err();
+        assert!(err.to_string().starts_with("joint[2].position_limits_rad"));
+        assert_eq!((err.joint, err.key), (Some(2), "position_limits_rad"));
+        assert_eq!(
+            err.to_string(),
+            "joint[2].position_limits_rad: need finite min < max, got (1, -1)"
+        );
         let e = Envelope::uniform(4, -1.0, 1e3, (-3.0, 3.0), 5.0);
         assert!(e
             .validate()
             .unwrap_err()
+            .to_string()
             .starts_with("joint[0].torque_limit_nm"));
-        assert!(Envelope::uniform(0, 1.0, 1.0, (-1.0, 1.0), 1.0)
+        let err = Envelope::uniform(0, 1.0, 1.0, (-1.0, 1.0), 1.0)
             .validate()
-            .is_err());
+            .unwrap_err();
+        assert_eq!(err.joint, None);
+        assert_eq!(
+            err.to_string(),
+            format!("dof: must be in 1..={MAX_JOINTS}, got 0")
+        );
     }
 }
