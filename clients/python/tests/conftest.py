@@ -1,7 +1,8 @@
 """Starts a real `torqued serve` process on an ephemeral loopback port for the tests.
 
 The binary is $TORQUED_BIN, or target/release/torqued of this repository (built with cargo if
-missing)."""
+missing). Rust examples run with the cargo profile $TORQUED_CARGO_PROFILE (default release; CI
+says dev, the profile its one build used)."""
 
 import json
 import os
@@ -71,5 +72,7 @@ def experiment_server(torqued_bin, tmp_path):
 def rust_golden(tmp_path_factory) -> dict:
     """Torques computed by the Rust library for a fixed sample sequence."""
     out = tmp_path_factory.mktemp("golden") / "session_golden.json"
-    _cargo("run", "--release", "--locked", "--quiet", "--example", "session_golden", "--", str(out))
+    profile = os.environ.get("TORQUED_CARGO_PROFILE", "release")
+    _cargo("run", "--profile", profile, "--locked", "--quiet", "--example", "session_golden", "--",
+           str(out))
     return json.loads(out.read_text())
