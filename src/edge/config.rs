@@ -10,6 +10,7 @@
 //! checking function, in the order the file documents them; the few rules that join two
 //! sections (the bus load, the sim-only keys, the experiment poses) run after both are checked.
 
+use std::ops::RangeInclusive;
 use std::path::Path;
 
 use serde::Deserialize;
@@ -34,10 +35,37 @@ const DEFAULT_TRAJECTORY: &str = "hold";
 const DEFAULT_BITRATE_BIT_S: u32 = 1_000_000;
 const DEFAULT_SPEED_LIMIT_RAD_S: f64 = 0.5;
 const DEFAULT_SETTLE_S: f64 = 0.5;
+const DEFAULT_FEEDBACK_TIMEOUT_CYCLES: u32 = 3;
 
-fn default_misses() -> u32 {
-    DEFAULT_MAX_MISSES
-}
+// The bounds of the timing keys, for an arm cycled at 250 Hz – 1 kHz. Each bounds how long a
+// fault can leave torque on the drives (docs/edge.md, "Worst-case time to zero torque").
+
+/// The cycle period, ms: 1 kHz down to 250 Hz. Faster does not fit 0x60C2 (whole ms); slower,
+/// every watchdog counted in cycles (ride-through, feedback) leaves torque on for longer than
+/// the worst-case table promises, and the gain presets were tuned at 2 ms.
+const CYCLE_PERIOD_MS: RangeInclusive<u32> = 1..=4;
+/// The longest ride-through, max_misses × the period, ms: a stalled link holds a (ramped)
+/// torque at most this long. 200 ms is 50 misses at 250 Hz, what the python-canopen drives need
+/// (tests/canopen); at 500 Hz the default 5 misses are 10 ms.
+const MAX_RIDE_THROUGH_MS: u32 = 200;
+/// The drives' consumer timeout on the agent's heartbeat (0x1016), ms: a dead agent's last
+/// torque stays on the drives this long. At least 20 ms, so the agent's own heartbeat (a
+/// quarter of it, ≥ 5 ms) is never faster than a 4 ms cycle can send it.
+const HEARTBEAT_TIMEOUT_MS: RangeInclusive<u16> = 20..=500;
+/// The drives' heartbeat period (0x1017), ms: the agent declares a drive lost after 3 of them.
+/// At least 10 ms: four drives' heartbeats stay below 3 % of a 1 Mbit/s bus.
+const HEARTBEAT_PERIOD_MS: RangeInclusive<u16> = 10..=100;
+/// How long an arm may take to enable every drive, ms. The supervisor does not run while
+/// enabling (no torque is commanded), so a released brake lets a joint sag for up to this long.
+const ENABLE_TIMEOUT_MS: RangeInclusive<u32> = 50..=2000;
+/// Consecutive cycles a drive may leave a mapped TPDO unanswered before its feedback counts as
+/// lost: at least 1 (one lost frame does not stop the arm), at most 10 (stale q, q̇ for 10
+/// periods, 40 ms at 250 Hz).
+const FEEDBACK_TIMEOUT_CYCLES: RangeInclusive<u32> = 1..=10;
+/// The hold at the start pose before a run and at rest after it, s (under control: no fault
+/// hides behind it; the bound keeps a typo from parking the arm for hours).
+const SETTLE_S: RangeInclusive<f64> = 0.0..=60.0;
+
 fn default_gains() -> String {
     DEFAULT_GAINS.into()
 }
@@ -50,8 +78,8 @@ fn default_feedback() -> Feedback {
 struct FileAgent {
     node_id: Spanned<u8>,
     cycle_hz: Spanned<f64>,
-    #[serde(default = "default_misses")]
-    max_misses: u32,
+    max_misses: Option<Spanned<u32>>,
+    feedback_timeout_cycles: Option<Spanned<u32>>,
     heartbeat_timeout_ms: Option<Spanned<u16>>,
     heartbeat_period_ms: Option<Spanned<u16>>,
     enable_timeout_ms: Option<Spanned<u32>>,
@@ -150,7 +178,7 @@ pub struct ExperimentArm {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct FileEdge {
-    agent: FileAgent,
+    agent: Spanned<FileAgent>,
     server: FileServer,
     experiments: Option<Spanned<FileExperiments>>,
     bus: Spanned<FileBus>,
@@ -183,6 +211,9 @@ pub struct EdgeConfig {
     pub cycle_hz: f64,
     pub cycle_ms: u8,
     pub max_misses: u32,
+    /// Consecutive cycles a drive may leave a mapped TPDO (TPDO1, and TPDO2 with full feedback)
+    /// unanswered before the arm stops for lost feedback.
+    pub feedback_timeout_cycles: u32,
     /// How long an arm may take to bring every drive to Operation enabled.
     pub enable_timeout_ms: u32,
     /// The agent's control endpoint (status, arm, stop, metrics): loopback unless you mean it.
@@ -223,6 +254,7 @@ struct Agent {
     cycle_hz: f64,
     cycle_ms: u8,
     max_misses: u32,
+    feedback_timeout_cycles: u32,
     heartbeat_timeout_ms: u16,
     heartbeat_period_ms: u16,
     enable_timeout_ms: u32,
@@ -268,7 +300,13 @@ impl EdgeConfig {
         let server = server(&src, &f.server)?;
         let (joints, envelope) = joints(&src, &f.joint, agent.node)?;
         let bus = bus(&src, &f.bus, agent.cycle_hz, joints.len())?;
-        let sim_initial_q_rad = sim_only(&src, &f.agent, &f.bus, &bus.transport, joints.len())?;
+        let sim_initial_q_rad = sim_only(
+            &src,
+            f.agent.get_ref(),
+            &f.bus,
+            &bus.transport,
+            joints.len(),
+        )?;
         let experiments = f
             .experiments
             .as_ref()
@@ -282,13 +320,14 @@ impl EdgeConfig {
             ..
         } = f.server;
         let file_bus = f.bus.into_inner();
+        let file_agent = f.agent.into_inner();
         Ok(Self {
             experiments,
             enable_timeout_ms: agent.enable_timeout_ms,
             control_listen: agent.control_listen,
             realtime: agent.realtime,
-            lockstep: or_default(f.agent.lockstep.as_ref(), false),
-            arm_on_start: or_default(f.agent.arm_on_start.as_ref(), false),
+            lockstep: or_default(file_agent.lockstep.as_ref(), false),
+            arm_on_start: or_default(file_agent.arm_on_start.as_ref(), false),
             ca_file,
             domain,
             trajectory: server.trajectory,
@@ -297,6 +336,7 @@ impl EdgeConfig {
             cycle_hz: agent.cycle_hz,
             cycle_ms: agent.cycle_ms,
             max_misses: agent.max_misses,
+            feedback_timeout_cycles: agent.feedback_timeout_cycles,
             server_url: server.url,
             token,
             gains,
@@ -322,30 +362,49 @@ impl EdgeConfig {
 }
 
 /// `[agent]`: the agent's node, the cycle, the heartbeats and the cycle thread.
-fn agent(src: &Source<'_>, a: &FileAgent) -> Result<Agent, KeyError> {
+fn agent(src: &Source<'_>, table: &Spanned<FileAgent>) -> Result<Agent, KeyError> {
+    let agent_line = src.line_of(table);
+    let a = table.get_ref();
     let node = NodeId::new(*a.node_id.get_ref())
         .map_err(|e| src.at(&a.node_id, "agent.node_id", e.to_string()))?;
     let cycle_hz = *a.cycle_hz.get_ref();
     let period_ms = 1000.0 / cycle_hz;
+    let (lo_ms, hi_ms) = (*CYCLE_PERIOD_MS.start(), *CYCLE_PERIOD_MS.end());
     if !(cycle_hz.is_finite()
         && (period_ms - period_ms.round()).abs() < 1e-9
-        && (1.0..=255.0).contains(&period_ms.round()))
+        && (f64::from(lo_ms)..=f64::from(hi_ms)).contains(&period_ms.round()))
     {
         return Err(src.at(
             &a.cycle_hz,
             "agent.cycle_hz",
             format!(
-                "{cycle_hz} Hz: the period must be a whole number of ms in 1..=255 (the EPOS4's \
-                 interpolation period 0x60C2 counts ms): 1000, 500, 250, 200, 100 …"
+                "{cycle_hz} Hz: the period must be a whole number of ms (the EPOS4's \
+                 interpolation period 0x60C2 counts ms) in {lo_ms}..={hi_ms} ms: 1000, 500 or 250"
             ),
         ));
     }
-    let heartbeat_timeout_ms = or_default(
-        a.heartbeat_timeout_ms.as_ref(),
-        DEFAULT_HEARTBEAT_TIMEOUT_MS,
-    );
-    let heartbeat_period_ms =
-        or_default(a.heartbeat_period_ms.as_ref(), DEFAULT_HEARTBEAT_PERIOD_MS);
+    let cycle_ms = period_ms.round() as u8;
+    let max_misses = bounded(
+        src,
+        a.max_misses.as_ref(),
+        DEFAULT_MAX_MISSES,
+        &(0..=MAX_RIDE_THROUGH_MS / u32::from(cycle_ms)),
+        agent_line,
+        "agent.max_misses",
+        &format!(
+            "a stalled link holds a ramped torque for max_misses × {cycle_ms} ms, at most \
+             {MAX_RIDE_THROUGH_MS} ms"
+        ),
+    )?;
+    let feedback_timeout_cycles = bounded(
+        src,
+        a.feedback_timeout_cycles.as_ref(),
+        DEFAULT_FEEDBACK_TIMEOUT_CYCLES,
+        &FEEDBACK_TIMEOUT_CYCLES,
+        agent_line,
+        "agent.feedback_timeout_cycles",
+        "cycles of stale position or velocity before a stop",
+    )?;
     // The defaults are > 0, so a zero was written: point at the one that is.
     for heartbeat_ms in [&a.heartbeat_timeout_ms, &a.heartbeat_period_ms]
         .into_iter()
@@ -355,6 +414,24 @@ fn agent(src: &Source<'_>, a: &FileAgent) -> Result<Agent, KeyError> {
             return Err(src.at(heartbeat_ms, "agent.heartbeat_*_ms", "must be > 0"));
         }
     }
+    let heartbeat_timeout_ms = bounded(
+        src,
+        a.heartbeat_timeout_ms.as_ref(),
+        DEFAULT_HEARTBEAT_TIMEOUT_MS,
+        &HEARTBEAT_TIMEOUT_MS,
+        agent_line,
+        "agent.heartbeat_timeout_ms",
+        "a dead agent's last torque stays on the drives this long",
+    )?;
+    let heartbeat_period_ms = bounded(
+        src,
+        a.heartbeat_period_ms.as_ref(),
+        DEFAULT_HEARTBEAT_PERIOD_MS,
+        &HEARTBEAT_PERIOD_MS,
+        agent_line,
+        "agent.heartbeat_period_ms",
+        "a drive is declared lost after 3 periods without its heartbeat",
+    )?;
     let rt_priority = or_default(a.rt_priority.as_ref(), 0);
     if let Some(p) = a.rt_priority.as_ref().filter(|p| *p.get_ref() > 99) {
         return Err(src.at(
@@ -363,10 +440,18 @@ fn agent(src: &Source<'_>, a: &FileAgent) -> Result<Agent, KeyError> {
             format!("{rt_priority}: SCHED_FIFO priorities are 1..=99 (0 = off)"),
         ));
     }
-    let enable_timeout_ms = or_default(a.enable_timeout_ms.as_ref(), DEFAULT_ENABLE_TIMEOUT_MS);
     if let Some(t) = a.enable_timeout_ms.as_ref().filter(|t| *t.get_ref() == 0) {
         return Err(src.at(t, "agent.enable_timeout_ms", "must be > 0"));
     }
+    let enable_timeout_ms = bounded(
+        src,
+        a.enable_timeout_ms.as_ref(),
+        DEFAULT_ENABLE_TIMEOUT_MS,
+        &ENABLE_TIMEOUT_MS,
+        agent_line,
+        "agent.enable_timeout_ms",
+        "the arm is unsupervised while its drives are enabled",
+    )?;
     let control_listen = or_default(a.control_listen.as_ref(), DEFAULT_CONTROL_LISTEN.into());
     if let Some(c) = a.control_listen.as_ref() {
         if c.get_ref().parse::<std::net::SocketAddr>().is_err() {
@@ -380,8 +465,9 @@ fn agent(src: &Source<'_>, a: &FileAgent) -> Result<Agent, KeyError> {
     Ok(Agent {
         node,
         cycle_hz,
-        cycle_ms: period_ms.round() as u8,
-        max_misses: a.max_misses,
+        cycle_ms,
+        max_misses,
+        feedback_timeout_cycles,
         heartbeat_timeout_ms,
         heartbeat_period_ms,
         enable_timeout_ms,
@@ -392,6 +478,35 @@ fn agent(src: &Source<'_>, a: &FileAgent) -> Result<Agent, KeyError> {
             lock_memory: a.lock_memory,
         },
     })
+}
+
+/// An optional key's value, or its default; refused outside `bounds` (`why` says what the
+/// bound protects), at the key's line, or at its table's when the default is what is out.
+fn bounded<T>(
+    src: &Source<'_>,
+    value: Option<&Spanned<T>>,
+    default: T,
+    bounds: &RangeInclusive<T>,
+    table_line: usize,
+    key: &str,
+    why: &str,
+) -> Result<T, KeyError>
+where
+    T: Copy + PartialOrd + std::fmt::Display,
+{
+    let v = value.map_or(default, |v| *v.get_ref());
+    if bounds.contains(&v) {
+        return Ok(v);
+    }
+    Err(src.at_line(
+        src.line_or(value, table_line),
+        key,
+        format!(
+            "{v}: must be in {}..={} ({why})",
+            bounds.start(),
+            bounds.end()
+        ),
+    ))
 }
 
 /// `[server]`: where the session is opened, and its initial reference.
@@ -643,14 +758,16 @@ fn experiments(
             format!("{n} angles, each inside its joint's position_limits_rad"),
         ));
     }
-    let settle_s = or_default(x.settle_s.as_ref(), DEFAULT_SETTLE_S);
-    if !(settle_s.is_finite() && (0.0..=60.0).contains(&settle_s)) {
-        return Err(src.at_line(
-            src.line_or(x.settle_s.as_ref(), table_line),
-            key("settle_s"),
-            format!("{settle_s} s: must be in [0, 60]"),
-        ));
-    }
+    // NaN and ±∞ are outside every range.
+    let settle_s = bounded(
+        src,
+        x.settle_s.as_ref(),
+        DEFAULT_SETTLE_S,
+        &SETTLE_S,
+        table_line,
+        &key("settle_s"),
+        "the hold at the start pose and at rest, s",
+    )?;
     Ok(ExperimentArm {
         arm: x.arm.get_ref().clone(),
         speed_limit_rad_s,
@@ -798,6 +915,137 @@ mod tests {
                 "must be > 0"
             )
         );
+    }
+
+    #[test]
+    fn every_timing_key_is_bounded_and_refused_at_its_line() {
+        let real = example("edge-epos4.toml");
+        let sim = example("edge-sim.toml");
+        for (base, from, to, key) in [
+            // max_misses + 1 wrapped: a stalled link kept its torque for ever.
+            (
+                &real,
+                "max_misses = 5 ",
+                "max_misses = 4294967295 ",
+                "agent.max_misses",
+            ),
+            // 101 × 2 ms = 202 ms of ride-through.
+            (
+                &real,
+                "max_misses = 5 ",
+                "max_misses = 101 ",
+                "agent.max_misses",
+            ),
+            // A dead agent's torque on the drives for a minute.
+            (
+                &real,
+                "heartbeat_timeout_ms = 100",
+                "heartbeat_timeout_ms = 65535",
+                "agent.heartbeat_timeout_ms",
+            ),
+            (
+                &real,
+                "heartbeat_timeout_ms = 100",
+                "heartbeat_timeout_ms = 5",
+                "agent.heartbeat_timeout_ms",
+            ),
+            (
+                &real,
+                "heartbeat_period_ms = 50",
+                "heartbeat_period_ms = 65535",
+                "agent.heartbeat_period_ms",
+            ),
+            (
+                &real,
+                "heartbeat_period_ms = 50",
+                "heartbeat_period_ms = 1",
+                "agent.heartbeat_period_ms",
+            ),
+            (
+                &real,
+                "enable_timeout_ms = 1000",
+                "enable_timeout_ms = 4294967295",
+                "agent.enable_timeout_ms",
+            ),
+            (
+                &real,
+                "feedback_timeout_cycles = 3",
+                "feedback_timeout_cycles = 0",
+                "agent.feedback_timeout_cycles",
+            ),
+            (
+                &real,
+                "feedback_timeout_cycles = 3",
+                "feedback_timeout_cycles = 11",
+                "agent.feedback_timeout_cycles",
+            ),
+            (
+                &sim,
+                "settle_s = 0.5",
+                "settle_s = 3600.0",
+                "experiments.settle_s",
+            ),
+            (
+                &sim,
+                "settle_s = 0.5",
+                "settle_s = nan",
+                "experiments.settle_s",
+            ),
+        ] {
+            let bad = replace(base, from, to);
+            let e = EdgeConfig::parse(&bad, "e.toml").unwrap_err();
+            assert_eq!((e.key.as_str(), e.line), (key, line_with(&bad, to)), "{e}");
+            assert!(e.reason.contains(": must be in "), "{e}");
+        }
+    }
+
+    #[test]
+    fn the_cycle_rate_is_bounded_to_250_hz_to_1_khz() {
+        // 1 kHz is above the bus-load limit with four drives: forced, to see the rate's rule.
+        let base = replace(&example("edge-epos4.toml"), "force = false", "force = true");
+        for hz in ["1000", "500", "250"] {
+            let ok = replace(&base, "cycle_hz = 500", &format!("cycle_hz = {hz}"));
+            EdgeConfig::parse(&ok, "e.toml").unwrap();
+        }
+        for hz in ["200", "100", "4"] {
+            let bad = replace(&base, "cycle_hz = 500", &format!("cycle_hz = {hz}"));
+            let e = EdgeConfig::parse(&bad, "e.toml").unwrap_err();
+            assert_eq!(e.key, "agent.cycle_hz", "{hz} Hz: {e}");
+        }
+    }
+
+    #[test]
+    fn the_ride_through_bound_follows_the_cycle_period() {
+        // 200 ms: 50 misses at 250 Hz (what tests/canopen sets), 200 at 1 kHz.
+        let base = replace(&example("edge-epos4.toml"), "force = false", "force = true");
+        for (hz, most) in [("250", 50), ("1000", 200)] {
+            let at = replace(&base, "cycle_hz = 500", &format!("cycle_hz = {hz}"));
+            let ok = replace(&at, "max_misses = 5 ", &format!("max_misses = {most} "));
+            assert_eq!(EdgeConfig::parse(&ok, "e.toml").unwrap().max_misses, most);
+            let bad = replace(
+                &at,
+                "max_misses = 5 ",
+                &format!("max_misses = {} ", most + 1),
+            );
+            let e = EdgeConfig::parse(&bad, "e.toml").unwrap_err();
+            assert_eq!(e.key, "agent.max_misses", "{e}");
+            assert!(e.reason.contains("at most 200 ms"), "{e}");
+        }
+    }
+
+    #[test]
+    fn feedback_timeout_cycles_defaults_to_three_and_can_be_set() {
+        let base = example("edge-epos4.toml");
+        let left_out = replace(&base, "feedback_timeout_cycles = 3", "");
+        let c = EdgeConfig::parse(&left_out, "e.toml").unwrap();
+        assert_eq!(c.feedback_timeout_cycles, 3);
+        let set = replace(
+            &base,
+            "feedback_timeout_cycles = 3",
+            "feedback_timeout_cycles = 7",
+        );
+        let c = EdgeConfig::parse(&set, "e.toml").unwrap();
+        assert_eq!(c.feedback_timeout_cycles, 7);
     }
 
     #[test]

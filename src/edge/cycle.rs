@@ -58,6 +58,9 @@ struct DriveImage {
     heard: bool,
     /// `heard`, as of the end of the last cycle (what the next update is told).
     answered: bool,
+    /// Likewise for TPDO2, watched on its own: without it q̇ is stale.
+    heard_tpdo2: bool,
+    answered_tpdo2: bool,
     last_heartbeat_s: f64,
     nmt: Option<NmtState>,
     /// The first EMCY with a non-zero code since the last read.
@@ -99,7 +102,7 @@ impl<B: CanBus> Cycle<B> {
         for d in &mut drives[..n] {
             d.nmt = Some(NmtState::Operational);
             // No cycle has ended yet: nothing to hold against a drive in the first one.
-            d.answered = true;
+            (d.answered, d.answered_tpdo2) = (true, true);
         }
         shared.report.publish(
             &Report {
@@ -210,6 +213,7 @@ impl<B: CanBus> Cycle<B> {
                 heartbeat_age_s: now_s - d.last_heartbeat_s,
                 emcy_code: d.emcy.take(),
                 answered: d.answered,
+                answered_tpdo2: d.answered_tpdo2,
             };
         }
         inputs
@@ -289,8 +293,8 @@ impl<B: CanBus> Cycle<B> {
         }
         for j in 0..self.n {
             let d = &mut self.drives[j];
-            d.answered = d.heard;
-            d.heard = false;
+            (d.answered, d.answered_tpdo2) = (d.heard, d.heard_tpdo2);
+            (d.heard, d.heard_tpdo2) = (false, false);
             let u = &self.cfg.joints[j].units;
             self.q_rad[j] = u.increments_to_rad(d.position_inc);
             self.qd_rad_s[j] = match (want_tpdo2, self.prev_q_rad) {
@@ -312,7 +316,7 @@ impl<B: CanBus> Cycle<B> {
         });
         self.shared.report.publish(&report.words());
         self.shared.stats.cycles.fetch_add(1, Ordering::Relaxed);
-        self.k += 1;
+        self.k = self.k.saturating_add(1);
     }
 
     fn joint_of(&self, node: NodeId) -> Option<usize> {
@@ -333,7 +337,8 @@ impl<B: CanBus> Cycle<B> {
                     }
                     2 => {
                         if let Some((v, t)) = cst::decode_tpdo2(&frame) {
-                            (d.velocity_rpm, d.torque_per_mille, d.got_tpdo2) = (v, t, true);
+                            (d.velocity_rpm, d.torque_per_mille) = (v, t);
+                            (d.got_tpdo2, d.heard_tpdo2) = (true, true);
                         }
                     }
                     _ => {}
@@ -382,7 +387,7 @@ impl<B: CanBus> Cycle<B> {
             std::thread::sleep(self.cfg.period);
             return;
         }
-        let want = self.k - 1;
+        let want = self.k.saturating_sub(1);
         let until = Instant::now() + limit;
         while Instant::now() < until && !self.shared.shutdown.load(Ordering::Acquire) {
             if self
@@ -419,7 +424,7 @@ impl<B: CanBus> Cycle<B> {
                 // run them back to back (their commands could never be fresh).
                 let behind = (late.as_nanos() / period.as_nanos().max(1)) as u64;
                 if behind > 0 {
-                    self.k += behind;
+                    self.k = self.k.saturating_add(behind);
                 }
             }
             let now_s = self.k as f64 * self.period_s;
@@ -659,6 +664,27 @@ mod tests {
         shared.request_arm();
         run(&mut c, &shared, 10, Some([0.0; MAX_JOINTS]));
         assert_eq!(c.phase(), Phase::Running);
+    }
+
+    #[test]
+    fn a_drive_whose_tpdo2_is_lost_stops_the_arm_for_lost_feedback() {
+        let (mut c, shared) = armed();
+        assert_eq!(c.cfg.feedback, Feedback::Full);
+        // Its TPDO1 (statusword, position) still comes; its velocity would be stale.
+        c.bus_mut().drive_mut(2).unwrap().mute_tpdo(2, true);
+        let limit = u64::from(c.cfg.feedback_timeout_cycles) + 2;
+        let mut cycles = 0;
+        while c.phase() == Phase::Running && cycles < 10 * limit {
+            run(&mut c, &shared, 1, Some([0.0; MAX_JOINTS]));
+            cycles += 1;
+        }
+        assert_eq!(
+            stopped_for(&c),
+            StopReason::Fault(Fault::FeedbackLost { joint: 2 })
+        );
+        assert!(cycles <= limit, "{cycles} cycles > {limit}");
+        run(&mut c, &shared, 2, None);
+        assert!(all_quick_stopped(&mut c));
     }
 
     #[test]

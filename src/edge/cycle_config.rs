@@ -22,6 +22,9 @@ pub struct CycleConfig {
     pub joints: Vec<JointConfig>,
     pub envelope: Envelope,
     pub max_misses: u32,
+    /// A drive that leaves a mapped TPDO unanswered for more than this many consecutive cycles
+    /// has lost its feedback.
+    pub feedback_timeout_cycles: u32,
     pub feedback: Feedback,
     pub setup: DriveSetup,
     /// A drive whose heartbeat is older than this has failed.
@@ -42,6 +45,7 @@ impl CycleConfig {
             joints: c.joints.clone(),
             envelope: c.envelope,
             max_misses: c.max_misses,
+            feedback_timeout_cycles: c.feedback_timeout_cycles,
             feedback: c.feedback,
             setup: c.setup,
             drive_heartbeat_timeout: Duration::from_millis(

@@ -17,12 +17,13 @@ use crate::canopen::NmtState;
 use crate::cia402::{DeviceCommand, PowerState, Statusword};
 use crate::edge::cycle_config::CycleConfig;
 use crate::edge::{Phase, Refusal, Report};
+use crate::epos4::cst::Feedback;
 use crate::model::MAX_JOINTS;
 use crate::safety::{self, Fault, StopReason, Supervisor, TorqueSetpoint};
 
-/// Consecutive cycles a drive may leave without any TPDO1 (not even a late one) before its
-/// feedback counts as lost: one lost frame does not stop the arm.
-const MAX_SILENT_CYCLES: u32 = 3;
+/// The feedback TPDOs a drive may send per SYNC (TPDO1; TPDO2 with full feedback), each
+/// watched on its own: a lost TPDO2 alone leaves q̇ stale, which defeats the velocity limit.
+const FEEDBACK_TPDOS: usize = 2;
 
 /// A command beyond the envelope's torque limit by more than this ratio stops the arm: the
 /// session gets the same limits, so such a command is a server that does not honour the
@@ -48,6 +49,9 @@ pub struct DriveInputs {
     pub emcy_code: Option<u16>,
     /// A TPDO1 arrived during the last cycle (late ones count: the drive is alive).
     pub answered: bool,
+    /// A TPDO2 arrived during the last cycle (late ones count); not looked at with minimal
+    /// feedback, where TPDO2 is not mapped.
+    pub answered_tpdo2: bool,
 }
 
 /// Everything one cycle's decision needs, as the bus and the link left it.
@@ -107,8 +111,11 @@ pub struct CycleLogic {
     refusal: Option<Refusal>,
     /// Per drive: the first EMCY since the last arm (the arm acknowledges it).
     emcy: [Option<u16>; MAX_JOINTS],
-    /// Per drive: consecutive cycles without any TPDO1 (an arm starts the count again).
-    silent_cycles: [u32; MAX_JOINTS],
+    /// Per drive and feedback TPDO (TPDO1, TPDO2): consecutive cycles without it (an arm
+    /// starts the counts again).
+    silent_cycles: [[u32; FEEDBACK_TPDOS]; MAX_JOINTS],
+    /// How many of the feedback TPDOs are mapped: 2 with full feedback, 1 (TPDO1) without.
+    watched_tpdos: usize,
     /// The transport failed since the last arm.
     bus_fault: bool,
     /// The controlword sent last (a fault reset acts on a rising edge of bit 7).
@@ -134,7 +141,11 @@ impl CycleLogic {
             enabling_since_s: 0.0,
             refusal: None,
             emcy: [None; MAX_JOINTS],
-            silent_cycles: [0; MAX_JOINTS],
+            silent_cycles: [[0; FEEDBACK_TPDOS]; MAX_JOINTS],
+            watched_tpdos: match cfg.feedback {
+                Feedback::Full => 2,
+                Feedback::Minimal => 1,
+            },
             bus_fault: false,
             controlword: [0; MAX_JOINTS],
             commanded_nm: [0.0; MAX_JOINTS],
@@ -158,11 +169,17 @@ impl CycleLogic {
             if let Some(code) = d.emcy_code {
                 self.emcy[j].get_or_insert(code);
             }
-            self.silent_cycles[j] = if d.answered {
-                0
-            } else {
-                self.silent_cycles[j] + 1
-            };
+            for (silent, answered) in self.silent_cycles[j]
+                .iter_mut()
+                .zip([d.answered, d.answered_tpdo2])
+            {
+                // Saturating: a drive silent for 2³² cycles must not count as heard again.
+                *silent = if answered {
+                    0
+                } else {
+                    silent.saturating_add(1)
+                };
+            }
         }
         self.bus_fault |= inputs.bus_error;
 
@@ -314,7 +331,7 @@ impl CycleLogic {
             self.refusal = None;
             // The arm is the operator's acknowledgement of what stopped the arm.
             self.emcy = [None; MAX_JOINTS];
-            self.silent_cycles = [0; MAX_JOINTS];
+            self.silent_cycles = [[0; FEEDBACK_TPDOS]; MAX_JOINTS];
             self.bus_fault = false;
             self.phase = Phase::Enabling;
             self.enabling_since_s = now_s;
@@ -346,7 +363,10 @@ impl CycleLogic {
             if d.heartbeat_age_s > heartbeat_timeout_s {
                 return Some(Fault::HeartbeatLost { joint: j });
             }
-            if self.silent_cycles[j] > MAX_SILENT_CYCLES {
+            if self.silent_cycles[j][..self.watched_tpdos]
+                .iter()
+                .any(|&silent| silent > self.cfg.feedback_timeout_cycles)
+            {
                 return Some(Fault::FeedbackLost { joint: j });
             }
         }
@@ -412,6 +432,7 @@ mod tests {
             nmt: Some(NmtState::Operational),
             heartbeat_age_s: 0.01,
             answered: true,
+            answered_tpdo2: true,
             ..DriveInputs::default()
         };
         let mut inputs = Inputs {
@@ -539,6 +560,97 @@ mod tests {
             cw(DeviceCommand::DisableVoltage),
         );
         assert_eq!(sent, [reset, low, reset, low]);
+    }
+
+    /// Runs cycles `from..` with a command each, `stale` applied to the inputs, until the arm
+    /// stops (at most 50 cycles); the stop's cycle and reason.
+    fn run_until_stopped(
+        l: &mut CycleLogic,
+        from: u64,
+        stale: impl Fn(&mut Inputs),
+    ) -> Option<(u64, StopReason)> {
+        (from..from + 50).find_map(|k| {
+            let mut i = healthy(k);
+            i.command = command(k, 1.0);
+            stale(&mut i);
+            l.update(now(k), &i).events.stopped.map(|why| (k, why))
+        })
+    }
+
+    #[test]
+    fn a_stale_tpdo2_stops_the_arm_for_lost_feedback_after_the_timeout() {
+        let mut l = logic();
+        assert_eq!(l.cfg.feedback, crate::epos4::cst::Feedback::Full);
+        assert_eq!(l.cfg.feedback_timeout_cycles, 3);
+        running(&mut l);
+        // Joint 1's TPDO1 keeps coming (statusword, position); its TPDO2 (q̇, τ) does not.
+        let stop = run_until_stopped(&mut l, 2, |i| i.drives[1].answered_tpdo2 = false);
+        let why = StopReason::Fault(Fault::FeedbackLost { joint: 1 });
+        // Cycles 2, 3, 4 are ridden through; the fourth stale one stops.
+        assert_eq!(stop, Some((5, why)));
+        assert_eq!(l.phase(), Phase::Stopped(why));
+        // The same with TPDO1: the watchdog is the same key.
+        let mut l = logic();
+        running(&mut l);
+        let stop = run_until_stopped(&mut l, 2, |i| i.drives[3].answered = false);
+        assert_eq!(
+            stop,
+            Some((5, StopReason::Fault(Fault::FeedbackLost { joint: 3 })))
+        );
+    }
+
+    #[test]
+    fn feedback_timeout_cycles_sets_the_tpdo_watchdog() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/edge-sim.toml");
+        let c = EdgeConfig::load(std::path::Path::new(path)).unwrap();
+        let mut cfg = CycleConfig::from_edge(&c);
+        cfg.feedback_timeout_cycles = 1;
+        let mut l = CycleLogic::new(&cfg).unwrap();
+        running(&mut l);
+        // One stale cycle is ridden through, the second stops.
+        let stop = run_until_stopped(&mut l, 2, |i| i.drives[0].answered_tpdo2 = false);
+        assert_eq!(
+            stop,
+            Some((3, StopReason::Fault(Fault::FeedbackLost { joint: 0 })))
+        );
+        // One lost TPDO2 now and then, fewer in a row than the timeout, never stops.
+        let mut l = CycleLogic::new(&cfg).unwrap();
+        running(&mut l);
+        let stop = run_until_stopped(&mut l, 2, |i| i.drives[0].answered_tpdo2 = i.cycle % 2 == 0);
+        assert_eq!(stop, None);
+    }
+
+    #[test]
+    fn with_minimal_feedback_tpdo2_is_not_watched() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/edge-sim.toml");
+        let c = EdgeConfig::load(std::path::Path::new(path)).unwrap();
+        let mut cfg = CycleConfig::from_edge(&c);
+        cfg.feedback = crate::epos4::cst::Feedback::Minimal;
+        let mut l = CycleLogic::new(&cfg).unwrap();
+        running(&mut l);
+        // No TPDO2 is mapped, so none ever arrives.
+        let stop = run_until_stopped(&mut l, 2, |i| {
+            for d in &mut i.drives {
+                d.answered_tpdo2 = false;
+            }
+        });
+        assert_eq!(stop, None);
+    }
+
+    #[test]
+    fn a_drive_silent_for_ever_saturates_its_count_and_stays_lost() {
+        let mut l = logic();
+        running(&mut l);
+        // As after 2³² − 1 silent cycles (a count that wrapped would read "heard").
+        l.silent_cycles[2] = [u32::MAX; FEEDBACK_TPDOS];
+        let mut i = healthy(2);
+        i.command = command(2, 1.0);
+        (i.drives[2].answered, i.drives[2].answered_tpdo2) = (false, false);
+        let out = l.update(now(2), &i);
+        let why = StopReason::Fault(Fault::FeedbackLost { joint: 2 });
+        assert_eq!(out.events.stopped, Some(why));
+        assert_eq!(l.silent_cycles[2], [u32::MAX; FEEDBACK_TPDOS]);
+        assert_eq!(out.torque_per_mille[..4], [0; 4]);
     }
 
     #[test]

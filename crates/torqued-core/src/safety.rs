@@ -4,7 +4,8 @@
 //! Rules (issue 5):
 //! - A torque command is applied only before its deadline. A cycle without a fresh command is a
 //!   *miss*: for up to `max_misses` consecutive misses the last applied torque is held, ramped
-//!   linearly towards zero; one more and the arm stops.
+//!   linearly towards zero; one more and the arm stops. The count saturates, and `max_misses`
+//!   must be below `u32::MAX`, so the stop is always reachable.
 //! - Every applied torque is clamped to the joint's limit and rate-limited; a non-finite command
 //!   stops the arm (it is never clamped into something that looks valid), and so does, with
 //!   [`Supervisor::stop_beyond`], a command too far beyond the limit.
@@ -161,7 +162,8 @@ pub enum Fault {
     LeftOperational {
         joint: usize,
     },
-    /// No TPDO from the drive for several cycles.
+    /// A feedback TPDO of the drive (TPDO1, or TPDO2 with full feedback) missing for more
+    /// than the configured number of cycles: its position or velocity is stale.
     FeedbackLost {
         joint: usize,
     },
@@ -287,6 +289,14 @@ impl Supervisor {
         if !(period_s.is_finite() && period_s > 0.0) {
             return Err(format!("period_s: must be > 0, got {period_s}"));
         }
+        // The miss count saturates at u32::MAX: with max_misses there too it could never exceed
+        // it, and a stalled link would keep its torque for ever.
+        if max_misses == u32::MAX {
+            return Err(format!(
+                "max_misses: must be below {}, got {max_misses}",
+                u32::MAX
+            ));
+        }
         Ok(Self {
             env,
             max_misses,
@@ -385,13 +395,15 @@ impl Supervisor {
                 self.held = target;
             }
             None => {
-                self.misses += 1;
+                // Saturating: a count that wrapped to 0 would ride through again from the top.
+                self.misses = self.misses.saturating_add(1);
                 if self.misses > self.max_misses {
                     return self.halt(StopReason::MissedDeadlines(self.misses));
                 }
-                // Linear ramp: after k misses of K, (K + 1 − k)/(K + 1) of the held torque.
-                let keep =
-                    f64::from(self.max_misses + 1 - self.misses) / f64::from(self.max_misses + 1);
+                // Linear ramp: after k misses of K, (K + 1 − k)/(K + 1) of the held torque. In
+                // f64, where K + 1 cannot wrap (here k ≤ K).
+                let ride_through = f64::from(self.max_misses) + 1.0;
+                let keep = (ride_through - f64::from(self.misses)) / ride_through;
                 for j in 0..n {
                     target[j] = self.held[j] * keep;
                 }
@@ -500,6 +512,24 @@ mod tests {
         s.step(&input(0.004, None));
         let out = s.step(&input(0.006, Some(cmd(0.008, 6.0))));
         assert_eq!((out.misses, out.tau_nm[0]), (0, 6.0));
+    }
+
+    #[test]
+    fn a_miss_count_that_could_never_exceed_max_misses_is_refused() {
+        let env = Envelope::uniform(4, 30.0, 1e4, (-3.0, 3.0), 5.0);
+        let e = Supervisor::new(env, u32::MAX, 0.002).unwrap_err();
+        assert!(e.starts_with("max_misses: must be below"), "{e}");
+        // The largest accepted value ramps without wrapping: after one miss, K/(K + 1) held.
+        let mut s = Supervisor::new(env, u32::MAX - 1, 0.002).unwrap();
+        s.arm();
+        s.step(&input(0.0, Some(cmd(0.002, 6.0))));
+        let out = s.step(&input(0.004, None));
+        assert_eq!((out.misses, out.stopped), (1, None));
+        assert!(
+            out.tau_nm[0] > 5.999 && out.tau_nm[0] < 6.0,
+            "{}",
+            out.tau_nm[0]
+        );
     }
 
     #[test]

@@ -168,7 +168,7 @@ impl SimBus {
                 self.broken = Some(e);
             }
         }
-        self.syncs += 1;
+        self.syncs = self.syncs.saturating_add(1);
         self.sample();
     }
 

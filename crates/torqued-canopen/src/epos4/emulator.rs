@@ -76,6 +76,9 @@ pub struct Emulator {
     syncs: u64,
     /// Set by tests: the drive stops producing its heartbeat.
     heartbeat_muted: bool,
+    /// Set by tests: per TPDO (1..=4 at 0..=3), the drive stops sending it, as if each frame
+    /// were lost on the bus. Default none: a real EPOS4 sends every enabled TPDO on its SYNC.
+    tpdo_muted: [bool; 4],
 }
 
 impl Emulator {
@@ -98,6 +101,7 @@ impl Emulator {
             master_heartbeat_at: None,
             syncs: 0,
             heartbeat_muted: false,
+            tpdo_muted: [false; 4],
         };
         e.reset_application();
         e
@@ -306,6 +310,17 @@ impl Emulator {
         self.heartbeat_muted = muted;
     }
 
+    /// Stops (or resumes) sending TPDO `n` (1..=4; others are ignored), as a lost frame on
+    /// every SYNC would: the drive itself goes on as before.
+    pub fn mute_tpdo(&mut self, n: u8, muted: bool) {
+        if let Some(m) = usize::from(n)
+            .checked_sub(1)
+            .and_then(|k| self.tpdo_muted.get_mut(k))
+        {
+            *m = muted;
+        }
+    }
+
     fn emcy(&mut self, code: u16, out: &mut Vec<CanFrame>) {
         self.state = PowerState::Fault;
         self.target_torque = 0;
@@ -465,7 +480,7 @@ impl Emulator {
     }
 
     fn on_sync(&mut self, out: &mut Vec<CanFrame>) {
-        self.syncs += 1;
+        self.syncs = self.syncs.saturating_add(1);
         if self.state == PowerState::QuickStopActive {
             self.state = PowerState::SwitchOnDisabled;
         }
@@ -480,7 +495,7 @@ impl Emulator {
                 254 | 255 => 1,
                 _ => continue,
             };
-            if cob_id & 0x8000_0000 != 0 || self.syncs % every != 0 {
+            if cob_id & 0x8000_0000 != 0 || self.syncs % every != 0 || self.tpdo_muted[k as usize] {
                 continue;
             }
             let mut data = [0u8; 8];
@@ -609,6 +624,30 @@ mod tests {
         );
         assert_eq!(d.state(), PowerState::OperationEnabled);
         assert_eq!(d.target_torque, -300);
+    }
+
+    #[test]
+    fn a_muted_tpdo_is_not_sent_and_the_others_still_are() {
+        let (mut d, _) = booted();
+        for w in super::super::cst::layout(d.node(), crate::epos4::cst::Feedback::Full).sdo_writes()
+        {
+            let mut b = [0u8; 4];
+            b[..w.data.len()].copy_from_slice(&w.data);
+            d.write((w.index, w.sub), u32::from_le_bytes(b), w.data.len() as u8)
+                .unwrap();
+        }
+        d.nmt = NmtState::Operational;
+        d.mute_tpdo(2, true);
+        d.mute_tpdo(0, true);
+        d.mute_tpdo(9, true);
+        let mut out = vec![];
+        d.on_sync(&mut out);
+        assert_eq!(out.len(), 1, "TPDO1 only: {out:?}");
+        assert_eq!(out[0].id(), 0x182, "TPDO1 of node 2");
+        d.mute_tpdo(2, false);
+        out.clear();
+        d.on_sync(&mut out);
+        assert_eq!(out.len(), 2, "TPDO1 and TPDO2 again: {out:?}");
     }
 
     #[test]
