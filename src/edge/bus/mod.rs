@@ -59,18 +59,34 @@ pub trait CanBus: Send {
     }
 }
 
-/// A byte stream that can wait for input with a timeout.
+/// A byte stream that waits for input, and for room for output, with a timeout.
 pub trait ByteStream: Read + Write + Send {
     /// Reads what is there, waiting at most `timeout`; `Ok(0)` on timeout.
     fn read_timeout(&mut self, buf: &mut [u8], timeout: Duration) -> std::io::Result<usize>;
+    /// Writes what the stream takes (at least one byte), waiting at most `timeout` for room;
+    /// an error of kind `TimedOut` when it took nothing in time.
+    fn write_timeout(&mut self, buf: &[u8], timeout: Duration) -> std::io::Result<usize>;
 }
 
 /// Waits until `fd` is readable or `timeout` passes (`ppoll(2)`: nanosecond timeouts, where
 /// SO_RCVTIMEO and `poll` round up to a jiffy or a millisecond). `Ok(false)` on timeout.
 fn wait_readable(fd: std::os::fd::RawFd, timeout: Duration) -> std::io::Result<bool> {
+    wait_for(fd, libc::POLLIN, timeout)
+}
+
+/// Waits until `fd` can take more bytes or `timeout` passes; `Ok(false)` on timeout.
+fn wait_writable(fd: std::os::fd::RawFd, timeout: Duration) -> std::io::Result<bool> {
+    wait_for(fd, libc::POLLOUT, timeout)
+}
+
+fn wait_for(
+    fd: std::os::fd::RawFd,
+    events: libc::c_short,
+    timeout: Duration,
+) -> std::io::Result<bool> {
     let mut pfd = libc::pollfd {
         fd,
-        events: libc::POLLIN,
+        events,
         revents: 0,
     };
     let ts = libc::timespec {
@@ -91,16 +107,56 @@ fn wait_readable(fd: std::os::fd::RawFd, timeout: Duration) -> std::io::Result<b
     }
 }
 
+/// Reads once from a non-blocking `fd` that is readable within `timeout`; `Ok(0)` on timeout.
+fn read_within(
+    fd: std::os::fd::RawFd,
+    r: &mut impl Read,
+    buf: &mut [u8],
+    timeout: Duration,
+) -> std::io::Result<usize> {
+    if !wait_readable(fd, timeout)? {
+        return Ok(0);
+    }
+    match r.read(buf) {
+        Ok(0) => Err(std::io::ErrorKind::UnexpectedEof.into()),
+        // Readable, yet nothing (another reader, a spurious wake-up): as a timeout.
+        Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => Ok(0),
+        r => r,
+    }
+}
+
+/// Writes what a non-blocking `fd` takes, waiting at most `timeout` for it to take anything:
+/// a blocking write to a peer that has stopped reading would wait for ever.
+fn write_within(
+    fd: std::os::fd::RawFd,
+    w: &mut impl Write,
+    buf: &[u8],
+    timeout: Duration,
+) -> std::io::Result<usize> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        match w.write(buf) {
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                let left = deadline.saturating_duration_since(Instant::now());
+                if left.is_zero() || !wait_writable(fd, left)? {
+                    return Err(std::io::ErrorKind::TimedOut.into());
+                }
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            r => return r,
+        }
+    }
+}
+
 impl ByteStream for TcpStream {
     fn read_timeout(&mut self, buf: &mut [u8], timeout: Duration) -> std::io::Result<usize> {
         use std::os::fd::AsRawFd;
-        if !wait_readable(self.as_raw_fd(), timeout)? {
-            return Ok(0);
-        }
-        match self.read(buf) {
-            Ok(0) => Err(std::io::ErrorKind::UnexpectedEof.into()),
-            r => r,
-        }
+        read_within(self.as_raw_fd(), self, buf, timeout)
+    }
+
+    fn write_timeout(&mut self, buf: &[u8], timeout: Duration) -> std::io::Result<usize> {
+        use std::os::fd::AsRawFd;
+        write_within(self.as_raw_fd(), self, buf, timeout)
     }
 }
 
@@ -114,9 +170,13 @@ impl SerialPort {
     /// 115200 for the ones that do not.
     pub fn open(path: &str) -> std::io::Result<Self> {
         use std::os::fd::AsRawFd;
+        use std::os::unix::fs::OpenOptionsExt;
+        // Non-blocking, so a write waits only as long as `write_timeout` says (and the open
+        // does not wait for a modem's carrier).
         let file = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
+            .custom_flags(libc::O_NONBLOCK)
             .open(path)?;
         let fd = file.as_raw_fd();
         // SAFETY: `fd` is open for the whole block; `tio` is a plain C struct that tcgetattr
@@ -156,13 +216,12 @@ impl Write for SerialPort {
 impl ByteStream for SerialPort {
     fn read_timeout(&mut self, buf: &mut [u8], timeout: Duration) -> std::io::Result<usize> {
         use std::os::fd::AsRawFd;
-        if !wait_readable(self.file.as_raw_fd(), timeout)? {
-            return Ok(0);
-        }
-        match self.file.read(buf) {
-            Ok(0) => Err(std::io::ErrorKind::UnexpectedEof.into()),
-            r => r,
-        }
+        read_within(self.file.as_raw_fd(), &mut self.file, buf, timeout)
+    }
+
+    fn write_timeout(&mut self, buf: &[u8], timeout: Duration) -> std::io::Result<usize> {
+        use std::os::fd::AsRawFd;
+        write_within(self.file.as_raw_fd(), &mut self.file, buf, timeout)
     }
 }
 
@@ -172,6 +231,11 @@ pub struct SlcanBus<S: ByteStream> {
     stream: S,
     decoder: Decoder,
     line: String,
+    /// The rest of a line a send's deadline cut short: it goes out before the next line, so
+    /// the adapter never sees two lines spliced into one.
+    unsent: String,
+    /// A send missed its deadline and none has gone out whole since: sends only try.
+    congested: bool,
     queue: VecDeque<CanFrame>,
     read_buf: [u8; 512],
     errors: u64,
@@ -179,6 +243,18 @@ pub struct SlcanBus<S: ByteStream> {
 
 /// Frames decoded but not yet taken; beyond this the oldest are dropped (and counted).
 const QUEUE: usize = 1024;
+/// The longest slcan line (`T`, 8 id digits, the length, 16 data digits, CR) and then some.
+const LINE_CAPACITY: usize = 64;
+
+/// How long one send may wait for the transport to take its line. A healthy transport takes
+/// it at once (the kernel's buffers hold KiB, a cycle sends a few hundred bytes), so waiting at
+/// all means the adapter or its TCP peer has stopped reading. Half the default 500 Hz period:
+/// the cycle still ends in time, and turns the error into a stop (bus fault). Once one send
+/// has missed it, the following ones do not wait (a stuck transport costs the cycle one
+/// deadline, not one per frame) until a line goes out whole again.
+pub const SEND_TIMEOUT: Duration = Duration::from_millis(1);
+/// How long the open commands may wait for the transport (once, before any cycle).
+const OPEN_TIMEOUT: Duration = Duration::from_secs(1);
 
 impl SlcanBus<TcpStream> {
     /// Connects to `address` (`host:port`) and opens the channel at `bitrate`.
@@ -190,6 +266,11 @@ impl SlcanBus<TcpStream> {
         })?;
         // One frame per segment, now: the cycle is latency-bound.
         let _ = stream.set_nodelay(true);
+        // Reads and writes wait only as long as their timeouts say (`ByteStream`).
+        stream.set_nonblocking(true).map_err(|e| BusError::Io {
+            what: what.clone(),
+            reason: e.to_string(),
+        })?;
         Self::open(what, stream, bitrate)
     }
 }
@@ -217,13 +298,16 @@ impl<S: ByteStream> SlcanBus<S> {
             what,
             stream,
             decoder: Decoder::default(),
-            line: String::with_capacity(64),
+            line: String::with_capacity(LINE_CAPACITY),
+            unsent: String::with_capacity(LINE_CAPACITY),
+            congested: false,
             queue: VecDeque::with_capacity(QUEUE),
             read_buf: [0; 512],
             errors: 0,
         };
         for cmd in ["C\r", rate, "O\r"] {
-            bus.write(cmd.as_bytes())?;
+            bus.write_until(cmd.as_bytes(), Instant::now() + OPEN_TIMEOUT)
+                .1?;
         }
         Ok(bus)
     }
@@ -239,8 +323,23 @@ impl<S: ByteStream> SlcanBus<S> {
         }
     }
 
-    fn write(&mut self, bytes: &[u8]) -> Result<(), BusError> {
-        self.stream.write_all(bytes).map_err(|e| self.io(e))
+    /// Writes `bytes` until `deadline`: how many went out, and what stopped the rest.
+    fn write_until(&mut self, bytes: &[u8], deadline: Instant) -> (usize, Result<(), BusError>) {
+        let mut done = 0;
+        while done < bytes.len() {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.stream.write_timeout(&bytes[done..], left) {
+                Ok(0) => return (done, Err(self.io(std::io::ErrorKind::WriteZero.into()))),
+                Ok(n) => done += n,
+                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {
+                    let reason = "send timed out: the adapter or its peer is not reading".into();
+                    let what = self.what.clone();
+                    return (done, Err(BusError::Io { what, reason }));
+                }
+                Err(e) => return (done, Err(self.io(e))),
+            }
+        }
+        (done, Ok(()))
     }
 
     /// Reads once (waiting at most `timeout`) and queues the frames decoded.
@@ -268,11 +367,32 @@ impl<S: ByteStream> SlcanBus<S> {
 
 impl<S: ByteStream> CanBus for SlcanBus<S> {
     fn send(&mut self, frame: &CanFrame) -> Result<(), BusError> {
+        let wait = if self.congested {
+            Duration::ZERO
+        } else {
+            SEND_TIMEOUT
+        };
+        let deadline = Instant::now() + wait;
+        let mut unsent = std::mem::take(&mut self.unsent);
+        let (n, r) = self.write_until(unsent.as_bytes(), deadline);
+        unsent.drain(..n);
+        self.unsent = unsent;
+        if let Err(e) = r {
+            // This frame is dropped whole: the line before it is not finished yet.
+            self.congested = true;
+            return Err(e);
+        }
         let mut line = std::mem::take(&mut self.line);
         line.clear();
         slcan::encode(frame, &mut line);
-        let r = self.write(line.as_bytes());
+        let (n, r) = self.write_until(line.as_bytes(), deadline);
+        if r.is_err() && n > 0 {
+            // slcan lines are ASCII: any byte count is a char boundary. Within capacity: at
+            // most one line is ever left unsent.
+            self.unsent.push_str(&line[n..]);
+        }
         self.line = line;
+        self.congested = r.is_err();
         r
     }
 
@@ -482,6 +602,137 @@ mod tests {
             .err()
             .unwrap();
         assert!(matches!(e, BusError::Config(_)), "{e}");
+    }
+
+    /// Sends `frame` on `bus` until one fails (on a thread, so a send that blocks cannot hang
+    /// the test); the failure, the number of sends before it, and the slowest send. `unblock`
+    /// runs when no send failed within 20 s (so the thread's send can return).
+    fn send_until_refused<S: ByteStream + 'static>(
+        mut bus: SlcanBus<S>,
+        unblock: impl FnOnce(),
+    ) -> (SlcanBus<S>, BusError, u64, Duration) {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let f = CanFrame::new(0x201, &[1, 2, 3, 4]).unwrap();
+            let mut slowest = Duration::ZERO;
+            for sent in 0..10_000_000u64 {
+                let t = Instant::now();
+                let r = bus.send(&f);
+                slowest = slowest.max(t.elapsed());
+                if let Err(e) = r {
+                    let _ = tx.send((bus, e, sent, slowest));
+                    return;
+                }
+            }
+        });
+        match rx.recv_timeout(Duration::from_secs(20)) {
+            Ok(got) => got,
+            Err(_) => {
+                unblock();
+                panic!("no send failed within 20 s: a send blocked (or the buffers never filled)");
+            }
+        }
+    }
+
+    /// The send's error is the deadline's, and no send waited much longer than it (the
+    /// margin is for a loaded machine).
+    fn assert_refused_in_time(e: &BusError, sent: u64, slowest: Duration) {
+        assert!(sent > 0, "the first send already failed: {e}");
+        assert!(
+            matches!(e, BusError::Io { reason, .. } if reason.contains("send timed out")),
+            "{e}"
+        );
+        assert!(
+            slowest < SEND_TIMEOUT + Duration::from_millis(200),
+            "a send took {slowest:?}, its deadline is {SEND_TIMEOUT:?}"
+        );
+    }
+
+    #[test]
+    fn a_send_to_a_tcp_peer_that_never_reads_fails_within_its_deadline() {
+        use std::os::fd::AsRawFd;
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        // A small window (inherited by the accepted socket), so the buffers fill quickly.
+        let small: libc::c_int = 4096;
+        // SAFETY: a valid socket and an int option of the size given.
+        let set = unsafe {
+            libc::setsockopt(
+                listener.as_raw_fd(),
+                libc::SOL_SOCKET,
+                libc::SO_RCVBUF,
+                (&small as *const libc::c_int).cast(),
+                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+            )
+        };
+        assert_eq!(set, 0);
+        let bus = SlcanBus::tcp(&listener.local_addr().unwrap().to_string(), 1_000_000).unwrap();
+        // Accepted, and never read.
+        let (peer, _) = listener.accept().unwrap();
+        let (_bus, e, sent, slowest) = send_until_refused(bus, move || drop(peer));
+        assert_refused_in_time(&e, sent, slowest);
+    }
+
+    #[test]
+    fn a_send_to_a_serial_adapter_that_never_reads_fails_within_its_deadline() {
+        use std::os::fd::FromRawFd;
+        // SAFETY: posix_openpt/grantpt/unlockpt/ptsname on a fresh descriptor we own.
+        let (master, path) = unsafe {
+            let fd = libc::posix_openpt(libc::O_RDWR | libc::O_NOCTTY);
+            assert!(fd >= 0);
+            assert_eq!(libc::grantpt(fd), 0);
+            assert_eq!(libc::unlockpt(fd), 0);
+            let name = std::ffi::CStr::from_ptr(libc::ptsname(fd))
+                .to_string_lossy()
+                .into_owned();
+            (std::fs::File::from_raw_fd(fd), name)
+        };
+        let bus = SlcanBus::serial(&path, 500_000).unwrap();
+        // The adapter's end stays open and is never read.
+        let reader = master.try_clone().unwrap();
+        let (mut bus, e, sent, slowest) = send_until_refused(bus, move || drop(master));
+        assert_refused_in_time(&e, sent, slowest);
+        // The adapter reads again: the line cut short is finished before the next one, and
+        // the adapter sees whole lines only.
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let mut reader = reader;
+            let mut got = Vec::new();
+            let mut buf = [0u8; 4096];
+            while !got.ends_with(b"t0800\r") {
+                match reader.read(&mut buf) {
+                    Ok(n) if n > 0 => got.extend_from_slice(&buf[..n]),
+                    _ => break,
+                }
+            }
+            let _ = tx.send(got);
+        });
+        let sync = CanFrame::new(0x080, &[]).unwrap();
+        let until = Instant::now() + Duration::from_secs(10);
+        while bus.send(&sync).is_err() {
+            assert!(
+                Instant::now() < until,
+                "the transport never took a line again"
+            );
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let got = rx.recv_timeout(Duration::from_secs(10)).unwrap();
+        let text = String::from_utf8(got).unwrap();
+        let lines: Vec<&str> = text
+            .strip_prefix("C\rS6\rO\r")
+            .unwrap()
+            .split_terminator('\r')
+            .collect();
+        assert!(
+            lines.len() as u64 >= sent,
+            "{} lines, {sent} sent",
+            lines.len()
+        );
+        for l in &lines {
+            assert!(
+                *l == "t201401020304" || *l == "t0800",
+                "a spliced line: {l:?}"
+            );
+        }
     }
 
     #[test]
