@@ -312,6 +312,7 @@ impl<B: CanBus> Cycle<B> {
         });
         self.shared.report.publish(&report.words());
         self.shared.stats.cycles.fetch_add(1, Ordering::Relaxed);
+        self.shared.beat();
         self.k += 1;
     }
 
@@ -385,6 +386,8 @@ impl<B: CanBus> Cycle<B> {
         let want = self.k - 1;
         let until = Instant::now() + limit;
         while Instant::now() < until && !self.shared.shutdown.load(Ordering::Acquire) {
+            // Waiting for the server is not a stall: the watchdog must hear the thread.
+            self.shared.beat();
             if self
                 .shared
                 .latest_command()

@@ -78,22 +78,20 @@ pub async fn run(ctx: RunContext) {
     }
 }
 
-/// Armed, torque on, a Control stream up.
-fn ready(shared: &Shared) -> bool {
-    shared.link_up.load(Ordering::Acquire)
+/// Armed, torque on, a Control stream up, the cycle thread alive.
+pub(crate) fn ready(shared: &Shared) -> bool {
+    shared.cycle_fault().is_none()
+        && shared.link_up.load(Ordering::Acquire)
         && shared
             .report()
             .is_some_and(|r| matches!(r.phase, Phase::Running))
 }
 
-fn heartbeat(shared: &Shared) -> pb::AgentMessage {
+pub(crate) fn heartbeat(shared: &Shared) -> pb::AgentMessage {
     pb::AgentMessage {
         msg: Some(pb::agent_message::Msg::Heartbeat(pb::AgentHeartbeat {
             ready: ready(shared),
-            phase: shared
-                .report()
-                .map_or("starting", |r| r.phase_name())
-                .to_string(),
+            phase: shared.phase_name().to_string(),
         })),
     }
 }
@@ -241,6 +239,9 @@ async fn run_one(
 
 /// Why torque cannot go on: the cycle stopped, or the link is down.
 fn stopped(shared: &Shared) -> Option<String> {
+    if let Some(f) = shared.cycle_fault() {
+        return Some(f.to_string());
+    }
     if !shared.link_up.load(Ordering::Acquire) {
         return Some("the link to the server is down".into());
     }

@@ -199,11 +199,11 @@ pub async fn run(
 ) {
     let mut current: Option<Current> = None;
     let mut backoff = Duration::from_millis(100);
-    while !shared.shutdown.load(Ordering::Acquire) {
+    while !ended(&shared) {
         let started = Instant::now();
         let result = one_session(&cfg, &shared, &mut current, &mut handovers).await;
         shared.link_up.store(false, Ordering::Release);
-        if shared.shutdown.load(Ordering::Acquire) {
+        if ended(&shared) {
             break;
         }
         match result {
@@ -240,8 +240,14 @@ async fn next_handover(h: &mut Option<mpsc::Receiver<Handover>>) -> Option<Hando
     }
 }
 
+/// The agent is shutting down, or its cycle thread is dead or stuck: a server must not go on
+/// streaming to an arm nothing drives (the stream ends, so its session sees the agent gone).
+fn ended(shared: &Shared) -> bool {
+    shared.shutdown.load(Ordering::Acquire) || shared.cycle_fault().is_some()
+}
+
 async fn shutdown_requested(shared: &Shared) {
-    while !shared.shutdown.load(Ordering::Acquire) {
+    while !ended(shared) {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
 }

@@ -19,6 +19,10 @@
 //!
 //! A stop (any fault, a lost server, K missed deadlines, a limit, an operator) is a quick stop
 //! of every drive; torque comes back only after an explicit arm (`torqued edge arm`).
+//!
+//! The cycle thread is watched ([`watchdog`]): if it dies or stalls, the agent reports
+//! `faulted`, tells the server it is not ready, and [`run`] ends with an error (the drives'
+//! heartbeat consumers stop the drives, which no longer hear the agent).
 
 pub mod bring_up;
 pub mod bus;
@@ -32,6 +36,7 @@ pub mod link;
 pub mod operator;
 pub mod realtime;
 mod report;
+pub mod watchdog;
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -141,6 +146,11 @@ pub struct Shared {
     pub arm_requests: AtomicU64,
     pub stop_requests: AtomicU64,
     pub shutdown: AtomicBool,
+    /// The cycle thread's heartbeat: advanced by every cycle and while a lockstep cycle waits
+    /// for the server's answer, so the [`watchdog`] tells a live thread from a dead or stuck one.
+    pub cycle_beats: AtomicU64,
+    /// [`watchdog::CycleFault`] as a word (0: none), set once the watchdog has found one.
+    cycle_fault: AtomicU64,
     pub stats: Stats,
 }
 
@@ -183,6 +193,29 @@ impl Shared {
     pub fn request_stop(&self) {
         self.stop_requests.fetch_add(1, Ordering::AcqRel);
     }
+
+    /// The cycle thread died or stalled: nothing the cycle reports can be trusted any more.
+    pub fn cycle_fault(&self) -> Option<watchdog::CycleFault> {
+        watchdog::CycleFault::from_word(self.cycle_fault.load(Ordering::Acquire))
+    }
+
+    pub(crate) fn set_cycle_fault(&self, fault: watchdog::CycleFault) {
+        self.cycle_fault.store(fault.word(), Ordering::Release);
+    }
+
+    /// The agent's phase as one word: `faulted` (the cycle thread is dead or stuck), `starting`
+    /// (no report yet), or the cycle's own (`disarmed`, `enabling`, `running`, `stopped`).
+    pub fn phase_name(&self) -> &'static str {
+        if self.cycle_fault().is_some() {
+            return "faulted";
+        }
+        self.report().map_or("starting", |r| r.phase_name())
+    }
+
+    /// One beat of the cycle thread (for [`watchdog::watch`]).
+    pub(crate) fn beat(&self) {
+        self.cycle_beats.fetch_add(1, Ordering::Release);
+    }
 }
 
 /// Why the agent could not run.
@@ -201,6 +234,8 @@ pub enum AgentError {
     },
     #[error("the cycle thread: {0}")]
     Thread(String),
+    #[error("{0}; the drives' heartbeat consumers quick-stop them")]
+    Cycle(watchdog::CycleFault),
 }
 
 /// The client settings of the agent's link, from its config (reads the CA file for TLS).
@@ -264,7 +299,7 @@ pub fn spawn_cycle(
     }
 }
 
-fn start_thread<B: crate::edge::bus::CanBus + 'static>(
+pub(crate) fn start_thread<B: crate::edge::bus::CanBus + 'static>(
     bus: B,
     cfg: cycle_config::CycleConfig,
     rt: crate::edge::config::Realtime,
@@ -304,15 +339,38 @@ fn start_thread<B: crate::edge::bus::CanBus + 'static>(
     }
 }
 
+/// How long a faulted agent lets the link drop its stream and the experiments' heartbeat say
+/// "not ready" (it is checked every 50 ms) before the tasks end.
+const FAULT_GRACE: std::time::Duration = std::time::Duration::from_millis(200);
+
 /// The whole agent: the cycle thread, the link and the control endpoint, until `shutdown`
 /// resolves; then a quick stop of every drive. `ready` hears the control endpoint's address
-/// once every drive is up.
+/// once every drive is up. If the cycle thread dies or stalls ([`watchdog`]), the status says
+/// `faulted`, and this returns [`AgentError::Cycle`] without waiting for the thread.
 pub async fn run(
     cfg: crate::edge::config::EdgeConfig,
     shutdown: impl std::future::Future<Output = ()>,
     ready: impl FnOnce(std::net::SocketAddr),
 ) -> Result<(), AgentError> {
-    let shared = Shared::new();
+    run_with(cfg, Shared::new(), spawn_cycle, shutdown, ready).await
+}
+
+/// [`run`] on `shared`, with the cycle thread started by `spawn` (tests start one that fails).
+async fn run_with<S>(
+    cfg: crate::edge::config::EdgeConfig,
+    shared: Arc<Shared>,
+    spawn: S,
+    shutdown: impl std::future::Future<Output = ()>,
+    ready: impl FnOnce(std::net::SocketAddr),
+) -> Result<(), AgentError>
+where
+    S: FnOnce(
+            &crate::edge::config::EdgeConfig,
+            Arc<Shared>,
+        ) -> Result<std::thread::JoinHandle<()>, AgentError>
+        + Send
+        + 'static,
+{
     let client = client_config(&cfg)?;
     let listener = tokio::net::TcpListener::bind(&cfg.control_listen)
         .await
@@ -333,7 +391,7 @@ pub async fn run(
     // The bring-up blocks its thread until every drive is ready or one failed.
     let thread = {
         let (cfg, shared) = (cfg.clone(), shared.clone());
-        tokio::task::spawn_blocking(move || spawn_cycle(&cfg, shared))
+        tokio::task::spawn_blocking(move || spawn(&cfg, shared))
             .await
             .map_err(|e| AgentError::Thread(e.to_string()))??
     };
@@ -359,16 +417,48 @@ pub async fn run(
     let link = tokio::spawn(link::run(link_cfg, shared.clone(), handovers));
     let control = tokio::spawn(operator::serve(listener, shared.clone()));
     let stats = tokio::spawn(log_stats(shared.clone()));
-    shutdown.await;
+    let limit = watchdog::stall_limit(std::time::Duration::from_millis(u64::from(cfg.cycle_ms)));
+    let fault = tokio::select! {
+        () = shutdown => None,
+        f = watchdog::watch(&shared, &thread, limit) => Some(f),
+    };
+    if let Some(mut f) = fault {
+        shared.set_cycle_fault(f);
+        tokio::time::sleep(FAULT_GRACE).await;
+        // A panicking thread stands still while its panic is reported (a backtrace can take
+        // longer than the stall limit): once it has ended, say what it was.
+        if thread.is_finished() {
+            f = watchdog::CycleFault::Died;
+            shared.set_cycle_fault(f);
+        }
+        tracing::error!(
+            reason = %f,
+            heartbeat_timeout_ms = cfg.setup.heartbeat_timeout_ms,
+            "cycle thread faulted: the drives no longer hear the agent, their heartbeat consumers quick-stop them; exiting"
+        );
+    }
     shared.shutdown.store(true, Ordering::Release);
-    let _ = tokio::task::spawn_blocking(move || thread.join()).await;
+    if fault.is_none() || thread.is_finished() {
+        if let Ok(Err(panic)) = tokio::task::spawn_blocking(move || thread.join()).await {
+            let what = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_default();
+            tracing::error!(panic = %what, "the cycle thread panicked");
+        }
+    }
+    // A stuck thread is left behind (joining it could wait for ever); it ends with the process.
     control.abort();
     stats.abort();
     if let Some(x) = experiments {
         x.abort();
     }
     let _ = link.await;
-    Ok(())
+    match shared.cycle_fault() {
+        Some(f) => Err(AgentError::Cycle(f)),
+        None => Ok(()),
+    }
 }
 
 /// One line a second at info: cycles, misses, stops, bus errors (never per cycle).
@@ -378,7 +468,7 @@ async fn log_stats(shared: Arc<Shared>) {
     loop {
         tick.tick().await;
         let s = &shared.stats;
-        let phase = shared.report().map_or("starting", |r| r.phase_name());
+        let phase = shared.phase_name();
         tracing::info!(
             phase,
             link_up = shared.link_up.load(Ordering::Relaxed),

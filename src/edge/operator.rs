@@ -30,7 +30,8 @@ pub fn status_json(shared: &Shared) -> String {
         _ => None,
     };
     serde_json::json!({
-        "phase": r.phase_name(),
+        "phase": shared.phase_name(),
+        "fault": shared.cycle_fault().map(|f| f.to_string()),
         "stop_reason": stop,
         "arm_refused": r.refusal.map(|x| x.to_string()),
         "link_up": link,
@@ -78,6 +79,7 @@ pub fn metrics_text(shared: &Shared) -> String {
         );
     }
     let phase = shared.report().map(|r| match r.phase {
+        _ if shared.cycle_fault().is_some() => 4,
         Phase::Disarmed => 0,
         Phase::Enabling => 1,
         Phase::Running => 2,
@@ -85,7 +87,7 @@ pub fn metrics_text(shared: &Shared) -> String {
     });
     let _ = writeln!(
         out,
-        "# HELP torqued_edge_phase 0 disarmed, 1 enabling, 2 running, 3 stopped, -1 starting\n\
+        "# HELP torqued_edge_phase 0 disarmed, 1 enabling, 2 running, 3 stopped, 4 faulted, -1 starting\n\
          # TYPE torqued_edge_phase gauge\ntorqued_edge_phase {}",
         phase.unwrap_or(-1)
     );
