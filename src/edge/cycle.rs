@@ -24,7 +24,7 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use super::{Phase, Report, Shared, StateSample, TorqueCommand};
+use super::{JointState, Phase, Report, Shared, TorqueCommand};
 use crate::canopen::{heartbeat_frame, sync_frame, CanFrame, Message, NmtState, NodeId};
 use crate::cia402::DeviceCommand;
 use crate::edge::bring_up::Operational;
@@ -308,7 +308,7 @@ impl<B: CanBus> Cycle<B> {
 
     /// The state sample for the link and the report for the operator; the cycle is done.
     fn publish(&mut self, now_s: f64, report: &Report) {
-        self.shared.publish_state(&StateSample {
+        self.shared.publish_state(&JointState {
             seq: self.k,
             t_s: now_s,
             q_rad: self.q_rad,

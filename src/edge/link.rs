@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{mpsc, oneshot};
 
-use super::{Shared, StateSample, TorqueCommand};
+use super::{JointState, Shared, TorqueCommand};
 use crate::client::{Client, ClientConfig, ClientError, ControlStream};
 use crate::edge::config::EdgeConfig;
 use crate::model::MAX_JOINTS;
@@ -112,7 +112,7 @@ impl Recorder {
     }
 
     /// One sample (stream time `t_s`) and the torque that answered it.
-    fn record(&mut self, t_s: f64, s: &StateSample, t: &pb::TorqueCommand) {
+    fn record(&mut self, t_s: f64, s: &JointState, t: &pb::TorqueCommand) {
         if self.out.is_none() {
             return;
         }
@@ -286,7 +286,7 @@ async fn one_session(
     tracing::info!(session = %now.id, "Control stream attached");
     let mut seen = shared.state.version();
     // Each sample sent, and when, by seq modulo the ring (round trips, the recorder).
-    let mut sent = [None::<(StateSample, Instant)>; 64];
+    let mut sent = [None::<(JointState, Instant)>; 64];
     let n = cfg.dof;
     loop {
         tokio::select! {

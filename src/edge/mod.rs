@@ -56,14 +56,14 @@ pub const COMMAND_WORDS: usize = 2 + MAX_JOINTS;
 
 /// One joint-state sample, cycle thread → link.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct StateSample {
+pub struct JointState {
     pub seq: u64,
     pub t_s: f64,
     pub q_rad: [f64; MAX_JOINTS],
     pub qd_rad_s: [f64; MAX_JOINTS],
 }
 
-impl StateSample {
+impl JointState {
     fn words(&self) -> [u64; STATE_WORDS] {
         let mut w = [0u64; STATE_WORDS];
         w[0] = self.seq;
@@ -160,11 +160,11 @@ impl Shared {
     }
 
     /// The newest state sample, if any.
-    pub fn latest_state(&self) -> Option<StateSample> {
-        self.state.read().map(|(_, w)| StateSample::from_words(&w))
+    pub fn latest_state(&self) -> Option<JointState> {
+        self.state.read().map(|(_, w)| JointState::from_words(&w))
     }
 
-    pub(crate) fn publish_state(&self, s: &StateSample) {
+    pub(crate) fn publish_state(&self, s: &JointState) {
         self.state.publish(&s.words());
         self.state_waker.wake();
     }
