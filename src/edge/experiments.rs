@@ -24,6 +24,9 @@ use super::link::{Handover, LinkConfig, Recorder, Switched};
 use super::{Phase, Shared};
 use crate::client::{self, Client};
 use crate::edge::config::ExperimentArm;
+use crate::safety::Envelope;
+use crate::trajectory::RefSample;
+use crate::wire::convert;
 use crate::wire::proto::v1 as pb;
 
 /// How often the agent says it is alive (the server gives up after 5 s of silence).
@@ -51,6 +54,8 @@ pub fn move_duration_s(from: &[f64], to: &[f64], speed_limit_rad_s: f64) -> f64 
 #[derive(Clone)]
 pub struct RunContext {
     pub arm: ExperimentArm,
+    /// The agent's envelope: no run moves the arm outside it.
+    pub envelope: Envelope,
     pub link: LinkConfig,
     pub shared: Arc<Shared>,
     pub handovers: mpsc::Sender<Handover>,
@@ -237,6 +242,58 @@ async fn run_one(
     let _ = out.send(msg).await;
 }
 
+/// Samples per second at which a run's trajectory is checked against the envelope (finer than
+/// any control rate the agent runs at, so no excursion between two checks goes unseen by more
+/// than a millisecond of motion).
+const ENVELOPE_CHECK_HZ: f64 = 2000.0;
+
+/// Refuses, naming the joint, the value and the limit, a run whose start pose or trajectory
+/// (positions and velocities over the whole run) leaves the envelope. The move to the start
+/// pose is a minimum-jerk line between two poses inside the envelope at the arm's speed limit,
+/// so it stays inside too.
+fn within_envelope(env: &Envelope, a: &pb::RunAssignment, n: usize) -> Result<(), String> {
+    for (j, q) in a.start_q_rad.iter().enumerate().take(n) {
+        let (lo, hi) = env.position_limits_rad[j];
+        if !(lo..=hi).contains(q) {
+            return Err(format!(
+                "start_q_rad[{j}] = {q} rad is outside joint {j}'s envelope [{lo}, {hi}] rad"
+            ));
+        }
+    }
+    let Some(traj) = a.trajectory.as_ref() else {
+        return Ok(()); // refused later, with its own reason
+    };
+    let traj = convert::trajectory(Some(traj), "trajectory").map_err(|e| e.to_string())?;
+    if traj.dof() != n {
+        return Err(format!(
+            "trajectory: {} joints, the arm has {n}",
+            traj.dof()
+        ));
+    }
+    let steps = (a.duration_s * ENVELOPE_CHECK_HZ).ceil().min(1e8) as u64;
+    let mut r = RefSample::default();
+    for k in 0..=steps {
+        let t_s = (k as f64 / ENVELOPE_CHECK_HZ).min(a.duration_s);
+        traj.sample(t_s, &mut r);
+        for j in 0..n {
+            let (lo, hi) = env.position_limits_rad[j];
+            if !(lo..=hi).contains(&r.q[j]) {
+                return Err(format!(
+                    "trajectory: joint {j} at t = {t_s:.3} s is at {:.4} rad, outside its envelope [{lo}, {hi}] rad",
+                    r.q[j]
+                ));
+            }
+            if r.qd[j].abs() > env.velocity_limit_rad_s[j] {
+                return Err(format!(
+                    "trajectory: joint {j} at t = {t_s:.3} s moves at {:.4} rad/s, over its envelope's {} rad/s",
+                    r.qd[j], env.velocity_limit_rad_s[j]
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Why torque cannot go on: the cycle stopped, or the link is down.
 fn stopped(shared: &Shared) -> Option<String> {
     if let Some(f) = shared.cycle_fault() {
@@ -276,6 +333,13 @@ async fn run_phases(
             a.duration_s
         )));
     }
+    // Before anything moves: the start pose and the whole run inside the envelope (off the
+    // async workers: a long run is a million samples to check).
+    let (envelope, assignment) = (ctx.envelope, a.clone());
+    tokio::task::spawn_blocking(move || within_envelope(&envelope, &assignment, n))
+        .await
+        .map_err(|e| Abort::Failed(format!("the envelope check failed: {e}")))?
+        .map_err(Abort::Failed)?;
     if let Some(why) = stopped(&ctx.shared) {
         return Err(Abort::Stopped(why));
     }

@@ -407,6 +407,7 @@ where
             let (tx, rx) = tokio::sync::mpsc::channel(1);
             let ctx = experiments::RunContext {
                 arm: arm.clone(),
+                envelope: cfg.envelope,
                 link: link_cfg.clone(),
                 shared: shared.clone(),
                 handovers: tx,

@@ -17,11 +17,12 @@ use super::Shared;
 
 /// Cycle periods without a beat before the thread counts as stalled.
 pub const STALL_PERIODS: u32 = 5;
-/// The shortest stall limit: on the normal scheduler a loaded machine can keep a runnable
-/// thread off the CPU for tens of milliseconds, and a false fault ends the agent. The drives'
-/// own heartbeat consumers stop the torque anyway (100 ms by default), so waiting this long
-/// costs no safety, only the report's delay.
-pub const MIN_STALL_LIMIT: Duration = Duration::from_millis(100);
+/// The shortest stall limit: on the normal scheduler a loaded machine (a CI runner, the non-RT
+/// demo) can keep a runnable thread off the CPU for tens of milliseconds, and a false fault ends
+/// the agent. The drives' own heartbeat consumers stop the torque anyway, after
+/// `heartbeat_timeout_ms` (at most 500 ms, 100 ms by default), so waiting this long costs no
+/// safety, only the report's delay.
+pub const MIN_STALL_LIMIT: Duration = Duration::from_millis(300);
 /// Observations per stall limit (the detection is late by at most one of them).
 const POLLS_PER_LIMIT: u32 = 10;
 

@@ -520,3 +520,30 @@ async fn a_cancel_or_a_stop_ends_the_run_and_the_arm_waits_for_the_operator() {
     assert_eq!(state(&w), pb::ExperimentState::Succeeded, "{w:?}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A run whose trajectory leaves the agent's envelope is refused before anything moves: the
+/// experiment fails naming the joint and the limit, the arm stays armed at rest (before, the
+/// agent moved it until the supervisor's position limit stopped it).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_outside_the_envelope_is_refused_before_the_arm_moves() {
+    let dir = data_dir("envelope");
+    let url = serve(&dir).await;
+    let mut cfg = agent_config(&url, true, true);
+    // paper-benchmark swings joint 1 by ±0.5 rad; this envelope allows ±0.3.
+    cfg.envelope.position_limits_rad[0] = (-0.3, 0.3);
+    let (agent, _stop) = start_agent(cfg).await;
+    let mut c = experiments(&url).await;
+    let e = submit(&mut c, arm_spec(1.0)).await;
+    let done = wait_until(&mut c, &e.id, "the arm's experiment ends", finished).await;
+    assert_eq!(state(&done), pb::ExperimentState::Failed, "{done:?}");
+    assert!(
+        done.reason.contains("joint 0") && done.reason.contains("outside its envelope"),
+        "{}",
+        done.reason
+    );
+    let (_, status) =
+        torqued::edge::operator::request(&agent.to_string(), "GET", "/status").unwrap();
+    // Still running: nothing drove joint 1 into the supervisor's position limit.
+    assert!(status.contains("\"phase\":\"running\""), "{status}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
