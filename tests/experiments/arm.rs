@@ -537,7 +537,7 @@ async fn a_run_outside_the_envelope_is_refused_before_the_arm_moves() {
     let done = wait_until(&mut c, &e.id, "the arm's experiment ends", finished).await;
     assert_eq!(state(&done), pb::ExperimentState::Failed, "{done:?}");
     assert!(
-        done.reason.contains("joint 0") && done.reason.contains("outside its envelope"),
+        done.reason.contains("trajectory: joint 0 at t = 0.410 s is at 0.3002 rad, outside its envelope [-0.3, 0.3] rad"),
         "{}",
         done.reason
     );
