@@ -316,8 +316,8 @@ mod tests {
         assert_eq!(CycleFault::from_word(0), None);
         assert_eq!(stall_limit(Duration::from_millis(2)), MIN_STALL_LIMIT);
         assert_eq!(
-            stall_limit(Duration::from_millis(40)),
-            Duration::from_millis(200)
+            stall_limit(Duration::from_millis(100)),
+            Duration::from_millis(500)
         );
     }
 }
