@@ -197,13 +197,23 @@ def test_torques_arrive_in_the_drives_units_and_signs(rig):
     for d in rig["drives"].state():
         assert d["cia402"] == "OPERATION ENABLED", d
     time.sleep(0.5)
-    # The arm holds still, so the hold torques are steady: compare the agent's applied N·m
-    # with the per mille each drive last received.
-    s = agent(rig, "status")
-    drives = rig["drives"].state()
+    # The arm holds still, so the hold torques settle: compare the agent's applied N·m with the
+    # per mille each drive last received, once the applied torque is the same (to 1 ‰) in a
+    # status read before and after the drives' state (the two reads are not of one cycle, and a
+    # slow machine may still be settling at 0.5 s).
+    def per_mille(joint):
+        return joint["rated_nm"] * 1e-3 * joint["gear"] * joint["eta"]
+
+    for _ in range(50):
+        before = agent(rig, "status")
+        drives = rig["drives"].state()
+        s = agent(rig, "status")
+        if all(abs(a - b) <= per_mille(joint)
+               for joint, a, b in zip(JOINTS, before["applied_nm"], s["applied_nm"])):
+            break
+        time.sleep(0.1)
     for j, (joint, d) in enumerate(zip(JOINTS, drives)):
-        per_mille_nm = joint["rated_nm"] * 1e-3 * joint["gear"] * joint["eta"]
-        want = round(joint["direction"] * s["applied_nm"][j] / per_mille_nm)
+        want = round(joint["direction"] * s["applied_nm"][j] / per_mille(joint))
         assert abs(d["last_torque_per_mille"] - want) <= 2, (j, d, s)
         assert d["torques_received"] > 0
     # Joint 1 carries the arm's weight (about 25 N·m) and turns the other way: negative ‰.
