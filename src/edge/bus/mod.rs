@@ -256,21 +256,23 @@ pub const SEND_TIMEOUT: Duration = Duration::from_millis(1);
 /// How long the open commands may wait for the transport (once, before any cycle).
 const OPEN_TIMEOUT: Duration = Duration::from_secs(1);
 
+/// An I/O failure of `what` (the transport, as errors name it).
+fn io_error(what: &str) -> impl Fn(std::io::Error) -> BusError + '_ {
+    move |e| BusError::Io {
+        what: what.to_string(),
+        reason: e.to_string(),
+    }
+}
+
 impl SlcanBus<TcpStream> {
     /// Connects to `address` (`host:port`) and opens the channel at `bitrate`.
     pub fn tcp(address: &str, bitrate: u32) -> Result<Self, BusError> {
         let what = format!("slcan over TCP {address}");
-        let stream = TcpStream::connect(address).map_err(|e| BusError::Io {
-            what: what.clone(),
-            reason: e.to_string(),
-        })?;
+        let stream = TcpStream::connect(address).map_err(io_error(&what))?;
         // One frame per segment, now: the cycle is latency-bound.
         let _ = stream.set_nodelay(true);
         // Reads and writes wait only as long as their timeouts say (`ByteStream`).
-        stream.set_nonblocking(true).map_err(|e| BusError::Io {
-            what: what.clone(),
-            reason: e.to_string(),
-        })?;
+        stream.set_nonblocking(true).map_err(io_error(&what))?;
         Self::open(what, stream, bitrate)
     }
 }
@@ -279,10 +281,7 @@ impl SlcanBus<SerialPort> {
     /// Opens the serial device and the channel at `bitrate`.
     pub fn serial(device: &str, bitrate: u32) -> Result<Self, BusError> {
         let what = format!("slcan on {device}");
-        let port = SerialPort::open(device).map_err(|e| BusError::Io {
-            what: what.clone(),
-            reason: e.to_string(),
-        })?;
+        let port = SerialPort::open(device).map_err(io_error(&what))?;
         Self::open(what, port, bitrate)
     }
 }
