@@ -10,7 +10,7 @@
 //! - this crate holds the edges: [`wire`] (the generated proto and its conversions), [`server`]
 //!   (the gRPC handlers), [`experiment`] (queue, stores, scheduler, arm orchestration),
 //!   [`edge`] (the agent next to the arm: transports, cycle, link), [`telemetry`] (counters,
-//!   histograms, Prometheus) and [`client`].
+//!   histograms, Prometheus), [`tune`] (CMA-ES over the core's tuning problem) and [`client`].
 
 // No unwrap() in library code (CODE_STYLE.md): a value that cannot be absent says why with
 // expect(), everything else is an error the caller handles.
@@ -21,7 +21,7 @@
 // The control core, under the paths the project has always used.
 pub use torqued_core::{
     closed_loop, control, differentiator, dynamics, figures, fractional, kinematics, linalg, math,
-    model, model_file, reproduce, safety, session, sim, trajectory,
+    model, model_file, reproduce, safety, session, sim, trajectory, tuning,
 };
 // The drive layer.
 pub use torqued_canopen::{canopen, cia402, drive, epos4};
@@ -33,4 +33,5 @@ pub mod experiment;
 pub mod http;
 pub mod server;
 pub mod telemetry;
+pub mod tune;
 pub mod wire;

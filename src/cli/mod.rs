@@ -10,6 +10,7 @@ mod model_cmd;
 mod plots;
 mod reproduce_cmd;
 mod serve_cmd;
+pub(crate) mod tune_cmd;
 
 use std::process::ExitCode;
 
@@ -47,6 +48,8 @@ enum Command {
     Health(health_cmd::HealthArgs),
     /// Schedule experiments on a server and fetch their results (torqued.v1.ExperimentService).
     Experiment(experiment_cmd::ExperimentArgs),
+    /// Tune a controller's gains by CMA-ES on the simulated arm (fixed budget and seed).
+    Tune(tune_cmd::TuneArgs),
     /// The paper's comparison through the whole service, with no setup: an in-process server,
     /// a temporary store, an edge agent on simulated drives, the three tables and a report.
     Demo(demo_cmd::DemoArgs),
@@ -65,6 +68,7 @@ pub fn run() -> ExitCode {
         Command::Health(args) => health_cmd::run(&args),
         Command::Experiment(args) => experiment_cmd::run(&args),
         Command::Demo(args) => demo_cmd::run(&args),
+        Command::Tune(args) => tune_cmd::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -21,9 +21,14 @@ pub struct ReproduceArgs {
     /// The benchmark case.
     #[arg(long, default_value = "paper-benchmark", value_parser = ["paper-benchmark", "offset-start"])]
     case: String,
-    /// The gain preset (Tables 5–6 or 10–11).
-    #[arg(long, default_value = "paper-sim", value_parser = ["paper-sim", "paper-experiment"])]
+    /// The gain preset (Tables 5–6 or 10–11), or `tuned`: the gains `torqued tune` found (the
+    /// committed examples/tuned-gains.toml, or --tuned-file) beside the preset the tuning started
+    /// from, on the tuning's own case, model, sensor, delay and duration.
+    #[arg(long, default_value = "paper-sim", value_parser = ["paper-sim", "paper-experiment", "tuned"])]
     gains: String,
+    /// With `--gains tuned`: a gains file written by `torqued tune --out`.
+    #[arg(long, value_name = "FILE")]
+    tuned_file: Option<PathBuf>,
     /// The sensor model between plant and controller (the paper's simulation tables: ideal).
     #[arg(long, default_value = "ideal", value_parser = ["ideal", "hall"])]
     sensor: String,
@@ -186,6 +191,12 @@ fn write_csv(dir: &Path, run: &Run) -> Result<PathBuf> {
 }
 
 pub fn run(args: &ReproduceArgs) -> Result<()> {
+    if args.gains == "tuned" {
+        return run_tuned(args);
+    }
+    if args.tuned_file.is_some() {
+        anyhow::bail!("--tuned-file: only with --gains tuned");
+    }
     let mut case = Case::preset(&args.case)
         .with_context(|| format!("--case: unknown case '{}'", args.case))?;
     if let Some(d) = args.duration {
@@ -258,13 +269,20 @@ pub fn run(args: &ReproduceArgs) -> Result<()> {
         }
     }
     println!();
-    let held: Vec<&str> = claims.iter().filter(|c| c.held).map(|c| c.claim).collect();
+    print_claims("on our model", &claims);
+    for p in written {
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+fn print_claims(what: &str, claims: &[reproduce::Claim]) {
+    let held = claims.iter().filter(|c| c.held).count();
     println!(
-        "Claims of the paper on our model: {} of {} held.",
-        held.len(),
+        "Claims of the paper {what}: {held} of {} held.",
         claims.len()
     );
-    for c in &claims {
+    for c in claims {
         println!(
             "  [{}] {}: {}",
             if c.held { "held" } else { "did not hold" },
@@ -272,8 +290,134 @@ pub fn run(args: &ReproduceArgs) -> Result<()> {
             c.detail
         );
     }
-    for p in written {
-        println!("wrote {}", p.display());
+}
+
+/// `--gains tuned`: the tuning's start preset and the tuned gains, on the tuning's own setup;
+/// both tables, both verdicts, and each tuned controller's objective recomputed beside the one
+/// its tuning reported (they agree: the simulation is deterministic).
+fn run_tuned(args: &ReproduceArgs) -> Result<()> {
+    use super::tune_cmd;
+    let file = tune_cmd::load_gains_file(args.tuned_file.as_deref())?;
+    let s = &file.setup;
+    let model = tune_cmd::load_model(&s.model)?;
+    let mut order = Vec::new();
+    for kind in ControllerKind::ALL {
+        let g = file
+            .gains
+            .iter()
+            .find(|g| g.kind() == kind)
+            .with_context(|| format!("the gains file has no {} controller", kind.id()))?;
+        order.push(g.clone());
+    }
+    // The same closed loop as every tuning candidate's.
+    let problem = tune_cmd::problem(&model, s, ControllerKind::DfontsmSta)?;
+    let loop_cfg = problem.closed_loop.clone();
+    let started = Instant::now();
+    let preset_gains = ControllerKind::ALL
+        .into_iter()
+        .map(|k| {
+            torqued::control::ControllerGains::preset(k, &s.start)
+                .with_context(|| format!("the gains file's start preset '{}'", s.start))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let preset_runs = reproduce::run_gains(&model, &loop_cfg, preset_gains)?;
+    let tuned_runs = reproduce::run_gains(&model, &loop_cfg, order)?;
+    let elapsed = started.elapsed();
+    let objective = |r: &Run| s.objective.score(&r.metrics);
+    let reported = |r: &Run| {
+        file.reported
+            .iter()
+            .find(|(k, _)| k == r.kind.id())
+            .map(|(_, v)| *v)
+    };
+    let (preset_claims, tuned_claims) = (
+        reproduce::claims(&preset_runs),
+        reproduce::claims(&tuned_runs),
+    );
+    if args.json {
+        let runs = |rs: &[Run]| {
+            rs.iter()
+                .map(|r| {
+                    (
+                        r.kind.id().to_string(),
+                        json!({
+                            "convergence_s": r.metrics.convergence_s,
+                            "chattering_nm": r.metrics.chattering_nm,
+                            "terminal_rmse_mm": r.metrics.terminal_rmse_mm,
+                            "max_abs_torque_nm": r.metrics.max_abs_torque_nm,
+                            "objective": objective(r),
+                            "reported_objective": reported(r),
+                        }),
+                    )
+                })
+                .collect::<serde_json::Map<_, _>>()
+        };
+        println!(
+            "{}",
+            json!({
+                "case": s.case, "model": s.model, "sensor": s.sensor,
+                "delay_periods": s.delay_periods, "duration_s": s.duration_s,
+                "budget": s.settings.budget_runs, "seed": s.settings.seed,
+                "start": s.start,
+                "chattering_weight_mm_per_nm": s.objective.chattering_weight_mm_per_nm,
+                "preset": runs(&preset_runs), "tuned": runs(&tuned_runs),
+                "preset_claims": preset_claims, "tuned_claims": tuned_claims,
+            })
+        );
+        return Ok(());
+    }
+    // Beside ours, the paper's figures of the setting closest to this one: its experiment
+    // (Tables 12–14) for quantised sensors, its simulation (Tables 7–9) for ideal ones.
+    let paper_tables = if s.sensor == "ideal" {
+        "paper-sim"
+    } else {
+        "paper-experiment"
+    };
+    println!(
+        "torqued reproduce --gains tuned: case {}, model {}, sensor {}, delay {} periods, {} s per run \
+         ({:.2} s wall for all six runs)",
+        s.case,
+        s.model,
+        s.sensor,
+        s.delay_periods,
+        s.duration_s,
+        elapsed.as_secs_f64()
+    );
+    println!(
+        "Tuning: CMA-ES, budget {} runs per controller, seed {}, from the {} gains; objective: terminal \
+         RMSE distance (mm) + {} × mean chattering index (N·m) + 1000 × torque-limit excess. Paper \
+         figures in brackets: {}.\n",
+        s.settings.budget_runs,
+        s.settings.seed,
+        s.start,
+        s.objective.chattering_weight_mm_per_nm,
+        if paper_tables == "paper-sim" {
+            "Tables 7–9 (its simulation)"
+        } else {
+            "Tables 12–14 (its experiment)"
+        }
+    );
+    println!("== The paper's {} gains ==\n", s.start);
+    print!("{}", render_tables(&preset_runs, paper_tables));
+    print_claims(&format!("with the {} gains", s.start), &preset_claims);
+    println!("\n== Gains tuned on this twin, the same budget for each controller ==\n");
+    print!("{}", render_tables(&tuned_runs, paper_tables));
+    print_claims("with the tuned gains", &tuned_claims);
+    println!();
+    for r in &tuned_runs {
+        let j = objective(r);
+        match reported(r) {
+            Some(rep) => println!(
+                "{}: objective {j:.6} (its tuning reported {rep:.6}){}",
+                r.kind.label(),
+                if j == rep {
+                    ""
+                } else {
+                    " — differs: the simulation changed since the tuning, re-run torqued tune"
+                }
+            ),
+            None => println!("{}: objective {j:.6}", r.kind.label()),
+        }
     }
     Ok(())
 }

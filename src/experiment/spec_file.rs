@@ -184,6 +184,36 @@ mod gains {
     }
 }
 
+/// The `[[controllers]]` of a gains file (`torqued tune --out` writes one; its other tables are
+/// ignored here), converted like a spec's; errors name the file and line.
+pub fn parse_controllers(
+    text: &str,
+    path: &Path,
+) -> Result<Vec<pb::ControllerSpec>, SpecFileError> {
+    #[derive(Deserialize)]
+    struct ControllersOnly {
+        controllers: Vec<toml::Spanned<FileController>>,
+    }
+    let shown = path.display().to_string();
+    let src = Source::new(&shown, text);
+    let f: ControllersOnly = src.parse().map_err(|e| SpecFileError::Invalid {
+        path: shown.clone(),
+        line: e.line,
+        message: e.message,
+    })?;
+    f.controllers
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            controller(c.get_ref()).map_err(|m| SpecFileError::Invalid {
+                path: shown.clone(),
+                line: src.line_of(c),
+                message: format!("controllers[{i}].{m}"),
+            })
+        })
+        .collect()
+}
+
 /// Reads, converts and checks a spec file.
 pub fn load(path: &Path) -> Result<pb::ExperimentSpec, SpecFileError> {
     let text = config_file::read(path).map_err(|e| SpecFileError::Read {

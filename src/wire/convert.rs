@@ -80,7 +80,7 @@ pub fn kind_to_proto(k: ControllerKind) -> pb::ControllerKind {
     }
 }
 
-pub(crate) fn gains(spec: &pb::ControllerSpec) -> Result<ControllerGains, FieldError> {
+pub fn gains(spec: &pb::ControllerSpec) -> Result<ControllerGains, FieldError> {
     use pb::controller_spec::Gains;
     let k = kind(spec.kind)?;
     let mismatch = |given: &str| {

@@ -18,6 +18,7 @@
 //! - [`control`]: the three controllers behind one `Controller`, and their gains.
 //! - [`sim`], [`closed_loop`], [`figures`], [`reproduce`]: the simulated arm, a controller
 //!   against it, the paper's metrics, the paper's comparison.
+//! - [`tuning`]: the search space and objective of `torqued tune` (the optimiser is outside).
 //! - [`session`]: one controller session without its transport; [`safety`]: the edge agent's
 //!   per-cycle envelope.
 
@@ -43,3 +44,4 @@ pub mod safety;
 pub mod session;
 pub mod sim;
 pub mod trajectory;
+pub mod tuning;

@@ -117,22 +117,41 @@ pub struct Claim {
     pub detail: String,
 }
 
-/// Runs the three controllers (DFONTSM-STA, FONTSM-STA, FONTSM) on the case.
+/// Runs the three controllers (DFONTSM-STA, FONTSM-STA, FONTSM) on the case, with the preset
+/// `cfg.gains`.
 pub fn run_all(model: &ArmModel, cfg: &ReproduceConfig) -> Result<Vec<Run>, ReproduceError> {
-    let loop_cfg = ClosedLoopConfig::new(cfg.case.clone(), cfg.sensor);
-    let metrics_cfg = FiguresConfig::paper(model.dof());
-    ControllerKind::ALL
+    let gains = ControllerKind::ALL
         .into_iter()
         .map(|kind| {
-            let gains = ControllerGains::preset(kind, &cfg.gains)
-                .ok_or_else(|| ReproduceError::UnknownGains(cfg.gains.clone()))?;
+            ControllerGains::preset(kind, &cfg.gains)
+                .ok_or_else(|| ReproduceError::UnknownGains(cfg.gains.clone()))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    run_gains(
+        model,
+        &ClosedLoopConfig::new(cfg.case.clone(), cfg.sensor),
+        gains,
+    )
+}
+
+/// Runs each controller of `gains` (any gains: a preset, tuned ones) under `loop_cfg`.
+pub fn run_gains(
+    model: &ArmModel,
+    loop_cfg: &ClosedLoopConfig,
+    gains: Vec<ControllerGains>,
+) -> Result<Vec<Run>, ReproduceError> {
+    let metrics_cfg = FiguresConfig::paper(model.dof());
+    gains
+        .into_iter()
+        .map(|gains| {
+            let kind = gains.kind();
             let ctl_cfg = ControllerConfig::new(gains, loop_cfg.plant.control_period_s);
             let (mut ctl, warnings) =
                 Controller::new(model, ctl_cfg).map_err(|source| ReproduceError::Controller {
                     kind: kind.label(),
                     source,
                 })?;
-            let recording = closed_loop::run(model, &mut ctl, &loop_cfg).map_err(|source| {
+            let recording = closed_loop::run(model, &mut ctl, loop_cfg).map_err(|source| {
                 ReproduceError::Sim {
                     kind: kind.label(),
                     source,

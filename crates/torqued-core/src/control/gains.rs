@@ -105,6 +105,7 @@ pub struct GainError {
 /// gains break it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StabilityWarning {
+    /// 0-based (its message numbers joints from 1, as the tables do).
     pub joint: usize,
     pub rho1: f64,
     pub rho3: f64,
@@ -118,16 +119,21 @@ impl fmt::Display for StabilityWarning {
         if self.rho1 <= 2.0 {
             write!(
                 f,
-                "joint {}: ρ1 = {} ≤ 2 breaks the sufficient stability condition of Section 4 \
+                "joint {}: ρ1 = {:.4} ≤ 2 breaks the sufficient stability condition of Section 4 \
                  (ρ1 > 2); the controller runs as configured",
-                self.joint, self.rho1
+                self.joint + 1,
+                self.rho1
             )
         } else {
             write!(
                 f,
-                "joint {}: ρ3 = {} ≤ {:.3}, the bound of the sufficient stability condition of \
-                 Section 4 for ρ1 = {} and δε = {}; the controller runs as configured",
-                self.joint, self.rho3, self.rho3_bound, self.rho1, self.delta_epsilon
+                "joint {}: ρ3 = {:.4} ≤ {:.3}, the bound of the sufficient stability condition of \
+                 Section 4 for ρ1 = {:.4} and δε = {}; the controller runs as configured",
+                self.joint + 1,
+                self.rho3,
+                self.rho3_bound,
+                self.rho1,
+                self.delta_epsilon
             )
         }
     }
@@ -382,7 +388,10 @@ mod tests {
         let w = sim.stability_warnings(0.0);
         assert_eq!(w.len(), 4);
         assert!((w[0].rho3_bound - 10.526).abs() < 1e-3 && (w[2].rho3_bound - 18.015).abs() < 1e-3);
-        assert!(w[0].to_string().contains("joint 0"));
+        // Joints are numbered from 1, as in the tables.
+        assert!(w[0]
+            .to_string()
+            .starts_with("joint 1: ρ3 = 4.0000 ≤ 10.526"));
         // The experiment gains satisfy it.
         let exp = ControllerGains::preset(ControllerKind::FontsmSta, "paper-experiment").unwrap();
         assert!(exp.stability_warnings(0.0).is_empty());
