@@ -32,7 +32,7 @@ pub struct TuneArgs {
     #[arg(long, default_value = "hall")]
     sensor: String,
     /// Control path delay, periods (whole or fractional, 0 to 16).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     delay_periods: f64,
     /// Simulated runs in all; CMA-ES uses whole generations of λ = 4 + ⌊3 ln 12⌋ = 11.
     #[arg(long, default_value_t = 200)]
@@ -41,7 +41,7 @@ pub struct TuneArgs {
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Simulated time per run, s (default: the case's 10 s).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     duration: Option<f64>,
     /// The gain preset the search starts from (and whose exponents it keeps).
     #[arg(long, default_value = "paper-sim")]

@@ -7,3 +7,4 @@
 
 mod cli_model;
 mod cli_reproduce;
+mod cli_tune;
