@@ -18,7 +18,10 @@ use torqued::experiment::scheduler::default_workers;
 use torqued::server::experiments::{ExperimentOptions, Storage};
 use torqued::server::{self, ServeOptions};
 
-use super::experiment_cmd;
+use super::{experiment_cmd, tune_cmd};
+use torqued::reproduce::paper_figures;
+use torqued::wire::convert;
+use torqued::wire::proto::v1 as pb;
 
 #[derive(clap::Args, Debug)]
 pub struct DemoArgs {
@@ -29,6 +32,9 @@ pub struct DemoArgs {
     /// paper-sim (Tables 5–6, which go unstable with hall sensors on this model: see the README).
     #[arg(long, default_value = "paper-experiment", value_parser = ["paper-experiment", "paper-sim"])]
     gains: String,
+    /// The tuned gains to compare with (default: the committed examples/tuned-gains.toml).
+    #[arg(long, value_name = "FILE")]
+    tuned_file: Option<PathBuf>,
     /// Where the report goes.
     #[arg(long, value_name = "DIR", default_value = "torqued-demo")]
     out: PathBuf,
@@ -146,34 +152,79 @@ async fn demo(a: &DemoArgs, data_dir: &std::path::Path) -> Result<()> {
     };
     let outcome = async {
         let mut c = client::experiments(&cfg).await?;
-        let mut spec = paper_comparison(&a.gains, a.duration_s);
-        if let Some((_, arm)) = &agent {
-            // The drives' encoders are the arm's sensors (48 increments per motor turn: hall).
-            spec.target.clone_from(arm);
-            spec.sim = None;
-            spec.name = format!("paper comparison ({} gains) on '{arm}' via its edge agent", a.gains);
+        let tuned = tune_cmd::load_gains_file(a.tuned_file.as_deref())?;
+        let paper = paper_comparison(&a.gains, a.duration_s);
+        let mut with_tuned = paper.clone();
+        with_tuned.controllers = tuned.gains.iter().map(convert::gains_to_proto).collect();
+        let sets = [
+            (format!("{} gains", a.gains), a.gains.clone(), paper),
+            ("tuned gains".to_string(), "tuned".to_string(), with_tuned),
+        ];
+        let mut done = Vec::new();
+        for (label, dir, mut spec) in sets {
+            spec.name = format!("paper comparison ({label}, hall sensors)");
+            if let Some((_, arm)) = &agent {
+                // The drives' encoders are the arm's sensors (48 increments per motor turn: hall).
+                spec.target.clone_from(arm);
+                spec.sim = None;
+                spec.name = format!("paper comparison ({label}) on '{arm}' via its edge agent");
+            }
+            let e = experiment_cmd::submit(&mut c, spec).await?;
+            println!(
+                "submitted {} \"{}\": {} runs of {} s (DFONTSM-STA, FONTSM-STA, FONTSM on paper-benchmark)",
+                e.id,
+                e.spec.as_ref().map_or("", |s| s.name.as_str()),
+                e.runs_total,
+                a.duration_s
+            );
+            let end = experiment_cmd::watch(&mut c, &e.id).await?;
+            if experiment_cmd::state_name(end.state) != "succeeded" {
+                anyhow::bail!("{}: {} {}", end.id, experiment_cmd::state_name(end.state), end.reason);
+            }
+            let r = experiment_cmd::results(&mut c, &e.id).await?;
+            println!();
+            print!("{}", experiment_cmd::results_text(&r));
+            let sub = a.out.join(&dir);
+            let written = experiment_cmd::report(&mut c, &e.id, &sub).await?;
+            println!("report: {} ({} files)\n", sub.display(), written.len());
+            done.push((label, dir, r));
         }
-        let e = experiment_cmd::submit(&mut c, spec).await?;
-        println!(
-            "submitted {} \"{}\": {} runs of {} s (DFONTSM-STA, FONTSM-STA, FONTSM on paper-benchmark)",
-            e.id,
-            e.spec.as_ref().map_or("", |s| s.name.as_str()),
-            e.runs_total,
-            a.duration_s
+        let ((a_label, a_dir, ra), (b_label, b_dir, rb)) = (&done[0], &done[1]);
+        let text = side_by_side(ra, rb, a_label, b_label);
+        println!("== Both gain sets side by side, with the paper's Tables 12–14 (its hall-sensor experiment) ==\n");
+        print!("{text}");
+        let s = &tuned.setup;
+        let how = format!(
+            "The tuned gains: `torqued tune --controller all` on case {}, model {}, sensor {}, delay {} \
+             periods, {} s runs, budget {} runs per controller, seed {}, from the {} gains; objective: terminal \
+             RMSE distance (mm) + {} × mean chattering index (N·m) + 1000 × torque-limit excess \
+             ({}; `torqued reproduce --gains tuned` re-runs them).",
+            s.case,
+            s.model,
+            s.sensor,
+            s.delay_periods,
+            s.duration_s,
+            s.settings.budget_runs,
+            s.settings.seed,
+            s.start,
+            s.objective.chattering_weight_mm_per_nm,
+            a.tuned_file
+                .as_ref()
+                .map_or(tune_cmd::COMMITTED_PATH.to_string(), |p| p.display().to_string()),
         );
-        let end = experiment_cmd::watch(&mut c, &e.id).await?;
-        if experiment_cmd::state_name(end.state) != "succeeded" {
-            anyhow::bail!("{}: {} {}", end.id, experiment_cmd::state_name(end.state), end.reason);
-        }
-        let r = experiment_cmd::results(&mut c, &e.id).await?;
-        println!();
-        print!("{}", experiment_cmd::results_text(&r));
-        let written = experiment_cmd::report(&mut c, &e.id, &a.out).await?;
-        println!(
-            "report: {} ({} files; open report.md)",
-            a.out.display(),
-            written.len()
-        );
+        println!("{how}");
+        std::fs::create_dir_all(&a.out).with_context(|| format!("--out {}", a.out.display()))?;
+        let md = a.out.join("report.md");
+        std::fs::write(
+            &md,
+            format!(
+                "# torqued demo: the paper's comparison with two gain sets\n\n{how}\n\n\
+                 Each set's own report, with its settings and figures: [{a_label}]({a_dir}/report.md), \
+                 [{b_label}]({b_dir}/report.md).\n\n```\n{text}```\n"
+            ),
+        )
+        .with_context(|| format!("writing {}", md.display()))?;
+        println!("report: {} (open report.md)", md.display());
         Ok::<_, anyhow::Error>(())
     }
     .await;
@@ -192,4 +243,58 @@ async fn demo(a: &DemoArgs, data_dir: &std::path::Path) -> Result<()> {
         Err(e) => return Err(e).context("the demo server task"),
     }
     outcome
+}
+
+/// The three tables of two experiments side by side: per controller, the first set, the second
+/// set and the paper's Tables 12–14 figure (its experiment, hall sensors).
+fn side_by_side(
+    a: &pb::ExperimentResults,
+    b: &pb::ExperimentResults,
+    a_label: &str,
+    b_label: &str,
+) -> String {
+    use std::fmt::Write as _;
+    use torqued::control::ControllerKind;
+    let mut out = String::new();
+    // Eleven characters a column: "paper-experiment gains" → "exp. gains".
+    let short = |l: &str| match l.split_whitespace().next().unwrap_or(l) {
+        "paper-experiment" => "exp. gains".to_string(),
+        "paper-sim" => "sim gains".to_string(),
+        other => other.chars().take(10).collect(),
+    };
+    let (sa, sb) = (short(a_label), short(b_label));
+    let _ = write!(out, "{:<10}", "");
+    for k in ControllerKind::ALL {
+        let _ = write!(out, "{:^33}", k.label());
+    }
+    out.push('\n');
+    let _ = write!(out, "{:<10}", "");
+    for _ in ControllerKind::ALL {
+        let _ = write!(out, "{sa:>11}{sb:>11}{:>11}", "paper fig.");
+    }
+    out.push('\n');
+    for (t, (ta, tb)) in a.tables.iter().zip(&b.tables).enumerate() {
+        let _ = writeln!(out, "{}", ta.title);
+        for (i, (ra, rb)) in ta.rows.iter().zip(&tb.rows).enumerate() {
+            let _ = write!(out, "{:<10}", ra.name);
+            for (c, k) in ControllerKind::ALL.into_iter().enumerate() {
+                let p = paper_figures(k, "paper-experiment").and_then(|p| match t {
+                    0 => p.convergence_s.get(i).copied(),
+                    1 => p.chattering_nm.get(i).copied(),
+                    _ => p.terminal_rmse_mm.get(i).copied(),
+                });
+                let cell = |r: &pb::TableRow| r.cells.get(c).cloned().unwrap_or_default();
+                let _ = write!(
+                    out,
+                    "{:>11}{:>11}{:>11}",
+                    cell(ra),
+                    cell(rb),
+                    p.map_or("-".into(), |v| format!("{v}"))
+                );
+            }
+            out.push('\n');
+        }
+        out.push('\n');
+    }
+    out
 }

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 use torqued::client::{self, ClientConfig, ClientTls, ExperimentClient};
-use torqued::control::ControllerKind;
+use torqued::control::{ControllerGains, ControllerKind};
 use torqued::experiment::{self, series, spec_file};
 use torqued::reproduce::Run;
 use torqued::wire::proto::v1 as pb;
@@ -591,6 +591,7 @@ pub async fn report(c: &mut ExperimentClient, id: &str, dir: &Path) -> Result<Ve
         r.runs.len(),
         e.id
     ));
+    text.push_str(&settings_md(&spec, &r.server_version));
     for t in &r.tables {
         text.push_str(&format!("## {}\n\n| |", t.title));
         for col in &t.columns {
@@ -618,4 +619,184 @@ pub async fn report(c: &mut ExperimentClient, id: &str, dir: &Path) -> Result<Ve
     written.extend(figures);
     written.push(md);
     Ok(written)
+}
+
+/// The settings that produced an experiment's figures, for its report: target, model, case,
+/// durations, period, sensor, mismatch, disturbance, every controller's gains per joint, the
+/// versions, and the paper's figures when the case is the paper's.
+fn settings_md(spec: &pb::ExperimentSpec, server_version: &str) -> String {
+    use std::fmt::Write as _;
+    let mut t = String::from("## Settings\n\n");
+    let model = match spec.model.as_ref().and_then(|m| m.source.as_ref()) {
+        None => "paper-arm".to_string(),
+        Some(pb::arm_model_spec::Source::Preset(p)) => p.clone(),
+        Some(pb::arm_model_spec::Source::Toml(_)) => "a model file (TOML, in the spec)".to_string(),
+    };
+    let case = match spec.case.as_ref().and_then(|c| c.kind.as_ref()) {
+        Some(pb::case_spec::Kind::Preset(p)) => p.clone(),
+        Some(pb::case_spec::Kind::Custom(_)) => "custom".to_string(),
+        None => "paper-benchmark".to_string(),
+    };
+    let on_arm = spec.target != torqued::wire::arm_name::SIM_TARGET;
+    let sim = spec.sim.clone().unwrap_or_default();
+    let sensor = if on_arm {
+        "the arm's drives (their encoders)".to_string()
+    } else {
+        match pb::SensorKind::try_from(sim.sensor) {
+            Ok(pb::SensorKind::Hall) => "hall (quantised position, Levant differentiator)".into(),
+            _ => "ideal".into(),
+        }
+    };
+    let period = if spec.control_period_s > 0.0 {
+        format!("{} s", spec.control_period_s)
+    } else if on_arm {
+        "the agent's own".to_string()
+    } else {
+        "0.001 s".to_string()
+    };
+    let duration = if spec.duration_s > 0.0 {
+        format!("{} s", spec.duration_s)
+    } else {
+        "the case's own".to_string()
+    };
+    let m = sim.mismatch.unwrap_or_default();
+    let scale = |v: f64| if v == 0.0 { 1.0 } else { v };
+    let rows = [
+        ("target", spec.target.clone()),
+        ("model", model),
+        ("case", case.clone()),
+        ("duration per run", duration),
+        ("control period", period),
+        ("sensor", sensor),
+        (
+            "plant mismatch (mass, inertia, friction)",
+            if on_arm {
+                "a real arm".to_string()
+            } else {
+                format!(
+                    "×{}, ×{}, ×{}",
+                    scale(m.mass),
+                    scale(m.inertia),
+                    scale(m.friction)
+                )
+            },
+        ),
+        (
+            "disturbance",
+            match sim.disturbance.and_then(|d| d.kind) {
+                None => "none".to_string(),
+                Some(pb::disturbance::Kind::Step(s)) => {
+                    format!("step from {} s: {:?} N·m", s.start_s, s.torque_nm)
+                }
+                Some(pb::disturbance::Kind::Sine(s)) => {
+                    format!("sine {} Hz: {:?} N·m", s.frequency_hz, s.amplitude_nm)
+                }
+            },
+        ),
+        ("repetitions", spec.repetitions.max(1).to_string()),
+        ("server version", format!("torqued {server_version}")),
+        (
+            "report made by",
+            format!("torqued {}", env!("CARGO_PKG_VERSION")),
+        ),
+    ];
+    t.push_str("| setting | value |\n|---|---|\n");
+    for (k, v) in rows {
+        let _ = writeln!(t, "| {k} | {v} |");
+    }
+    t.push('\n');
+    let labels = experiment::column_labels(spec);
+    for (c, label) in spec.controllers.iter().zip(&labels) {
+        let preset = match &c.gains {
+            Some(pb::controller_spec::Gains::Preset(p)) => format!(" (preset `{p}`)"),
+            _ => " (explicit)".to_string(),
+        };
+        let _ = writeln!(t, "### Gains: {label}{preset}\n");
+        match torqued::wire::convert::gains(c) {
+            Err(e) => {
+                let _ = writeln!(t, "not readable: {e}\n");
+            }
+            Ok(g) => {
+                let (names, rows): (Vec<&str>, Vec<Vec<f64>>) = match &g {
+                    ControllerGains::Fontsm(v) => (
+                        vec!["k", "alpha", "lambda", "k1", "k2", "b"],
+                        v.iter()
+                            .map(|g| vec![g.k, g.alpha, g.lambda, g.k1, g.k2, g.b])
+                            .collect(),
+                    ),
+                    ControllerGains::FontsmSta(v) => (
+                        vec!["k", "alpha", "lambda", "rho1", "rho3"],
+                        v.iter()
+                            .map(|g| vec![g.k, g.alpha, g.lambda, g.rho1, g.rho3])
+                            .collect(),
+                    ),
+                    ControllerGains::DfontsmSta(v) => (
+                        vec![
+                            "k0",
+                            "delta0",
+                            "rho0",
+                            "alpha_kappa",
+                            "alpha",
+                            "lambda",
+                            "rho1",
+                            "rho3",
+                        ],
+                        v.iter()
+                            .map(|g| {
+                                vec![
+                                    g.k0,
+                                    g.delta0,
+                                    g.rho0,
+                                    g.alpha_kappa,
+                                    g.alpha,
+                                    g.lambda,
+                                    g.rho1,
+                                    g.rho3,
+                                ]
+                            })
+                            .collect(),
+                    ),
+                };
+                let _ = writeln!(t, "| joint | {} |", names.join(" | "));
+                let _ = writeln!(t, "|---|{}", "---:|".repeat(names.len()));
+                for (j, r) in rows.iter().enumerate() {
+                    let cells: Vec<String> = r.iter().map(|v| format!("{v:.6}")).collect();
+                    let _ = writeln!(t, "| {} | {} |", j + 1, cells.join(" | "));
+                }
+                t.push('\n');
+            }
+        }
+    }
+    if case == "paper-benchmark" {
+        // The paper's own arm: its experiment (hall sensors) or its simulation (ideal).
+        let experiment_tables = on_arm || sim.sensor == pb::SensorKind::Hall as i32;
+        let (which, preset) = if experiment_tables {
+            (
+                "Tables 12–14 (its experiment on the hall-sensor arm)",
+                "paper-experiment",
+            )
+        } else {
+            ("Tables 7–9 (its simulation)", "paper-sim")
+        };
+        let _ = writeln!(
+            t,
+            "### The paper's figures for this case: {which}\n\n| controller | convergence (s), joints 1–4 | chattering (N·m), joints 1–4 | terminal RMSE (mm) x, y, z, distance |\n|---|---|---|---|"
+        );
+        for (c, label) in spec.controllers.iter().zip(&labels) {
+            let kind = match pb::ControllerKind::try_from(c.kind) {
+                Ok(pb::ControllerKind::Fontsm) => ControllerKind::Fontsm,
+                Ok(pb::ControllerKind::FontsmSta) => ControllerKind::FontsmSta,
+                _ => ControllerKind::DfontsmSta,
+            };
+            if let Some(p) = torqued::reproduce::paper_figures(kind, preset) {
+                let _ = writeln!(
+                    t,
+                    "| {label} | {:?} | {:?} | {:?} |",
+                    p.convergence_s, p.chattering_nm, p.terminal_rmse_mm
+                );
+            }
+        }
+        t.push('\n');
+    }
+    t
 }

@@ -403,6 +403,7 @@ impl ExperimentService for Experiments {
             experiment: Some(rec.to_proto()),
             runs,
             tables,
+            server_version: env!("CARGO_PKG_VERSION").to_string(),
         }))
     }
 

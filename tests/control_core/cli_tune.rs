@@ -27,7 +27,16 @@ fn json_has_the_documented_shape_and_the_same_seed_gives_the_same_gains() {
     assert_eq!(v["controller"], "dfontsm_sta");
     let joints = v["gains"]["dfontsm_sta"]["joints"].as_array().unwrap();
     assert_eq!(joints.len(), 4);
-    for key in ["k0", "delta0", "rho0", "alpha_kappa", "alpha", "lambda", "rho1", "rho3"] {
+    for key in [
+        "k0",
+        "delta0",
+        "rho0",
+        "alpha_kappa",
+        "alpha",
+        "lambda",
+        "rho1",
+        "rho3",
+    ] {
         assert!(joints[2][key].as_f64().unwrap() > 0.0, "{key}");
     }
     // λ = 11 in 12 dimensions: two generations of the budget of 22.
@@ -47,7 +56,10 @@ fn json_has_the_documented_shape_and_the_same_seed_gives_the_same_gains() {
         .sum::<f64>()
         / 4.0;
     // No torque limit on paper-arm: the objective is RMSE + 1 × mean chattering.
-    assert!((objective - rmse - chat).abs() < 1e-9, "{objective} vs {rmse} + {chat}");
+    assert!(
+        (objective - rmse - chat).abs() < 1e-9,
+        "{objective} vs {rmse} + {chat}"
+    );
     assert_eq!(v["settings"]["seed"], 5);
     assert_eq!(v["settings"]["budget"], 22);
     // Deterministic: the same command, the same bytes; the thread count does not matter.
@@ -56,8 +68,16 @@ fn json_has_the_documented_shape_and_the_same_seed_gives_the_same_gains() {
     assert_eq!(a.stdout, b.stdout);
     // Another seed searches elsewhere.
     let c = torqued(&[
-        "tune", "--controller", "dfontsm_sta", "--budget", "22", "--duration", "0.6", "--seed",
-        "6", "--json",
+        "tune",
+        "--controller",
+        "dfontsm_sta",
+        "--budget",
+        "22",
+        "--duration",
+        "0.6",
+        "--seed",
+        "6",
+        "--json",
     ]);
     assert!(c.status.success());
     let w: serde_json::Value = serde_json::from_slice(&c.stdout).unwrap();
@@ -70,9 +90,16 @@ fn tuned_gains_rerun_by_reproduce_give_the_objective_the_tuning_reported() {
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("gains.toml");
     let out = tune("all", &["--out", file.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let text = std::fs::read_to_string(&file).unwrap();
-    assert!(text.contains("[[controllers]]") && text.contains("seed = 5"), "{text}");
+    assert!(
+        text.contains("[[controllers]]") && text.contains("seed = 5"),
+        "{text}"
+    );
     let r = torqued(&[
         "reproduce",
         "--gains",
@@ -102,7 +129,10 @@ fn the_committed_gains_file_reproduces_its_reported_objectives() {
     let v: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
     for id in ["dfontsm_sta", "fontsm_sta", "fontsm"] {
         let t = &v["tuned"][id];
-        assert_eq!(t["objective"], t["reported_objective"], "{id}: re-run torqued tune (README, Tuning)");
+        assert_eq!(
+            t["objective"], t["reported_objective"],
+            "{id}: re-run torqued tune (README, Tuning)"
+        );
     }
 }
 
@@ -110,12 +140,30 @@ fn the_committed_gains_file_reproduces_its_reported_objectives() {
 fn bad_input_is_refused_with_the_flag_named() {
     for (args, want) in [
         (vec!["--controller", "pid"], "--controller: unknown 'pid'"),
-        (vec!["--controller", "fontsm", "--budget", "3"], "budget: 3 runs is less than one generation"),
-        (vec!["--controller", "fontsm", "--model", "/nope.toml"], "--model: '/nope.toml' is neither"),
-        (vec!["--controller", "fontsm", "--sensor", "lidar"], "--sensor: unknown 'lidar'"),
-        (vec!["--controller", "fontsm", "--start", "mine"], "--start: unknown gain preset 'mine'"),
-        (vec!["--controller", "fontsm", "--duration", "-1"], "--duration: must be in (0, 3600]"),
-        (vec!["--controller", "fontsm", "--delay-periods", "40"], "control_delay_periods"),
+        (
+            vec!["--controller", "fontsm", "--budget", "3"],
+            "budget: 3 runs is less than one generation",
+        ),
+        (
+            vec!["--controller", "fontsm", "--model", "/nope.toml"],
+            "--model: '/nope.toml' is neither",
+        ),
+        (
+            vec!["--controller", "fontsm", "--sensor", "lidar"],
+            "--sensor: unknown 'lidar'",
+        ),
+        (
+            vec!["--controller", "fontsm", "--start", "mine"],
+            "--start: unknown gain preset 'mine'",
+        ),
+        (
+            vec!["--controller", "fontsm", "--duration", "-1"],
+            "--duration: must be in (0, 3600]",
+        ),
+        (
+            vec!["--controller", "fontsm", "--delay-periods", "40"],
+            "control_delay_periods",
+        ),
     ] {
         let mut a = vec!["tune"];
         a.extend(args.iter());

@@ -212,8 +212,21 @@ fn demo(extra: &[&str], names: &str) {
     ] {
         assert!(stdout.contains(t), "{t}: {stdout}");
     }
+    // Both gain sets, side by side with the paper's figures, and each set's own report.
+    assert!(stdout.contains("Both gain sets side by side"), "{stdout}");
+    assert!(
+        stdout.contains("exp. gains      tuned paper fig."),
+        "{stdout}"
+    );
+    assert!(stdout.contains("examples/tuned-gains.toml"), "{stdout}");
     assert!(out_dir.join("report.md").exists());
-    assert!(out_dir.join("terminal_path.png").exists());
+    for set in ["paper-experiment", "tuned"] {
+        assert!(out_dir.join(set).join("report.md").exists(), "{set}");
+        assert!(
+            out_dir.join(set).join("terminal_path.png").exists(),
+            "{set}"
+        );
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
