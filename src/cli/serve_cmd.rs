@@ -19,9 +19,11 @@ pub struct ServeArgs {
     config: Option<PathBuf>,
     /// Address to listen on [default: 127.0.0.1:50051], or `unix:PATH` for a Unix domain
     /// socket (mode 0660: its file permissions are the access control; for an agent on the same
-    /// host). Anything but loopback needs TLS and tokens in the config file, or --insecure.
-    #[arg(long, env = "TORQUED_LISTEN")]
-    listen: Option<torqued::server::listener::ListenAddr>,
+    /// host). Repeat it to serve several alike (TORQUED_LISTEN: comma-separated), e.g. TCP and
+    /// a Unix socket. Anything but loopback needs TLS and tokens in the config file, or
+    /// --insecure.
+    #[arg(long, env = "TORQUED_LISTEN", value_delimiter = ',')]
+    listen: Vec<torqued::server::listener::ListenAddr>,
     /// Serve Prometheus metrics at http://ADDR/metrics (loopback unless --insecure).
     #[arg(long, env = "TORQUED_METRICS_LISTEN")]
     metrics_listen: Option<SocketAddr>,
@@ -97,7 +99,8 @@ pub(crate) fn init_logging(format: LogFormat, filter: &str) -> Result<()> {
 pub fn settings(args: &ServeArgs) -> Result<Settings> {
     let file = args.config.as_deref().map(ConfigFile::load).transpose()?;
     let over = Overrides {
-        listen: args.listen.clone(),
+        listen: args.listen.first().cloned(),
+        also_listen: args.listen.iter().skip(1).cloned().collect(),
         metrics_listen: args.metrics_listen,
         insecure: args.insecure,
         max_sessions: args.max_sessions,
@@ -122,11 +125,17 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         .build()
         .context("starting the async runtime")?;
     rt.block_on(async {
-        let (listener, addr) = settings
-            .listen
-            .bind()
-            .await
-            .with_context(|| format!("listen {}: cannot bind", settings.listen))?;
+        let mut listeners = Vec::with_capacity(1 + settings.also_listen.len());
+        let mut addrs = Vec::with_capacity(listeners.capacity());
+        for listen in std::iter::once(&settings.listen).chain(&settings.also_listen) {
+            let (listener, addr) = listen
+                .bind()
+                .await
+                .with_context(|| format!("listen {listen}: cannot bind"))?;
+            listeners.push(listener);
+            addrs.push(addr);
+        }
+        let addr = addrs.join(", ");
         let metrics_listener = match settings.metrics_listen {
             Some(m) => {
                 let (l, a) = server::bind(m)
@@ -154,8 +163,11 @@ pub fn run(args: &ServeArgs) -> Result<()> {
             mtls = settings.tls.as_ref().is_some_and(|t| t.client_ca.is_some()),
             "serving"
         );
-        // One line on stdout with the address, so scripts and tests can find an ephemeral port.
-        println!("torqued serve: listening on {addr}");
+        // One line on stdout per address (in the order given), so scripts and tests can find an
+        // ephemeral port.
+        for a in &addrs {
+            println!("torqued serve: listening on {a}");
+        }
         let options = ServeOptions {
             limits: settings.limits,
             tokens: settings.tokens.clone(),
@@ -166,7 +178,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
             experiments: settings.experiments.clone(),
             experiment_store: None,
         };
-        server::serve_on(listener, options, shutdown_signal())
+        server::serve_on(listeners, options, shutdown_signal())
             .await
             .context("serving")?;
         tracing::info!("stopped");

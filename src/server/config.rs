@@ -39,7 +39,7 @@ pub enum LogFormat {
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 struct FileServer {
-    listen: Option<ListenAddr>,
+    listen: Option<ListenList>,
     metrics_listen: Option<SocketAddr>,
     insecure: Option<bool>,
     max_sessions: Option<Spanned<i64>>,
@@ -49,6 +49,41 @@ struct FileServer {
     /// Concurrent HTTP/2 streams per connection, 1..=1000.
     max_streams_per_connection: Option<Spanned<i64>>,
     shutdown_grace_s: Option<Spanned<f64>>,
+}
+
+/// `listen = "ADDR"` or `listen = ["ADDR", "unix:PATH", …]`: one address or several.
+#[derive(Debug, Clone)]
+struct ListenList(Vec<ListenAddr>);
+
+impl<'de> Deserialize<'de> for ListenList {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Visit;
+        impl<'de> serde::de::Visitor<'de> for Visit {
+            type Value = ListenList;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("an address (HOST:PORT or unix:PATH) or a list of them")
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<ListenList, E> {
+                v.parse().map(|a| ListenList(vec![a])).map_err(E::custom)
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(
+                self,
+                mut seq: A,
+            ) -> Result<ListenList, A::Error> {
+                let mut all = Vec::new();
+                while let Some(a) = seq.next_element::<ListenAddr>()? {
+                    all.push(a);
+                }
+                if all.is_empty() {
+                    return Err(serde::de::Error::custom(
+                        "an empty list: give at least one address",
+                    ));
+                }
+                Ok(ListenList(all))
+            }
+        }
+        d.deserialize_any(Visit)
+    }
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -183,6 +218,8 @@ impl ConfigFile {
 #[derive(Debug, Default, Clone)]
 pub struct Overrides {
     pub listen: Option<ListenAddr>,
+    /// More addresses (`--listen` given again), served with `listen`; only with `listen`.
+    pub also_listen: Vec<ListenAddr>,
     pub metrics_listen: Option<SocketAddr>,
     /// `--insecure` can only turn insecure mode on.
     pub insecure: bool,
@@ -229,6 +266,9 @@ impl TlsFiles {
 pub struct Settings {
     /// `HOST:PORT`, or `unix:PATH` (a Unix domain socket, mode 0660).
     pub listen: ListenAddr,
+    /// Further addresses served alike (`--listen` repeated, or a `listen` list): e.g. TCP for
+    /// remote clients and a Unix socket for the agent beside the server.
+    pub also_listen: Vec<ListenAddr>,
     pub metrics_listen: Option<SocketAddr>,
     pub insecure: bool,
     pub limits: Limits,
@@ -513,12 +553,24 @@ impl Settings {
                 client_ca: t.get_ref().client_ca.as_deref().map(|p| f.relative(p)),
             })
         });
+        // Flags replace the file's whole list.
+        let mut listens = match &over.listen {
+            Some(first) => std::iter::once(first.clone())
+                .chain(over.also_listen.iter().cloned())
+                .collect(),
+            None => fs
+                .and_then(|s| s.listen.clone())
+                .map(|l| l.0)
+                .unwrap_or_default(),
+        };
+        let listen = if listens.is_empty() {
+            ListenAddr::Tcp(SocketAddr::from(([127, 0, 0, 1], 50051)))
+        } else {
+            listens.remove(0)
+        };
         let settings = Self {
-            listen: over
-                .listen
-                .clone()
-                .or(fs.and_then(|s| s.listen.clone()))
-                .unwrap_or_else(|| ListenAddr::Tcp(SocketAddr::from(([127, 0, 0, 1], 50051)))),
+            listen,
+            also_listen: listens,
             metrics_listen: over.metrics_listen.or(fs.and_then(|s| s.metrics_listen)),
             insecure: over.insecure || fs.and_then(|s| s.insecure).unwrap_or(false),
             limits: Limits {
@@ -553,14 +605,18 @@ impl Settings {
         if self.insecure {
             return Ok(());
         }
-        if self.listen.is_exposed() && (self.tls.is_none() || self.tokens.is_none()) {
+        let exposed_listen = std::iter::once(&self.listen)
+            .chain(&self.also_listen)
+            .find(|l| l.is_exposed());
+        if let Some(listen) = exposed_listen.filter(|_| self.tls.is_none() || self.tokens.is_none())
+        {
             let missing = match (self.tls.is_none(), self.tokens.is_none()) {
                 (true, true) => "TLS ([tls]) and tokens ([[tokens]])",
                 (true, false) => "TLS ([tls])",
                 _ => "tokens ([[tokens]])",
             };
             return Err(invalid(
-                format!("listen {}", self.listen),
+                format!("listen {listen}"),
                 format!(
                     "not a loopback address, and the config has no {missing}; configure them, \
                      or pass --insecure to serve it anyway"
@@ -610,6 +666,38 @@ mod tests {
         assert!(arms.may_register("arm1", &who("lab-a")).is_err());
         let tls = s.tls.unwrap();
         assert!(tls.cert.starts_with(path.parent().unwrap()));
+    }
+
+    #[test]
+    fn listen_takes_one_address_or_a_list_and_checks_each() {
+        let f = parse("[server]\nlisten = [\"127.0.0.1:1\", \"unix:/run/torqued/torqued.sock\"]\n");
+        let s = Settings::resolve(Some(&f), &Overrides::default()).unwrap();
+        assert_eq!(s.listen.to_string(), "127.0.0.1:1");
+        assert_eq!(
+            s.also_listen,
+            vec!["unix:/run/torqued/torqued.sock".parse().unwrap()]
+        );
+        // Flags replace the file's list.
+        let over = Overrides {
+            listen: Some("127.0.0.1:2".parse().unwrap()),
+            ..Default::default()
+        };
+        let s = Settings::resolve(Some(&f), &over).unwrap();
+        assert_eq!(s.listen.to_string(), "127.0.0.1:2");
+        assert!(s.also_listen.is_empty());
+        // The second address is held to the same exposure rule as the first.
+        let f = parse("[server]\nlisten = [\"127.0.0.1:1\", \"0.0.0.0:2\"]\n");
+        let e = Settings::resolve(Some(&f), &Overrides::default()).unwrap_err();
+        assert!(
+            e.to_string()
+                .starts_with("listen 0.0.0.0:2: not a loopback"),
+            "{e}"
+        );
+        let e = ConfigFile::parse("[server]\nlisten = []\n", Path::new("c.toml")).unwrap_err();
+        assert!(e.to_string().contains("at least one address"), "{e}");
+        let e = ConfigFile::parse("[server]\nlisten = [\"nowhere\"]\n", Path::new("c.toml"))
+            .unwrap_err();
+        assert!(e.to_string().contains("unix:PATH"), "{e}");
     }
 
     #[test]

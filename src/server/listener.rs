@@ -3,7 +3,8 @@
 //! control (the socket is made mode 0660: the server's user and group).
 //!
 //! One connection type for both ([`Conn`]), so the server's stack is the same whatever the
-//! transport.
+//! transport; one server may listen on several ([`Listener::Many`]: TCP for remote clients and
+//! a Unix socket for the agent beside it).
 
 use std::io;
 use std::path::{Path, PathBuf};
@@ -17,6 +18,8 @@ use tokio::net::{TcpListener, TcpStream, UnixListener, UnixStream};
 pub enum Listener {
     Tcp(TcpListener),
     Unix(UnixListener),
+    /// Several at once, their connections served alike.
+    Many(Vec<Listener>),
 }
 
 impl From<TcpListener> for Listener {
@@ -28,6 +31,15 @@ impl From<TcpListener> for Listener {
 impl From<UnixListener> for Listener {
     fn from(l: UnixListener) -> Self {
         Listener::Unix(l)
+    }
+}
+
+impl From<Vec<Listener>> for Listener {
+    fn from(mut ls: Vec<Listener>) -> Self {
+        match ls.len() {
+            1 => ls.remove(0),
+            _ => Listener::Many(ls),
+        }
     }
 }
 
@@ -57,6 +69,20 @@ impl Listener {
     /// The accepted connections (TCP ones with `TCP_NODELAY`: without it, small replies can wait
     /// ~40 ms for Nagle's algorithm).
     pub fn incoming(self) -> impl futures_util::Stream<Item = io::Result<Conn>> + Send {
+        let mut leaves = Vec::new();
+        self.flatten_into(&mut leaves);
+        futures_util::stream::select_all(leaves.into_iter().map(|l| Box::pin(l.accepting())))
+    }
+
+    fn flatten_into(self, out: &mut Vec<Listener>) {
+        match self {
+            Listener::Many(ls) => ls.into_iter().for_each(|l| l.flatten_into(out)),
+            leaf => out.push(leaf),
+        }
+    }
+
+    /// One TCP or Unix listener's connections (a `Many` has been flattened: it yields none).
+    fn accepting(self) -> impl futures_util::Stream<Item = io::Result<Conn>> + Send {
         futures_util::stream::unfold(self, |l| async move {
             let conn = match &l {
                 Listener::Tcp(t) => t.accept().await.map(|(s, _)| {
@@ -64,6 +90,7 @@ impl Listener {
                     Conn::Tcp(s)
                 }),
                 Listener::Unix(u) => u.accept().await.map(|(s, _)| Conn::Unix(s)),
+                Listener::Many(_) => return None,
             };
             Some((conn, l))
         })
