@@ -37,9 +37,13 @@ enum Command {
     /// Drive N sessions with paced state samples; report round-trip latency against the echo
     /// floor, late and lost replies, achieved rate and server CPU.
     Loadgen(loadgen::LoadgenArgs),
-    /// The raw TCP echo partner of `torqued loadgen`'s floor (started by loadgen itself).
+    /// The raw TCP echo partner of `torqued loadgen`'s floor (started by loadgen itself); with
+    /// --unix PATH also on a Unix socket there (`loadgen --unix`).
     #[command(hide = true, name = "loadgen-tcp-echo")]
-    LoadgenTcpEcho,
+    LoadgenTcpEcho {
+        #[arg(long)]
+        unix: Option<std::path::PathBuf>,
+    },
     /// The edge agent next to the arm (`run`), its operator's commands, and the CAN bus tools.
     #[command(subcommand)]
     Edge(edge_cmd::EdgeCommand),
@@ -60,7 +64,7 @@ pub fn run() -> ExitCode {
         Command::Reproduce(args) => reproduce_cmd::run(&args),
         Command::Serve(args) => serve_cmd::run(&args),
         Command::Loadgen(args) => loadgen::run(&args),
-        Command::LoadgenTcpEcho => loadgen::serve_echo(),
+        Command::LoadgenTcpEcho { unix } => loadgen::serve_echo(unix.as_deref()),
         Command::Edge(cmd) => edge_cmd::run(&cmd),
         Command::Health(args) => health_cmd::run(&args),
         Command::Experiment(args) => experiment_cmd::run(&args),

@@ -63,6 +63,102 @@ fn a_short_run_prints_one_json_object_with_every_sample_answered() {
     assert_eq!(v["slices"], 1);
     assert!(v["late"].as_u64().is_some());
     assert!(v["achieved_hz"].as_f64().unwrap() > 0.0);
+    // Without --unix, none of its keys.
+    let keys = v.as_object().unwrap();
+    assert!(
+        keys.keys().all(|k| !k.starts_with("unix")),
+        "no unix keys by default: {v}"
+    );
+    assert!(v["ratios"]
+        .as_object()
+        .unwrap()
+        .keys()
+        .all(|k| !k.starts_with("unix")));
+}
+
+#[test]
+fn unix_adds_the_three_phases_over_unix_sockets_in_the_same_run() {
+    let out = common::torqued(&[
+        "loadgen",
+        "--unix",
+        "--sessions",
+        "2",
+        "--rate",
+        "200",
+        "--duration",
+        "1",
+        "--slice",
+        "0.5",
+        "--json",
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    for key in [
+        "rtt_us",
+        "echo_rtt_us",
+        "tcp_rtt_us",
+        "unix_rtt_us",
+        "unix_echo_rtt_us",
+        "unix_floor_rtt_us",
+    ] {
+        for p in ["p50", "p90", "p99", "p999", "max"] {
+            let x = v[key][p]
+                .as_f64()
+                .unwrap_or_else(|| panic!("{key}.{p} in {v}"));
+            assert!(x > 0.0, "{key}.{p} = {x}");
+        }
+    }
+    let target = v["unix_target"].as_str().unwrap();
+    assert!(target.starts_with("unix:"), "{target}");
+    // Two slices of each of the six phases, every sample answered on both transports.
+    assert_eq!(v["slices"], 2);
+    assert_eq!(v["sent"], 400, "2 sessions × 200 Hz × 1 s");
+    assert_eq!(v["received"], 400);
+    assert_eq!(v["unix_sent"], 400);
+    assert_eq!(v["unix_received"], 400);
+    for zero in [
+        "lost",
+        "reordered",
+        "rejected",
+        "echo_lost",
+        "tcp_lost",
+        "unix_lost",
+        "unix_reordered",
+        "unix_rejected",
+        "unix_echo_lost",
+        "unix_floor_lost",
+    ] {
+        assert_eq!(v[zero], 0, "{zero} in {v}");
+    }
+    assert!(v["unix_late"].as_u64().is_some());
+    for r in [
+        "control_over_tcp_p50",
+        "unix_control_over_unix_echo_p50",
+        "unix_echo_over_unix_floor_p50",
+        "unix_control_over_unix_floor_p50",
+        "unix_control_over_control_p50",
+        "unix_floor_over_tcp_p50",
+        "unix_control_over_unix_echo_p99",
+        "unix_echo_over_unix_floor_p99",
+        "unix_control_over_unix_floor_p99",
+        "unix_control_over_control_p99",
+        "unix_floor_over_tcp_p99",
+    ] {
+        let x = v["ratios"][r]
+            .as_f64()
+            .unwrap_or_else(|| panic!("ratios.{r} in {v}"));
+        assert!(x.is_finite() && x > 0.0, "ratios.{r} = {x}");
+    }
+    // The run's sockets are gone with it.
+    let dir = std::path::Path::new(target.trim_start_matches("unix:"))
+        .parent()
+        .unwrap();
+    assert!(!dir.exists(), "{} left behind", dir.display());
 }
 
 #[test]
@@ -74,6 +170,10 @@ fn bad_arguments_name_the_flag() {
         (
             &["loadgen", "--sessions", "2", "--connections", "3"][..],
             "--connections",
+        ),
+        (
+            &["loadgen", "--unix", "--target", "http://127.0.0.1:1"][..],
+            "--unix",
         ),
     ] {
         let out = common::torqued(args);

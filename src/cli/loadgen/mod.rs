@@ -9,6 +9,10 @@
 //! offset by i/N of a period, so the load is spread over the period as independent arms would
 //! spread it. Each stream has a sender task, which sends a sample per tick and logs its send
 //! time, and a reader, which takes the RTT of each reply against the send time of its seq.
+//!
+//! `--unix` adds the same three phases over Unix domain sockets in a private temporary
+//! directory (the floor's partner and the server child each listen on one there too), in the
+//! same interleaving: tcp, echo, control, unix floor, unix echo, unix control, tcp, …
 
 mod report;
 mod server_child;
@@ -22,7 +26,7 @@ use std::time::Duration;
 use anyhow::{bail, Context, Result};
 use torqued::client::{Client, ClientConfig, ClientTls};
 
-use report::{print_report, Percentiles, Phase, Ratios, Report};
+use report::{print_report, Percentiles, Phase, Ratios, RatiosOut, Report, UnixRatios, UnixReport};
 use server_child::ServerChild;
 use streams::phase;
 
@@ -61,9 +65,37 @@ pub struct LoadgenArgs {
     /// Server name to check the certificate against [default: the target's host].
     #[arg(long, requires = "ca")]
     domain: Option<String>,
+    /// Also measure the co-located transport, in the same interleaved run: a Unix-socket
+    /// ping-pong floor, EchoStream and Control over the server child's Unix socket (own server
+    /// only).
+    #[arg(long, conflicts_with = "target")]
+    unix: bool,
     /// Print exactly one JSON object.
     #[arg(long)]
     json: bool,
+}
+
+/// A private directory for the run's Unix sockets (mode 0700), removed when dropped.
+struct SocketDir(std::path::PathBuf);
+
+impl SocketDir {
+    fn create() -> Result<Self> {
+        use std::os::unix::fs::DirBuilderExt;
+        let dir = std::env::temp_dir().join(format!("torqued-loadgen-{}", std::process::id()));
+        // A directory left by an earlier run with the same pid (it was killed) is stale.
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::DirBuilder::new()
+            .mode(0o700)
+            .create(&dir)
+            .with_context(|| format!("creating {}", dir.display()))?;
+        Ok(Self(dir))
+    }
+}
+
+impl Drop for SocketDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }
 
 pub fn run(args: &LoadgenArgs) -> Result<()> {
@@ -92,9 +124,11 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
     let per_slice = (args.rate * slice_s).round().max(1.0) as u64;
     let slices = n.div_ceil(per_slice);
     let period = Duration::from_secs_f64(1.0 / args.rate);
+    let socket_dir = args.unix.then(SocketDir::create).transpose()?;
+    let server_socket = socket_dir.as_ref().map(|d| d.0.join("torqued.sock"));
     let server = match &args.target {
         Some(_) => None,
-        None => Some(ServerChild::start(args.sessions)?),
+        None => Some(ServerChild::start(args.sessions, server_socket.as_deref())?),
     };
     let url = match (&args.target, &server) {
         (Some(t), _) => t.clone(),
@@ -126,7 +160,12 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
             identity_pem: None,
         });
     }
-    let floor = tcp_floor::EchoChild::start()?;
+    let floor_socket = socket_dir.as_ref().map(|d| d.0.join("floor.sock"));
+    let floor = tcp_floor::EchoChild::start(floor_socket.as_deref())?;
+    let unix_url = server.as_ref().and_then(|s| s.unix_addr.clone());
+    if args.unix && (unix_url.is_none() || floor.unix.is_none()) {
+        bail!("--unix: the server child or the floor's partner did not report a Unix socket");
+    }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -139,6 +178,22 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
         let clients: Vec<Client> = (0..args.sessions)
             .map(|i| connections[i % n_connections].clone())
             .collect();
+        // The same sessions and connections again over the Unix socket (`--unix`).
+        let mut unix_clients = Vec::new();
+        if let Some(u) = &unix_url {
+            let ucfg = ClientConfig::plaintext(u.clone());
+            let mut conns = Vec::with_capacity(n_connections);
+            for _ in 0..n_connections {
+                conns.push(
+                    Client::connect(&ucfg)
+                        .await
+                        .with_context(|| format!("connecting to {u}"))?,
+                );
+            }
+            unix_clients = (0..args.sessions)
+                .map(|i| conns[i % n_connections].clone())
+                .collect();
+        }
         let say = |m: String| {
             if !args.json {
                 eprintln!("{m}");
@@ -156,8 +211,13 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
                 ""
             }
         ));
+        if let Some(u) = &unix_url {
+            say(format!("and over the Unix socket {u}"));
+        }
         // a b c a b c …: the machine's noise lands on the three alike.
         let (mut tcp, mut echo, mut control): (Option<Phase>, Option<Phase>, Option<Phase>) =
+            (None, None, None);
+        let (mut ufloor, mut uecho, mut ucontrol): (Option<Phase>, Option<Phase>, Option<Phase>) =
             (None, None, None);
         let add = |acc: &mut Option<Phase>, p: Phase| -> Result<()> {
             match acc {
@@ -169,8 +229,13 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
         for slice in 0..slices {
             let k = per_slice.min(n - slice * per_slice);
             say(format!(
-                "slice {}/{slices}: TCP floor, EchoStream, Control ({k} samples each per stream)",
-                slice + 1
+                "slice {}/{slices}: TCP floor, EchoStream, Control{} ({k} samples each per stream)",
+                slice + 1,
+                if unix_url.is_some() {
+                    ", and the three over the Unix socket"
+                } else {
+                    ""
+                }
             ));
             let addr = floor.addr.clone();
             let streams = args.sessions;
@@ -187,6 +252,23 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
                 &mut control,
                 phase(&clients, false, k, period, server.as_ref()).await?,
             )?;
+            if let Some(addr) = floor.unix.clone() {
+                let streams = args.sessions;
+                let t = tokio::task::spawn_blocking(move || {
+                    tcp_floor::phase(&addr, streams, k, period)
+                })
+                .await
+                .context("the Unix-socket floor phase")??;
+                add(&mut ufloor, t)?;
+                add(
+                    &mut uecho,
+                    phase(&unix_clients, true, k, period, server.as_ref()).await?,
+                )?;
+                add(
+                    &mut ucontrol,
+                    phase(&unix_clients, false, k, period, server.as_ref()).await?,
+                )?;
+            }
         }
         let (Some(tcp), Some(echo), Some(control)) = (tcp, echo, control) else {
             bail!("no slice ran");
@@ -194,6 +276,31 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
         let rtt = Percentiles::of(&control.rtt);
         let echo_rtt = Percentiles::of(&echo.rtt);
         let tcp_rtt = Percentiles::of(&tcp.rtt);
+        let (unix, unix_ratios) = match (ufloor, uecho, ucontrol, &unix_url) {
+            (Some(f), Some(e), Some(c), Some(u)) => {
+                let floor_rtt = Percentiles::of(&f.rtt);
+                let echo_rtt = Percentiles::of(&e.rtt);
+                let control_rtt = Percentiles::of(&c.rtt);
+                let ratios = UnixRatios::of(&tcp_rtt, &rtt, &floor_rtt, &echo_rtt, &control_rtt);
+                let report = UnixReport {
+                    unix_floor_rtt_us: floor_rtt,
+                    unix_echo_rtt_us: echo_rtt,
+                    unix_rtt_us: control_rtt,
+                    unix_target: u.clone(),
+                    unix_late: c.late,
+                    unix_lost: c.sent - c.received - c.rejected,
+                    unix_reordered: c.reordered,
+                    unix_rejected: c.rejected,
+                    unix_sent: c.sent,
+                    unix_received: c.received,
+                    unix_server_cpu_percent: c.percent(c.server_cpu_s),
+                    unix_echo_lost: e.sent - e.received,
+                    unix_floor_lost: f.sent - f.received,
+                };
+                (Some(report), Some(ratios))
+            }
+            _ => (None, None),
+        };
         anyhow::Ok(Report {
             target: url.clone(),
             sessions: args.sessions,
@@ -203,7 +310,10 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
             rtt_us: rtt,
             echo_rtt_us: echo_rtt,
             tcp_rtt_us: tcp_rtt,
-            ratios: Ratios::of(&tcp_rtt, &echo_rtt, &rtt),
+            ratios: RatiosOut {
+                tcp: Ratios::of(&tcp_rtt, &echo_rtt, &rtt),
+                unix: unix_ratios,
+            },
             slice_s,
             slices,
             p99_ratio: rtt.p99 / echo_rtt.p99,
@@ -221,10 +331,12 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
             loadgen_cpu_percent: control.percent(control.own_cpu_s),
             echo_lost: echo.sent - echo.received,
             tcp_lost: tcp.sent - tcp.received,
+            unix,
         })
     })?;
     drop(server);
     drop(floor);
+    drop(socket_dir);
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {

@@ -116,6 +116,67 @@ impl Ratios {
     }
 }
 
+/// The same over the Unix socket (`--unix`), and the two transports against each other.
+#[derive(serde::Serialize, Debug, Clone, Copy)]
+pub(super) struct UnixRatios {
+    pub(super) unix_control_over_unix_echo_p50: f64,
+    pub(super) unix_echo_over_unix_floor_p50: f64,
+    pub(super) unix_control_over_unix_floor_p50: f64,
+    /// Control over the Unix socket against Control over TCP.
+    pub(super) unix_control_over_control_p50: f64,
+    /// The Unix-socket floor against the TCP floor.
+    pub(super) unix_floor_over_tcp_p50: f64,
+    pub(super) unix_control_over_unix_echo_p99: f64,
+    pub(super) unix_echo_over_unix_floor_p99: f64,
+    pub(super) unix_control_over_unix_floor_p99: f64,
+    pub(super) unix_control_over_control_p99: f64,
+    pub(super) unix_floor_over_tcp_p99: f64,
+}
+
+impl UnixRatios {
+    pub(super) fn of(
+        tcp: &Percentiles,
+        control: &Percentiles,
+        floor: &Percentiles,
+        echo: &Percentiles,
+        unix_control: &Percentiles,
+    ) -> Self {
+        Self {
+            unix_control_over_unix_echo_p50: unix_control.p50 / echo.p50,
+            unix_echo_over_unix_floor_p50: echo.p50 / floor.p50,
+            unix_control_over_unix_floor_p50: unix_control.p50 / floor.p50,
+            unix_control_over_control_p50: unix_control.p50 / control.p50,
+            unix_floor_over_tcp_p50: floor.p50 / tcp.p50,
+            unix_control_over_unix_echo_p99: unix_control.p99 / echo.p99,
+            unix_echo_over_unix_floor_p99: echo.p99 / floor.p99,
+            unix_control_over_unix_floor_p99: unix_control.p99 / floor.p99,
+            unix_control_over_control_p99: unix_control.p99 / control.p99,
+            unix_floor_over_tcp_p99: floor.p99 / tcp.p99,
+        }
+    }
+}
+
+/// `--unix`: the three phases again over Unix domain sockets, in the same interleaved run.
+#[derive(serde::Serialize)]
+pub(super) struct UnixReport {
+    /// The raw ping-pong over a Unix socket between the same two processes' kind (the floor).
+    pub(super) unix_floor_rtt_us: Percentiles,
+    /// EchoStream over the server's Unix socket.
+    pub(super) unix_echo_rtt_us: Percentiles,
+    /// Control over the server's Unix socket.
+    pub(super) unix_rtt_us: Percentiles,
+    pub(super) unix_target: String,
+    pub(super) unix_late: u64,
+    pub(super) unix_lost: u64,
+    pub(super) unix_reordered: u64,
+    pub(super) unix_rejected: u64,
+    pub(super) unix_sent: u64,
+    pub(super) unix_received: u64,
+    pub(super) unix_server_cpu_percent: Option<f64>,
+    pub(super) unix_echo_lost: u64,
+    pub(super) unix_floor_lost: u64,
+}
+
 #[derive(serde::Serialize)]
 pub(super) struct Report {
     pub(super) target: String,
@@ -127,7 +188,8 @@ pub(super) struct Report {
     pub(super) echo_rtt_us: Percentiles,
     /// The raw TCP ping-pong between two processes on loopback (the machine's floor).
     pub(super) tcp_rtt_us: Percentiles,
-    pub(super) ratios: Ratios,
+    /// The ratios, with the Unix socket's (`unix_*`) among them under `--unix`.
+    pub(super) ratios: RatiosOut,
     /// How the phases were interleaved: slices of this many seconds, tcp / echo / control.
     pub(super) slice_s: f64,
     pub(super) slices: u64,
@@ -151,6 +213,18 @@ pub(super) struct Report {
     pub(super) loadgen_cpu_percent: Option<f64>,
     pub(super) echo_lost: u64,
     pub(super) tcp_lost: u64,
+    /// Only with `--unix`: its keys sit beside the others (`unix_rtt_us`, `unix_lost`, …).
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    pub(super) unix: Option<UnixReport>,
+}
+
+/// `ratios` in the JSON: the TCP ones, and the Unix socket's beside them under `--unix`.
+#[derive(serde::Serialize)]
+pub(super) struct RatiosOut {
+    #[serde(flatten)]
+    pub(super) tcp: Ratios,
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    pub(super) unix: Option<UnixRatios>,
 }
 
 pub(super) fn histogram() -> Histogram<u64> {
@@ -172,12 +246,26 @@ pub(super) fn print_report(r: &Report) {
     row("control", &r.rtt_us);
     row("echo", &r.echo_rtt_us);
     row("tcp", &r.tcp_rtt_us);
-    let q = &r.ratios;
+    if let Some(u) = &r.unix {
+        row("u-ctl", &u.unix_rtt_us);
+        row("u-echo", &u.unix_echo_rtt_us);
+        row("u-floor", &u.unix_floor_rtt_us);
+    }
+    let q = &r.ratios.tcp;
     println!(
         "ratios p50: control/echo {:.2}, echo/tcp {:.2}, control/tcp {:.2};  p99: control/echo {:.2}, echo/tcp {:.2}, control/tcp {:.2}",
         q.control_over_echo_p50, q.echo_over_tcp_p50, q.control_over_tcp_p50,
         q.control_over_echo_p99, q.echo_over_tcp_p99, q.control_over_tcp_p99
     );
+    if let Some(u) = &r.ratios.unix {
+        println!(
+            "unix ratios p50: u-ctl/u-echo {:.2}, u-echo/u-floor {:.2}, u-ctl/u-floor {:.2}, u-ctl/control {:.2};  p99: u-ctl/u-echo {:.2}, u-echo/u-floor {:.2}, u-ctl/u-floor {:.2}, u-ctl/control {:.2}",
+            u.unix_control_over_unix_echo_p50, u.unix_echo_over_unix_floor_p50,
+            u.unix_control_over_unix_floor_p50, u.unix_control_over_control_p50,
+            u.unix_control_over_unix_echo_p99, u.unix_echo_over_unix_floor_p99,
+            u.unix_control_over_unix_floor_p99, u.unix_control_over_control_p99
+        );
+    }
     println!(
         "late (RTT > {:.0} µs): {} of {}   lost: {}   reordered: {}   rejected: {}",
         1e6 / r.rate_hz,
@@ -187,6 +275,18 @@ pub(super) fn print_report(r: &Report) {
         r.reordered,
         r.rejected
     );
+    if let Some(u) = &r.unix {
+        println!(
+            "unix: late {} of {}   lost: {}   reordered: {}   rejected: {}   (echo lost {}, floor lost {})",
+            u.unix_late,
+            u.unix_sent,
+            u.unix_lost,
+            u.unix_reordered,
+            u.unix_rejected,
+            u.unix_echo_lost,
+            u.unix_floor_lost
+        );
+    }
     println!("achieved: {:.1} Hz per session", r.achieved_hz);
     let pct = |c: Option<f64>| c.map_or("not measured".to_string(), |c| format!("{c:.1} %"));
     println!(

@@ -2,6 +2,7 @@
 //! the load would share one runtime and measure each other), and its CPU time from `/proc`.
 
 use std::io::{BufRead, BufReader};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
@@ -11,13 +12,22 @@ use anyhow::{bail, Context, Result};
 pub(super) struct ServerChild {
     pub(super) child: Child,
     pub(super) addr: String,
+    /// `unix:PATH`, when it also listens on a Unix socket.
+    pub(super) unix_addr: Option<String>,
 }
 
 impl ServerChild {
-    pub(super) fn start(sessions: usize) -> Result<Self> {
+    /// Starts `torqued serve` on an ephemeral loopback port and, with `unix`, also on a Unix
+    /// socket at that path (one server for both, so the two transports are compared on the same
+    /// process).
+    pub(super) fn start(sessions: usize, unix: Option<&Path>) -> Result<Self> {
         let exe = std::env::current_exe().context("locating the torqued binary")?;
-        let mut child = Command::new(exe)
-            .args(["serve", "--listen", "127.0.0.1:0", "--log", "warn"])
+        let mut cmd = Command::new(exe);
+        cmd.args(["serve", "--listen", "127.0.0.1:0", "--log", "warn"]);
+        if let Some(p) = unix {
+            cmd.arg("--listen").arg(format!("unix:{}", p.display()));
+        }
+        let mut child = cmd
             .args(["--max-sessions", &sessions.max(1).to_string()])
             // Every session is loadgen's own (one principal): all of them for it.
             .args(["--max-sessions-per-principal", &sessions.max(1).to_string()])
@@ -26,19 +36,29 @@ impl ServerChild {
             .spawn()
             .context("starting `torqued serve`")?;
         let stdout = child.stdout.take().context("the server's stdout")?;
-        let mut line = String::new();
-        BufReader::new(stdout)
-            .read_line(&mut line)
-            .context("reading the server's address")?;
-        let Some(addr) = line.trim().strip_prefix("torqued serve: listening on ") else {
-            let _ = child.kill();
-            bail!(
-                "the server printed '{}' instead of its address",
-                line.trim()
-            );
-        };
+        let mut stdout = BufReader::new(stdout);
+        // One line per address, in the order of the --listen flags.
+        let mut addrs = Vec::with_capacity(2);
+        for _ in 0..1 + usize::from(unix.is_some()) {
+            let mut line = String::new();
+            stdout
+                .read_line(&mut line)
+                .context("reading the server's address")?;
+            match line.trim().strip_prefix("torqued serve: listening on ") {
+                Some(a) => addrs.push(a.to_string()),
+                None => {
+                    let _ = child.kill();
+                    bail!(
+                        "the server printed '{}' instead of its address",
+                        line.trim()
+                    );
+                }
+            }
+        }
+        let unix_addr = addrs.get(1).cloned();
         Ok(Self {
-            addr: addr.to_string(),
+            addr: addrs.swap_remove(0),
+            unix_addr,
             child,
         })
     }

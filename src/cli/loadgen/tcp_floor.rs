@@ -7,9 +7,14 @@
 //! ephemeral loopback port, prints it, and echoes fixed-size frames on one thread per
 //! connection with `TCP_NODELAY`. The client side is one blocking thread per stream: wait for
 //! the tick, write a frame (the seq in its first 8 bytes), read the echo, record the RTT.
+//!
+//! With `--unix PATH` (for `loadgen --unix`) the same partner also echoes on a Unix domain
+//! socket there: the floor of the co-located transport, measured the same way.
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{TcpListener, TcpStream};
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -22,10 +27,34 @@ use super::streams::{pace, StreamResult};
 /// The frame's size: about what an encoded state sample takes on the wire.
 pub(super) const FRAME_BYTES: usize = 96;
 
-/// `torqued loadgen-tcp-echo`: echo every frame back until the parent closes stdin or kills it.
-pub fn serve_echo() -> Result<()> {
+/// Where a floor's partner listens.
+#[derive(Clone, Debug)]
+pub(super) enum FloorAddr {
+    Tcp(String),
+    Unix(PathBuf),
+}
+
+/// Echoes fixed-size frames until the peer closes.
+fn echo_frames(mut s: impl Read + Write) {
+    let mut frame = [0u8; FRAME_BYTES];
+    while s.read_exact(&mut frame).is_ok() {
+        if s.write_all(&frame).is_err() {
+            break;
+        }
+    }
+}
+
+/// `torqued loadgen-tcp-echo [--unix PATH]`: echo every frame back until the parent closes stdin
+/// or kills it.
+pub fn serve_echo(unix: Option<&Path>) -> Result<()> {
     let listener = TcpListener::bind("127.0.0.1:0").context("binding 127.0.0.1:0")?;
+    let unix_listener = unix
+        .map(|p| UnixListener::bind(p).with_context(|| format!("binding {}", p.display())))
+        .transpose()?;
     println!("tcp-echo: listening on {}", listener.local_addr()?);
+    if let Some(p) = unix {
+        println!("tcp-echo: listening on unix:{}", p.display());
+    }
     std::io::stdout().flush()?;
     // The parent's end of stdin closing (it exited) ends this process too.
     std::thread::spawn(|| {
@@ -33,16 +62,19 @@ pub fn serve_echo() -> Result<()> {
         let _ = std::io::stdin().read_to_end(&mut sink);
         std::process::exit(0);
     });
+    if let Some(u) = unix_listener {
+        std::thread::spawn(move || {
+            for conn in u.incoming() {
+                let Ok(s) = conn else { continue };
+                std::thread::spawn(move || echo_frames(s));
+            }
+        });
+    }
     for conn in listener.incoming() {
-        let Ok(mut s) = conn else { continue };
+        let Ok(s) = conn else { continue };
         std::thread::spawn(move || {
             let _ = s.set_nodelay(true);
-            let mut frame = [0u8; FRAME_BYTES];
-            while s.read_exact(&mut frame).is_ok() {
-                if s.write_all(&frame).is_err() {
-                    break;
-                }
-            }
+            echo_frames(s)
         });
     }
     Ok(())
@@ -51,30 +83,49 @@ pub fn serve_echo() -> Result<()> {
 /// The echo partner process: killed when dropped.
 pub(super) struct EchoChild {
     child: Child,
-    pub(super) addr: String,
+    pub(super) addr: FloorAddr,
+    /// Its Unix socket, when started with one.
+    pub(super) unix: Option<FloorAddr>,
 }
 
 impl EchoChild {
-    pub(super) fn start() -> Result<Self> {
+    /// Starts the partner, on TCP and, with `unix`, also on a Unix socket at that path.
+    pub(super) fn start(unix: Option<&Path>) -> Result<Self> {
         let exe = std::env::current_exe().context("locating the torqued binary")?;
-        let mut child = Command::new(exe)
-            .arg("loadgen-tcp-echo")
+        let mut cmd = Command::new(exe);
+        cmd.arg("loadgen-tcp-echo");
+        if let Some(p) = unix {
+            cmd.arg("--unix").arg(p);
+        }
+        let mut child = cmd
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
             .context("starting `torqued loadgen-tcp-echo`")?;
         let stdout = child.stdout.take().context("the echo partner's stdout")?;
-        let mut line = String::new();
-        BufReader::new(stdout)
-            .read_line(&mut line)
-            .context("reading the echo partner's address")?;
-        let Some(addr) = line.trim().strip_prefix("tcp-echo: listening on ") else {
-            let _ = child.kill();
-            bail!("the echo partner printed '{}'", line.trim());
-        };
+        let mut stdout = BufReader::new(stdout);
+        let mut addrs = Vec::with_capacity(2);
+        for _ in 0..1 + usize::from(unix.is_some()) {
+            let mut line = String::new();
+            stdout
+                .read_line(&mut line)
+                .context("reading the echo partner's address")?;
+            match line.trim().strip_prefix("tcp-echo: listening on ") {
+                Some(a) => addrs.push(a.to_string()),
+                None => {
+                    let _ = child.kill();
+                    bail!("the echo partner printed '{}'", line.trim());
+                }
+            }
+        }
+        let unix = addrs
+            .get(1)
+            .and_then(|a| torqued::wire::unix_path(a))
+            .map(FloorAddr::Unix);
         Ok(Self {
-            addr: addr.to_string(),
+            addr: FloorAddr::Tcp(addrs.swap_remove(0)),
+            unix,
             child,
         })
     }
@@ -87,18 +138,55 @@ impl Drop for EchoChild {
     }
 }
 
+/// A floor connection: TCP (with `TCP_NODELAY`) or a Unix socket, a read timeout on both (a
+/// lost echo partner must not hang the run).
+enum FloorConn {
+    Tcp(TcpStream),
+    Unix(UnixStream),
+}
+
+impl FloorConn {
+    fn connect(addr: &FloorAddr) -> Result<Self> {
+        let timeout = Some(Duration::from_secs(2));
+        Ok(match addr {
+            FloorAddr::Tcp(a) => {
+                let s = TcpStream::connect(a)
+                    .with_context(|| format!("connecting to the echo partner at {a}"))?;
+                s.set_nodelay(true).context("TCP_NODELAY")?;
+                s.set_read_timeout(timeout)?;
+                FloorConn::Tcp(s)
+            }
+            FloorAddr::Unix(p) => {
+                let s = UnixStream::connect(p).with_context(|| {
+                    format!("connecting to the echo partner at unix:{}", p.display())
+                })?;
+                s.set_read_timeout(timeout)?;
+                FloorConn::Unix(s)
+            }
+        })
+    }
+
+    fn round_trip(&mut self, frame: &mut [u8; FRAME_BYTES]) -> std::io::Result<()> {
+        match self {
+            FloorConn::Tcp(s) => {
+                s.write_all(frame)?;
+                s.read_exact(frame)
+            }
+            FloorConn::Unix(s) => {
+                s.write_all(frame)?;
+                s.read_exact(frame)
+            }
+        }
+    }
+}
+
 /// One stream's ping-pong on its own thread, ticked by `ticks`.
-fn tcp_stream(
-    mut s: TcpStream,
-    n: u64,
+fn floor_stream(
+    mut s: FloorConn,
     epoch: Instant,
     period: Duration,
     mut ticks: mpsc::UnboundedReceiver<u64>,
 ) -> Result<StreamResult> {
-    let _ = n;
-    s.set_nodelay(true).context("TCP_NODELAY")?;
-    // A lost echo partner must not hang the run.
-    s.set_read_timeout(Some(Duration::from_secs(2)))?;
     let mut r = StreamResult {
         rtt: histogram(),
         received: 0,
@@ -110,7 +198,7 @@ fn tcp_stream(
     while let Some(k) = ticks.blocking_recv() {
         frame[..8].copy_from_slice(&k.to_le_bytes());
         let t0 = epoch.elapsed();
-        if s.write_all(&frame).is_err() || s.read_exact(&mut frame).is_err() {
+        if s.round_trip(&mut frame).is_err() {
             break;
         }
         let rtt = (epoch.elapsed() - t0).as_nanos().max(1) as u64;
@@ -126,15 +214,12 @@ fn tcp_stream(
     Ok(r)
 }
 
-/// One TCP phase: `streams` connections to the partner, `n` ticks each on the gRPC phases'
+/// One floor phase: `streams` connections to the partner, `n` ticks each on the gRPC phases'
 /// schedule.
-pub(super) fn phase(addr: &str, streams: usize, n: u64, period: Duration) -> Result<Phase> {
+pub(super) fn phase(addr: &FloorAddr, streams: usize, n: u64, period: Duration) -> Result<Phase> {
     let mut conns = Vec::with_capacity(streams);
     for _ in 0..streams {
-        conns.push(
-            TcpStream::connect(addr)
-                .with_context(|| format!("connecting to the echo partner at {addr}"))?,
-        );
+        conns.push(FloorConn::connect(addr)?);
     }
     let epoch = Instant::now();
     let mut ticks = Vec::with_capacity(streams);
@@ -143,7 +228,7 @@ pub(super) fn phase(addr: &str, streams: usize, n: u64, period: Duration) -> Res
         .map(|c| {
             let (tx, rx) = mpsc::unbounded_channel();
             ticks.push(tx);
-            std::thread::spawn(move || tcp_stream(c, n, epoch, period, rx))
+            std::thread::spawn(move || floor_stream(c, epoch, period, rx))
         })
         .collect();
     let start = Instant::now() + Duration::from_millis(5);
@@ -152,7 +237,7 @@ pub(super) fn phase(addr: &str, streams: usize, n: u64, period: Duration) -> Res
     for w in workers {
         let r = w
             .join()
-            .map_err(|_| anyhow::anyhow!("a TCP stream thread panicked"))??;
+            .map_err(|_| anyhow::anyhow!("a floor stream thread panicked"))??;
         total.add(&r, n)?;
     }
     total.elapsed = start.elapsed();
