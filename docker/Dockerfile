@@ -26,13 +26,15 @@ COPY --from=planner /src/recipe.json recipe.json
 RUN cargo chef cook --release --locked --recipe-path recipe.json
 COPY . .
 RUN cargo build --release --locked --bin torqued \
-    && mkdir -p /out/data \
+    && mkdir -p /out/data /out/run \
     && cp target/release/torqued /out/torqued
 
 FROM gcr.io/distroless/cc-debian12:nonroot AS runtime
 COPY --from=builder /out/torqued /usr/local/bin/torqued
 # The data directory (the experiment store: SQLite + series files), owned by nonroot.
 COPY --from=builder --chown=65532:65532 /out/data /var/lib/torqued
+# Where the server's Unix socket lives (compose shares it with the agent in a volume).
+COPY --from=builder --chown=65532:65532 /out/run /run/torqued
 # Defaults for a first start; compose mounts the real ones over them (docker/config/).
 COPY docker/config/ /etc/torqued/
 USER 65532:65532

@@ -20,12 +20,16 @@ services:
   torqued:
     <<: *image
     profiles: ["arm"]
-    # The agent reaches it on loopback; see config/torqued.toml to open it to the lab with TLS.
+    # The agent reaches it on the Unix socket in the shared torqued-run volume
+    # (/run/torqued/torqued.sock, mode 0660: both containers run as uid/gid 65532); TCP on
+    # loopback stays for the health check and the CLI. See config/torqued.toml to open TCP to
+    # the lab with TLS.
     network_mode: host
     command: ["serve", "--config", "/etc/torqued/torqued.toml"]
     volumes:
       - ./config/torqued.toml:/etc/torqued/torqued.toml:ro
       - torqued-data:/var/lib/torqued
+      - torqued-run:/run/torqued
     restart: unless-stopped
     stop_grace_period: 10s
 
@@ -37,6 +41,8 @@ services:
     command: ["edge", "run", "--config", "/etc/torqued/edge.toml"]
     volumes:
       - ./config/edge.toml:/etc/torqued/edge.toml:ro
+      # The server's socket ([server] url = "unix:/run/torqued/torqued.sock").
+      - torqued-run:/run/torqued
     # For an slcan USB adapter (transport = "slcan-serial") instead of SocketCAN:
     # devices:
     #   - /dev/ttyACM0:/dev/ttyACM0
@@ -50,8 +56,10 @@ services:
       memlock:
         soft: -1
         hard: -1
+    # Healthy = serving, so the socket exists when the agent starts (the agent retries anyway).
     depends_on:
-      - torqued
+      torqued:
+        condition: service_healthy
     # Safe to restart: the agent always starts disarmed.
     restart: unless-stopped
     # SIGTERM quick-stops every drive before the agent exits.
@@ -71,6 +79,8 @@ services:
     volumes:
       - ./config/torqued-sim.toml:/etc/torqued/torqued-sim.toml:ro
       - torqued-sim-data:/var/lib/torqued
+      # The agent's way in, as in the arm profile (its own volume: both profiles may run).
+      - torqued-sim-run:/run/torqued
     ports:
       - "127.0.0.1:50051:50051"
       - "127.0.0.1:9464:9464"
@@ -82,6 +92,7 @@ services:
     command: ["edge", "run", "--config", "/etc/torqued/edge-sim.toml"]
     volumes:
       - ./config/edge-sim.toml:/etc/torqued/edge-sim.toml:ro
+      - torqued-sim-run:/run/torqued
     # No published port: the operator endpoint has no TLS and listens on the container's
     # loopback; operate it with `docker compose exec edge-sim torqued edge status|arm|stop`.
     depends_on:
@@ -99,3 +110,7 @@ services:
 volumes:
   torqued-data: {}
   torqued-sim-data: {}
+  # /run/torqued: the server's Unix socket, shared by server and agent (a new volume takes the
+  # image's /run/torqued, owned by 65532, so the non-root server can create the socket).
+  torqued-run: {}
+  torqued-sim-run: {}

@@ -32,6 +32,11 @@ fn the_server_configs_resolve_as_torqued_serve_resolves_them() {
             50051,
             "{name}: the port compose and the health check use"
         );
+        assert_eq!(
+            s.also_listen,
+            vec!["unix:/run/torqued/torqued.sock".parse().unwrap()],
+            "{name}: the socket the agent's config names, in the shared volume"
+        );
     }
 }
 
@@ -44,7 +49,7 @@ fn the_edge_configs_pass_the_agents_checks() {
             interface: "can0".into()
         }
     );
-    assert_eq!(arm.server_url, "http://127.0.0.1:50051");
+    assert_eq!(arm.server_url, "unix:/run/torqued/torqued.sock");
     assert_eq!(
         arm.control_listen, "127.0.0.1:9310",
         "the compose health check's address"
@@ -56,7 +61,7 @@ fn the_edge_configs_pass_the_agents_checks() {
     );
     let sim = EdgeConfig::load(&root().join("docker/config/edge-sim.toml")).unwrap();
     assert_eq!(sim.transport, Transport::Sim);
-    assert_eq!(sim.server_url, "http://torqued-sim:50051");
+    assert_eq!(sim.server_url, "unix:/run/torqued/torqued.sock");
     assert!(
         !sim.arm_on_start,
         "restarts never arm, in the sim profile too"
@@ -88,6 +93,12 @@ fn the_dockerfile_and_compose_name_files_and_commands_that_exist() {
             "{host}"
         );
     }
+    // Server and agent share the socket's directory in a volume, in both profiles; the image
+    // makes it the non-root user's.
+    for mount in ["torqued-run:/run/torqued", "torqued-sim-run:/run/torqued"] {
+        assert_eq!(compose.matches(mount).count(), 2, "{mount} in server and agent");
+    }
+    assert!(dockerfile.contains("--chown=65532:65532 /out/run /run/torqued"));
     for needed in ["SYS_NICE", "IPC_LOCK", "rtprio: 99", "network_mode: host"] {
         assert!(compose.contains(needed), "{needed}");
     }
