@@ -96,7 +96,11 @@ fn the_dockerfile_and_compose_name_files_and_commands_that_exist() {
     // Server and agent share the socket's directory in a volume, in both profiles; the image
     // makes it the non-root user's.
     for mount in ["torqued-run:/run/torqued", "torqued-sim-run:/run/torqued"] {
-        assert_eq!(compose.matches(mount).count(), 2, "{mount} in server and agent");
+        assert_eq!(
+            compose.matches(mount).count(),
+            2,
+            "{mount} in server and agent"
+        );
     }
     assert!(dockerfile.contains("--chown=65532:65532 /out/run /run/torqued"));
     for needed in ["SYS_NICE", "IPC_LOCK", "rtprio: 99", "network_mode: host"] {
