@@ -22,6 +22,53 @@ fn refuses_a_non_loopback_address_without_insecure() {
 }
 
 #[test]
+fn a_repeated_listen_serves_tcp_and_a_unix_socket_alike_and_checks_each() {
+    let dir = std::env::temp_dir().join(format!("torqued-cli-serve-two-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let sock = dir.join("torqued.sock");
+    let unix = format!("unix:{}", sock.display());
+    let mut child = Command::new(env!("CARGO_BIN_EXE_torqued"))
+        .args(["serve", "--listen", "127.0.0.1:0", "--listen", &unix])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // One line per address, in the order given.
+    let mut stdout = BufReader::new(child.stdout.take().unwrap());
+    let mut addrs = Vec::new();
+    for _ in 0..2 {
+        let mut line = String::new();
+        stdout.read_line(&mut line).unwrap();
+        let a = line
+            .trim()
+            .strip_prefix("torqued serve: listening on ")
+            .unwrap_or_else(|| panic!("no address in {line:?}"));
+        addrs.push(a.to_string());
+    }
+    assert!(addrs[0].starts_with("127.0.0.1:"), "{addrs:?}");
+    assert_eq!(addrs[1], unix);
+    for url in [format!("http://{}", addrs[0]), unix.clone()] {
+        let out = common::torqued(&["health", "--url", &url]);
+        assert!(
+            out.status.success(),
+            "{url}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    // The second address is held to the exposure rule like the first.
+    let out = common::torqued(&["serve", "--listen", "127.0.0.1:0", "--listen", "0.0.0.0:0"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("listen 0.0.0.0:0: not a loopback address"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn serves_on_an_ephemeral_port_and_stops_on_sigterm() {
     let (mut child, addr) = spawn_server(&["--listen", "127.0.0.1:0"]);
     let rt = tokio::runtime::Runtime::new().unwrap();
