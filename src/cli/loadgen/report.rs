@@ -240,8 +240,14 @@ pub(super) fn print_report(r: &Report) {
         )
     };
     println!(
-        "RTT (µs)       p50       p90       p99     p99.9       max   ({} interleaved slices of {} s: tcp, echo, control)",
-        r.slices, r.slice_s
+        "RTT (µs)       p50       p90       p99     p99.9       max   ({} interleaved slices of {} s: tcp, echo, control{})",
+        r.slices,
+        r.slice_s,
+        if r.unix.is_some() {
+            ", u-floor, u-echo, u-ctl"
+        } else {
+            ""
+        }
     );
     row("control", &r.rtt_us);
     row("echo", &r.echo_rtt_us);
