@@ -201,14 +201,16 @@ class ResultsRequest(_message.Message):
     def __init__(self, experiment_id: _Optional[str] = ...) -> None: ...
 
 class ExperimentResults(_message.Message):
-    __slots__ = ("experiment", "runs", "tables")
+    __slots__ = ("experiment", "runs", "tables", "server_version")
     EXPERIMENT_FIELD_NUMBER: _ClassVar[int]
     RUNS_FIELD_NUMBER: _ClassVar[int]
     TABLES_FIELD_NUMBER: _ClassVar[int]
+    SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
     experiment: Experiment
     runs: _containers.RepeatedCompositeFieldContainer[RunResult]
     tables: _containers.RepeatedCompositeFieldContainer[Table]
-    def __init__(self, experiment: _Optional[_Union[Experiment, _Mapping]] = ..., runs: _Optional[_Iterable[_Union[RunResult, _Mapping]]] = ..., tables: _Optional[_Iterable[_Union[Table, _Mapping]]] = ...) -> None: ...
+    server_version: str
+    def __init__(self, experiment: _Optional[_Union[Experiment, _Mapping]] = ..., runs: _Optional[_Iterable[_Union[RunResult, _Mapping]]] = ..., tables: _Optional[_Iterable[_Union[Table, _Mapping]]] = ..., server_version: _Optional[str] = ...) -> None: ...
 
 class RunResult(_message.Message):
     __slots__ = ("index", "controller", "kind", "repetition", "metrics", "warnings")
