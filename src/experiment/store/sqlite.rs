@@ -281,8 +281,18 @@ impl Store for SqliteStore {
                 now_ms()
             ],
         )?;
+        // Read back under the same lock: released first, a worker could claim it in between and
+        // the caller would be told "running" for what it just queued.
+        let row = conn
+            .query_row(
+                &format!("SELECT {COLUMNS} FROM experiments WHERE id = ?1"),
+                [&id],
+                record,
+            )
+            .optional()?;
         drop(conn);
-        self.get(&id)?
+        row.map(decode)
+            .transpose()?
             .ok_or_else(|| StoreError::Corrupt(format!("{id} vanished after insert")))
     }
 
