@@ -21,7 +21,7 @@
 // The control core, under the paths the project has always used.
 pub use torqued_core::{
     closed_loop, control, differentiator, dynamics, figures, fractional, kinematics, linalg, math,
-    model, model_file, reproduce, safety, session, sim, trajectory,
+    model, model_file, reproduce, safety, session, sim, sweep, trajectory,
 };
 // The drive layer.
 pub use torqued_canopen::{canopen, cia402, drive, epos4};

@@ -18,6 +18,7 @@
 //! - [`control`]: the three controllers behind one `Controller`, and their gains.
 //! - [`sim`], [`closed_loop`], [`figures`], [`reproduce`]: the simulated arm, a controller
 //!   against it, the paper's metrics, the paper's comparison.
+//! - [`sweep`]: the controllers over a grid of one or two parameters (robustness maps).
 //! - [`session`]: one controller session without its transport; [`safety`]: the edge agent's
 //!   per-cycle envelope.
 
@@ -42,4 +43,5 @@ pub mod reproduce;
 pub mod safety;
 pub mod session;
 pub mod sim;
+pub mod sweep;
 pub mod trajectory;
