@@ -10,7 +10,8 @@
 //! - this crate holds the edges: [`wire`] (the generated proto and its conversions), [`server`]
 //!   (the gRPC handlers), [`experiment`] (queue, stores, scheduler, arm orchestration),
 //!   [`edge`] (the agent next to the arm: transports, cycle, link), [`telemetry`] (counters,
-//!   histograms, Prometheus) and [`client`].
+//!   histograms, Prometheus), [`client`] and [`sweep_pool`] (a sweep's cells on the machine's
+//!   cores).
 
 // No unwrap() in library code (CODE_STYLE.md): a value that cannot be absent says why with
 // expect(), everything else is an error the caller handles.
@@ -32,5 +33,6 @@ pub mod edge;
 pub mod experiment;
 pub mod http;
 pub mod server;
+pub mod sweep_pool;
 pub mod telemetry;
 pub mod wire;

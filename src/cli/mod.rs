@@ -10,6 +10,7 @@ mod model_cmd;
 mod plots;
 mod reproduce_cmd;
 mod serve_cmd;
+mod sweep_cmd;
 
 use std::process::ExitCode;
 
@@ -32,6 +33,10 @@ enum Command {
     Model(model_cmd::ModelArgs),
     /// Run the paper's comparison (DFONTSM-STA, FONTSM-STA, FONTSM) on the simulated arm.
     Reproduce(reproduce_cmd::ReproduceArgs),
+    /// Robustness maps: the three controllers over a grid of one or two parameters (delay,
+    /// mismatch, hall resolution, control period, disturbance), the metric grid as table, CSV,
+    /// JSON and PNGs.
+    Sweep(sweep_cmd::SweepArgs),
     /// Host controller sessions over gRPC (torqued.v1.ControlService).
     Serve(serve_cmd::ServeArgs),
     /// Drive N sessions with paced state samples; report round-trip latency against the echo
@@ -58,6 +63,7 @@ pub fn run() -> ExitCode {
     let result = match cli.command {
         Command::Model(args) => model_cmd::run(&args),
         Command::Reproduce(args) => reproduce_cmd::run(&args),
+        Command::Sweep(args) => sweep_cmd::run(&args),
         Command::Serve(args) => serve_cmd::run(&args),
         Command::Loadgen(args) => loadgen::run(&args),
         Command::LoadgenTcpEcho => loadgen::serve_echo(),
@@ -101,6 +107,21 @@ impl ModelSource {
             }),
         }
     }
+}
+
+/// `--model NAME|FILE`: a built-in model by name, else a model file (TOML).
+pub(crate) fn model_from_flag(name_or_path: &str) -> anyhow::Result<torqued::model::ArmModel> {
+    use anyhow::Context;
+    if let Some(m) = torqued::model::ArmModel::preset(name_or_path) {
+        return Ok(m);
+    }
+    let path = std::path::Path::new(name_or_path);
+    anyhow::ensure!(
+        path.exists(),
+        "--model: '{name_or_path}' is neither a built-in model ({}) nor a file",
+        torqued::model::ArmModel::PRESETS.join(", ")
+    );
+    torqued::model_file::load(path).context("--model")
 }
 
 /// A bearer token from a file: its first line (a token on the command line shows in `ps`).

@@ -185,17 +185,27 @@ fn write_csv(dir: &Path, run: &Run) -> Result<PathBuf> {
     Ok(path)
 }
 
-pub fn run(args: &ReproduceArgs) -> Result<()> {
-    let mut case = Case::preset(&args.case)
-        .with_context(|| format!("--case: unknown case '{}'", args.case))?;
-    if let Some(d) = args.duration {
+/// `--case NAME` and `--duration S` (also `torqued sweep`'s).
+pub(super) fn case_from_flags(name: &str, duration_s: Option<f64>) -> Result<Case> {
+    let mut case =
+        Case::preset(name).with_context(|| format!("--case: unknown case '{name}'"))?;
+    if let Some(d) = duration_s {
         if !(d.is_finite() && d > 0.0 && d <= 3600.0) {
             anyhow::bail!("--duration: must be in (0, 3600] s, got {d}");
         }
         case.duration_s = d;
     }
-    let sensor = SensorModel::by_name(&args.sensor)
-        .with_context(|| format!("--sensor: unknown '{}'", args.sensor))?;
+    Ok(case)
+}
+
+/// `--sensor NAME` (also `torqued sweep`'s).
+pub(super) fn sensor_from_flag(name: &str) -> Result<SensorModel> {
+    SensorModel::by_name(name).with_context(|| format!("--sensor: unknown '{name}'"))
+}
+
+pub fn run(args: &ReproduceArgs) -> Result<()> {
+    let case = case_from_flags(&args.case, args.duration)?;
+    let sensor = sensor_from_flag(&args.sensor)?;
     let arm = ArmModel::paper_arm();
     let cfg = ReproduceConfig {
         case: case.clone(),
