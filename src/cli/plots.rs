@@ -455,7 +455,7 @@ pub fn write_sweep(
         let log = wants_log(values.iter().flatten().copied());
         let missing = values.iter().any(Option::is_none);
         let path = dir.join(metric.file);
-        let title = format!("{}: {subtitle}", metric.title);
+        let title = subtitle.to_string();
         if let [axis] = &result.axes[..] {
             let series = result
                 .controllers
@@ -523,7 +523,6 @@ fn draw_heat_maps(
     values: &[Option<f64>],
     log: bool,
 ) -> Result<PathBuf> {
-    use plotters::coord::ranged1d::SegmentValue;
     use plotters::style::text_anchor::{HPos, Pos, VPos};
     register_font();
     let err = |e: &dyn std::fmt::Display| anyhow!("drawing {}: {e}", path.display());
@@ -547,14 +546,15 @@ fn draw_heat_maps(
     let root = BitMapBackend::new(path, SWEEP_HEAT_SIZE).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let root = root
-        .titled(title, ("sans-serif", 30))
+        .titled(&format!("{title} ({})", metric.label), ("sans-serif", 30))
         .map_err(|e| err(&e))?;
-    let label = |axis: &torqued::sweep::Axis, seg: &SegmentValue<i32>| match seg {
-        SegmentValue::CenterOf(i) => axis
-            .values
-            .get(*i as usize)
-            .map_or(String::new(), |v| significant(*v)),
-        _ => String::new(),
+    // Cell i spans [i − ½, i + ½]; a tick at an integer is that cell's value.
+    let label = |axis: &torqued::sweep::Axis, at: f64| {
+        let i = at.round();
+        match axis.values.get(i as usize) {
+            Some(v) if (at - i).abs() < 1e-6 && i >= 0.0 => format!("{v}"),
+            _ => String::new(),
+        }
     };
     let centre = Pos::new(HPos::Center, VPos::Center);
     for (c, area) in root.split_evenly((1, nc)).iter().enumerate() {
@@ -562,7 +562,7 @@ fn draw_heat_maps(
         let caption = format!(
             "{}: {}{}",
             kind.label(),
-            metric.label,
+            metric.title,
             if log { ", log colour" } else { "" }
         );
         let mut chart = ChartBuilder::on(area)
@@ -570,10 +570,7 @@ fn draw_heat_maps(
             .margin(12)
             .x_label_area_size(50)
             .y_label_area_size(70)
-            .build_cartesian_2d(
-                (0..nx as i32).into_segmented(),
-                (0..ny as i32).into_segmented(),
-            )
+            .build_cartesian_2d(-0.5..nx as f64 - 0.5, -0.5..ny as f64 - 0.5)
             .map_err(|e| err(&e))?;
         chart
             .configure_mesh()
@@ -582,8 +579,8 @@ fn draw_heat_maps(
             .y_desc(ya.param.description())
             .x_labels(nx)
             .y_labels(ny)
-            .x_label_formatter(&|s| label(xa, s))
-            .y_label_formatter(&|s| label(ya, s))
+            .x_label_formatter(&|x| label(xa, *x))
+            .y_label_formatter(&|y| label(ya, *y))
             .label_style(("sans-serif", 16))
             .axis_desc_style(("sans-serif", 18))
             .draw()
@@ -599,11 +596,8 @@ fn draw_heat_maps(
                     }
                     None => (RGBColor(200, 200, 200), "×".to_string(), BLACK),
                 };
-                let (x0, y0) = (SegmentValue::Exact(i as i32), SegmentValue::Exact(j as i32));
-                let (x1, y1) = (
-                    SegmentValue::Exact(i as i32 + 1),
-                    SegmentValue::Exact(j as i32 + 1),
-                );
+                let (x, y) = (i as f64, j as f64);
+                let (x0, y0, x1, y1) = (x - 0.5, y - 0.5, x + 0.5, y + 0.5);
                 chart
                     .draw_series(std::iter::once(Rectangle::new(
                         [(x0, y0), (x1, y1)],
@@ -615,14 +609,7 @@ fn draw_heat_maps(
                         .color(&ink)
                         .pos(centre);
                     chart
-                        .draw_series(std::iter::once(Text::new(
-                            text,
-                            (
-                                SegmentValue::CenterOf(i as i32),
-                                SegmentValue::CenterOf(j as i32),
-                            ),
-                            style,
-                        )))
+                        .draw_series(std::iter::once(Text::new(text, (x, y), style)))
                         .map_err(|e| err(&e))?;
                 }
             }

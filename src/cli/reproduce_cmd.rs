@@ -187,8 +187,7 @@ fn write_csv(dir: &Path, run: &Run) -> Result<PathBuf> {
 
 /// `--case NAME` and `--duration S` (also `torqued sweep`'s).
 pub(super) fn case_from_flags(name: &str, duration_s: Option<f64>) -> Result<Case> {
-    let mut case =
-        Case::preset(name).with_context(|| format!("--case: unknown case '{name}'"))?;
+    let mut case = Case::preset(name).with_context(|| format!("--case: unknown case '{name}'"))?;
     if let Some(d) = duration_s {
         if !(d.is_finite() && d > 0.0 && d <= 3600.0) {
             anyhow::bail!("--duration: must be in (0, 3600] s, got {d}");
