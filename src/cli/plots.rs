@@ -403,7 +403,7 @@ pub fn write_all(dir: &Path, runs: &[Run]) -> Result<Vec<PathBuf>> {
 
 // ---- Sweeps ----
 
-const SWEEP_LINE_SIZE: (u32, u32) = (1200, 700);
+const SWEEP_LINE_SIZE: (u32, u32) = (960, 560);
 const SWEEP_HEAT_SIZE: (u32, u32) = (1800, 650);
 /// A metric spanning more than this ratio is drawn on a log scale.
 const LOG_SCALE_RATIO: f64 = 30.0;

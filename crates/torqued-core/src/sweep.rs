@@ -191,8 +191,8 @@ impl Axis {
             if stop < start {
                 return Err(err(format!("STOP ({stop}) is below START ({start})")));
             }
-            // Counted, not accumulated, so 0:3:0.5 gives exactly 0, 0.5, …, 3; a last value
-            // within rounding of STOP is STOP.
+            // Counted, not accumulated, and rounded to 13 significant digits, so 0:1:0.1 gives
+            // 0.3 and not 0.30000000000000004; a last value within rounding of STOP is STOP.
             let tolerance = 1e-9;
             let count = ((stop - start) / step + tolerance).floor() + 1.0;
             if count > MAX_GRID_POINTS as f64 {
@@ -204,7 +204,7 @@ impl Axis {
                     if (v - stop).abs() <= tolerance * step {
                         stop
                     } else {
-                        v
+                        round_13(v)
                     }
                 })
                 .collect()
@@ -219,6 +219,11 @@ impl Axis {
             other => other,
         })
     }
+}
+
+/// `v` to 13 significant digits (a decimal grid's value without the rounding of its counting).
+fn round_13(v: f64) -> f64 {
+    format!("{v:.12e}").parse().unwrap_or(v)
 }
 
 /// What to sweep.
@@ -592,7 +597,11 @@ mod tests {
         // 0.1 · 3 = 0.30000000000000004: the last value is STOP itself.
         let a = Axis::parse("hall-resolution-deg=0:0.3:0.1").unwrap();
         assert_eq!(a.values.len(), 4);
+        assert_eq!(a.values, [0.0, 0.1, 0.2, 0.3]);
+        let a = Axis::parse("delay-periods=0:1:0.1").unwrap();
         assert_eq!(a.values[3], 0.3);
+        assert_eq!(a.values[6], 0.6);
+        assert_eq!(a.values[7], 0.7);
         let a = Axis::parse("period-ms=0.5,1,2").unwrap();
         assert_eq!(a.values, [0.5, 1.0, 2.0]);
         let a = Axis::parse("disturbance-nm=2:2:1").unwrap();
