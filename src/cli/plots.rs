@@ -7,7 +7,7 @@ use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::sync::Once;
 
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, Context, Result};
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 use torqued::control::ControllerKind;
@@ -91,6 +91,22 @@ fn draw(path: &Path, title: &str, rows: usize, cols: usize, panels: &[Panel]) ->
     draw_sized(path, SIZE, title, rows, cols, panels)
 }
 
+/// Writes an RGB buffer as a PNG with the best compression and adaptive filters (plotters'
+/// own encoder uses the defaults, files about twice as large).
+fn save_png(path: &Path, rgb: &[u8], (w, h): (u32, u32)) -> Result<()> {
+    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+    use image::ImageEncoder as _;
+    let file =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    PngEncoder::new_with_quality(
+        std::io::BufWriter::new(file),
+        CompressionType::Best,
+        FilterType::Adaptive,
+    )
+    .write_image(rgb, w, h, image::ColorType::Rgb8)
+    .with_context(|| format!("writing {}", path.display()))
+}
+
 /// A number with three significant digits, for axis labels.
 fn significant(v: f64) -> String {
     if v == 0.0 || !v.is_finite() {
@@ -138,100 +154,104 @@ fn draw_sized(
 ) -> Result<PathBuf> {
     register_font();
     let err = |e: &dyn std::fmt::Display| anyhow!("drawing {}: {e}", path.display());
-    let root = BitMapBackend::new(path, size).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(&e))?;
-    let root = root
-        .titled(title, ("sans-serif", 36))
-        .map_err(|e| err(&e))?;
-    for (area, panel) in root.split_evenly((rows, cols)).iter().zip(panels) {
-        let drawn_points = on_axis(panel);
-        let finite = Panel {
-            title: String::new(),
-            x_label: String::new(),
-            y_label: String::new(),
-            series: drawn_points
-                .iter()
-                .map(|p| Series {
-                    label: String::new(),
-                    colour: BLACK,
-                    dashed: false,
-                    points: p.iter().copied().filter(|(_, y)| y.is_finite()).collect(),
-                })
-                .collect(),
-            ..*panel
-        };
-        let (xr, yr, clipped) = range(&finite);
-        let caption = if clipped {
-            format!("{} (start-up transient off scale)", panel.title)
-        } else {
-            panel.title.clone()
-        };
-        let mut chart = ChartBuilder::on(area)
-            .caption(caption, ("sans-serif", 26))
-            .margin(14)
-            .x_label_area_size(52)
-            .y_label_area_size(90)
-            .build_cartesian_2d(xr, yr)
+    let mut rgb = vec![0u8; size.0 as usize * size.1 as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(&e))?;
+        let root = root
+            .titled(title, ("sans-serif", 36))
             .map_err(|e| err(&e))?;
-        let log_y = panel.log_y;
-        let y_format = move |y: &f64| {
-            if log_y {
-                significant(10f64.powf(*y))
+        for (area, panel) in root.split_evenly((rows, cols)).iter().zip(panels) {
+            let drawn_points = on_axis(panel);
+            let finite = Panel {
+                title: String::new(),
+                x_label: String::new(),
+                y_label: String::new(),
+                series: drawn_points
+                    .iter()
+                    .map(|p| Series {
+                        label: String::new(),
+                        colour: BLACK,
+                        dashed: false,
+                        points: p.iter().copied().filter(|(_, y)| y.is_finite()).collect(),
+                    })
+                    .collect(),
+                ..*panel
+            };
+            let (xr, yr, clipped) = range(&finite);
+            let caption = if clipped {
+                format!("{} (start-up transient off scale)", panel.title)
             } else {
-                significant(*y)
-            }
-        };
-        chart
-            .configure_mesh()
-            .x_desc(panel.x_label.as_str())
-            .y_desc(panel.y_label.as_str())
-            .y_label_formatter(&y_format)
-            .label_style(("sans-serif", 20))
-            .axis_desc_style(("sans-serif", 22))
-            .light_line_style(RGBColor(235, 235, 235))
-            .draw()
-            .map_err(|e| err(&e))?;
-        for (s, points) in panel.series.iter().zip(&drawn_points) {
-            let style = ShapeStyle::from(&s.colour).stroke_width(if s.dashed { 2 } else { 3 });
-            for (k, segment) in segments(points).into_iter().enumerate() {
-                if panel.markers {
-                    chart
-                        .draw_series(
-                            segment
-                                .iter()
-                                .map(|&p| Circle::new(p, 6, ShapeStyle::from(&s.colour).filled())),
-                        )
-                        .map_err(|e| err(&e))?;
-                }
-                let pts = segment.into_iter();
-                let drawn = if s.dashed {
-                    chart.draw_series(DashedLineSeries::new(pts, 12, 8, style))
-                } else {
-                    chart.draw_series(LineSeries::new(pts, style))
-                }
+                panel.title.clone()
+            };
+            let mut chart = ChartBuilder::on(area)
+                .caption(caption, ("sans-serif", 26))
+                .margin(14)
+                .x_label_area_size(52)
+                .y_label_area_size(90)
+                .build_cartesian_2d(xr, yr)
                 .map_err(|e| err(&e))?;
-                // One legend entry per series, on its first segment.
-                if k == 0 {
-                    let c = s.colour;
-                    drawn.label(s.label.as_str()).legend(move |(x, y)| {
-                        PathElement::new(
-                            vec![(x, y), (x + 30, y)],
-                            ShapeStyle::from(&c).stroke_width(3),
-                        )
-                    });
+            let log_y = panel.log_y;
+            let y_format = move |y: &f64| {
+                if log_y {
+                    significant(10f64.powf(*y))
+                } else {
+                    significant(*y)
+                }
+            };
+            chart
+                .configure_mesh()
+                .x_desc(panel.x_label.as_str())
+                .y_desc(panel.y_label.as_str())
+                .y_label_formatter(&y_format)
+                .label_style(("sans-serif", 20))
+                .axis_desc_style(("sans-serif", 22))
+                .light_line_style(RGBColor(235, 235, 235))
+                .draw()
+                .map_err(|e| err(&e))?;
+            for (s, points) in panel.series.iter().zip(&drawn_points) {
+                let style = ShapeStyle::from(&s.colour).stroke_width(if s.dashed { 2 } else { 3 });
+                for (k, segment) in segments(points).into_iter().enumerate() {
+                    if panel.markers {
+                        chart
+                            .draw_series(
+                                segment.iter().map(|&p| {
+                                    Circle::new(p, 6, ShapeStyle::from(&s.colour).filled())
+                                }),
+                            )
+                            .map_err(|e| err(&e))?;
+                    }
+                    let pts = segment.into_iter();
+                    let drawn = if s.dashed {
+                        chart.draw_series(DashedLineSeries::new(pts, 12, 8, style))
+                    } else {
+                        chart.draw_series(LineSeries::new(pts, style))
+                    }
+                    .map_err(|e| err(&e))?;
+                    // One legend entry per series, on its first segment.
+                    if k == 0 {
+                        let c = s.colour;
+                        drawn.label(s.label.as_str()).legend(move |(x, y)| {
+                            PathElement::new(
+                                vec![(x, y), (x + 30, y)],
+                                ShapeStyle::from(&c).stroke_width(3),
+                            )
+                        });
+                    }
                 }
             }
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 20))
+                .position(SeriesLabelPosition::UpperRight)
+                .draw()
+                .map_err(|e| err(&e))?;
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 20))
-            .position(SeriesLabelPosition::UpperRight)
-            .draw()
-            .map_err(|e| err(&e))?;
+        root.present().map_err(|e| err(&e))?;
     }
-    root.present().map_err(|e| err(&e))?;
+    save_png(path, &rgb, size)?;
     Ok(path.to_path_buf())
 }
 
@@ -543,78 +563,82 @@ fn draw_heat_maps(
             0.5
         }
     };
-    let root = BitMapBackend::new(path, SWEEP_HEAT_SIZE).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(&e))?;
-    let root = root
-        .titled(&format!("{title} ({})", metric.label), ("sans-serif", 30))
-        .map_err(|e| err(&e))?;
-    // Cell i spans [i − ½, i + ½]; a tick at an integer is that cell's value.
-    let label = |axis: &torqued::sweep::Axis, at: f64| {
-        let i = at.round();
-        match axis.values.get(i as usize) {
-            Some(v) if (at - i).abs() < 1e-6 && i >= 0.0 => format!("{v}"),
-            _ => String::new(),
-        }
-    };
-    let centre = Pos::new(HPos::Center, VPos::Center);
-    for (c, area) in root.split_evenly((1, nc)).iter().enumerate() {
-        let kind = result.controllers[c];
-        let caption = format!(
-            "{}: {}{}",
-            kind.label(),
-            metric.title,
-            if log { ", log colour" } else { "" }
-        );
-        let mut chart = ChartBuilder::on(area)
-            .caption(caption, ("sans-serif", 22))
-            .margin(12)
-            .x_label_area_size(50)
-            .y_label_area_size(70)
-            .build_cartesian_2d(-0.5..nx as f64 - 0.5, -0.5..ny as f64 - 0.5)
+    let mut rgb = vec![0u8; SWEEP_HEAT_SIZE.0 as usize * SWEEP_HEAT_SIZE.1 as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, SWEEP_HEAT_SIZE).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(&e))?;
+        let root = root
+            .titled(&format!("{title} ({})", metric.label), ("sans-serif", 30))
             .map_err(|e| err(&e))?;
-        chart
-            .configure_mesh()
-            .disable_mesh()
-            .x_desc(xa.param.description())
-            .y_desc(ya.param.description())
-            .x_labels(nx)
-            .y_labels(ny)
-            .x_label_formatter(&|x| label(xa, *x))
-            .y_label_formatter(&|y| label(ya, *y))
-            .label_style(("sans-serif", 16))
-            .axis_desc_style(("sans-serif", 18))
-            .draw()
-            .map_err(|e| err(&e))?;
-        for j in 0..ny {
-            for i in 0..nx {
-                let v = values[(j * nx + i) * nc + c];
-                let (fill, text, ink) = match v {
-                    Some(v) => {
-                        let t = t_of(v);
-                        let ink = if t < 0.55 { WHITE } else { BLACK };
-                        (viridis(t), significant(v), ink)
-                    }
-                    None => (RGBColor(200, 200, 200), "×".to_string(), BLACK),
-                };
-                let (x, y) = (i as f64, j as f64);
-                let (x0, y0, x1, y1) = (x - 0.5, y - 0.5, x + 0.5, y + 0.5);
-                chart
-                    .draw_series(std::iter::once(Rectangle::new(
-                        [(x0, y0), (x1, y1)],
-                        fill.filled(),
-                    )))
-                    .map_err(|e| err(&e))?;
-                if nx * ny <= 400 {
-                    let style = TextStyle::from(("sans-serif", 15).into_font())
-                        .color(&ink)
-                        .pos(centre);
+        // Cell i spans [i − ½, i + ½]; a tick at an integer is that cell's value.
+        let label = |axis: &torqued::sweep::Axis, at: f64| {
+            let i = at.round();
+            match axis.values.get(i as usize) {
+                Some(v) if (at - i).abs() < 1e-6 && i >= 0.0 => format!("{v}"),
+                _ => String::new(),
+            }
+        };
+        let centre = Pos::new(HPos::Center, VPos::Center);
+        for (c, area) in root.split_evenly((1, nc)).iter().enumerate() {
+            let kind = result.controllers[c];
+            let caption = format!(
+                "{}: {}{}",
+                kind.label(),
+                metric.title,
+                if log { ", log colour" } else { "" }
+            );
+            let mut chart = ChartBuilder::on(area)
+                .caption(caption, ("sans-serif", 22))
+                .margin(12)
+                .x_label_area_size(50)
+                .y_label_area_size(70)
+                .build_cartesian_2d(-0.5..nx as f64 - 0.5, -0.5..ny as f64 - 0.5)
+                .map_err(|e| err(&e))?;
+            chart
+                .configure_mesh()
+                .disable_mesh()
+                .x_desc(xa.param.description())
+                .y_desc(ya.param.description())
+                .x_labels(nx)
+                .y_labels(ny)
+                .x_label_formatter(&|x| label(xa, *x))
+                .y_label_formatter(&|y| label(ya, *y))
+                .label_style(("sans-serif", 16))
+                .axis_desc_style(("sans-serif", 18))
+                .draw()
+                .map_err(|e| err(&e))?;
+            for j in 0..ny {
+                for i in 0..nx {
+                    let v = values[(j * nx + i) * nc + c];
+                    let (fill, text, ink) = match v {
+                        Some(v) => {
+                            let t = t_of(v);
+                            let ink = if t < 0.55 { WHITE } else { BLACK };
+                            (viridis(t), significant(v), ink)
+                        }
+                        None => (RGBColor(200, 200, 200), "×".to_string(), BLACK),
+                    };
+                    let (x, y) = (i as f64, j as f64);
+                    let (x0, y0, x1, y1) = (x - 0.5, y - 0.5, x + 0.5, y + 0.5);
                     chart
-                        .draw_series(std::iter::once(Text::new(text, (x, y), style)))
+                        .draw_series(std::iter::once(Rectangle::new(
+                            [(x0, y0), (x1, y1)],
+                            fill.filled(),
+                        )))
                         .map_err(|e| err(&e))?;
+                    if nx * ny <= 400 {
+                        let style = TextStyle::from(("sans-serif", 15).into_font())
+                            .color(&ink)
+                            .pos(centre);
+                        chart
+                            .draw_series(std::iter::once(Text::new(text, (x, y), style)))
+                            .map_err(|e| err(&e))?;
+                    }
                 }
             }
         }
+        root.present().map_err(|e| err(&e))?;
     }
-    root.present().map_err(|e| err(&e))?;
+    save_png(path, &rgb, SWEEP_HEAT_SIZE)?;
     Ok(path.to_path_buf())
 }
