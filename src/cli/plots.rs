@@ -158,8 +158,10 @@ fn draw_sized(
     {
         let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
         root.fill(&WHITE).map_err(|e| err(&e))?;
+        // 36 px, or smaller where the title would not fit the width (≈ 0.55 em per glyph).
+        let title_px = 36f64.min(f64::from(size.0) * 1.8 / title.chars().count().max(1) as f64);
         let root = root
-            .titled(title, ("sans-serif", 36))
+            .titled(title, ("sans-serif", title_px))
             .map_err(|e| err(&e))?;
         for (area, panel) in root.split_evenly((rows, cols)).iter().zip(panels) {
             let drawn_points = on_axis(panel);
