@@ -55,14 +55,11 @@ fn at_each_identity_value_a_cell_is_exactly_the_plain_run() {
     ] {
         let cfg = SweepConfig::new(base.clone(), vec![Axis::parse(spec).unwrap()]);
         let r = sweep::run(&arm, &g, &cfg, &mut |_| {}).unwrap();
-        for c in 0..3 {
+        for (c, plain_run) in expected.iter().enumerate() {
             let at = figures_of(&r.cell(&[identity], c).unwrap().outcome);
-            assert_eq!(at, &expected[c], "{spec}, {:?}", r.controllers[c]);
+            assert_eq!(at, plain_run, "{spec}, {:?}", r.controllers[c]);
             let other = figures_of(&r.cell(&[1 - identity], c).unwrap().outcome);
-            assert_ne!(
-                other, &expected[c],
-                "{spec}: the other value changed nothing"
-            );
+            assert_ne!(other, plain_run, "{spec}: the other value changed nothing");
         }
     }
 }
@@ -114,10 +111,10 @@ fn a_two_dimensional_grid_is_point_major_first_axis_outermost_and_each_cell_is_i
         inertia: 1.1,
         friction: 1.0,
     };
-    for c in 0..3 {
+    for (c, gains) in g.iter().enumerate() {
         assert_eq!(
             figures_of(&r.cell(&[1, 1], c).unwrap().outcome),
-            &plain(&arm, &g[c], &by_hand)
+            &plain(&arm, gains, &by_hand)
         );
     }
     assert_eq!(r.cell(&[3, 0], 0), None);
