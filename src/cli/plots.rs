@@ -180,7 +180,11 @@ fn draw_sized(
                     .collect(),
                 ..*panel
             };
-            let (xr, yr, clipped) = range(&finite);
+            let (xr, mut yr, clipped) = range(&finite);
+            if panel.markers {
+                // Headroom for the legend above a sweep's few points, so it hides none of them.
+                yr = yr.start..yr.end + 0.35 * (yr.end - yr.start);
+            }
             let caption = if clipped {
                 format!("{} (start-up transient off scale)", panel.title)
             } else {
