@@ -34,8 +34,8 @@ enum Command {
     /// Run the paper's comparison (DFONTSM-STA, FONTSM-STA, FONTSM) on the simulated arm.
     Reproduce(reproduce_cmd::ReproduceArgs),
     /// Robustness maps: the three controllers over a grid of one or two parameters (delay,
-    /// mismatch, hall resolution, control period, disturbance), the metric grid as table, CSV,
-    /// JSON and PNGs.
+    /// mismatch, sensor resolution, control period, disturbance), the metric grid as table,
+    /// CSV, JSON and PNGs.
     Sweep(sweep_cmd::SweepArgs),
     /// Host controller sessions over gRPC (torqued.v1.ControlService).
     Serve(serve_cmd::ServeArgs),

@@ -24,7 +24,7 @@ use super::reproduce_cmd::{case_from_flags, sensor_from_flag};
 #[derive(clap::Args, Debug)]
 pub struct SweepArgs {
     /// The first axis: NAME=START:STOP:STEP or NAME=V1,V2,… with NAME one of delay-periods,
-    /// mismatch-pct, hall-resolution-deg, period-ms, disturbance-nm.
+    /// mismatch-pct, hall-resolution-deg, drive-increments, period-ms, disturbance-nm.
     #[arg(long, value_name = "NAME=RANGE", allow_hyphen_values = true)]
     param: String,
     /// A second axis (a 2-D grid, the first axis outermost).

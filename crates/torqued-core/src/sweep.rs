@@ -1,5 +1,6 @@
 //! Robustness maps: the controllers on one case over a grid of one or two parameters
-//! (control path delay, model mismatch, hall resolution, control period, disturbance amplitude),
+//! (control path delay, model mismatch, hall resolution, drive increments, control period,
+//! disturbance amplitude),
 //! with the paper's figures of merit at every point.
 //!
 //! Shaped so that the gains are an input: [`run`] takes any `&[ControllerGains]` (the paper's
@@ -9,8 +10,8 @@
 //! the edge may spread the cells over threads and still get the result [`run`] gives (the core
 //! itself starts no thread). A point's configuration is the base configuration with the
 //! parameters' values written into it, nothing else; at a parameter's identity value (delay 0,
-//! mismatch 0 %, the base period, the base resolution, amplitude 0) a cell is exactly the plain
-//! closed-loop run.
+//! mismatch 0 %, the base period, the base resolution or increments, amplitude 0) a cell is
+//! exactly the plain closed-loop run.
 //!
 //! A run that cannot be set up at one point, or whose state becomes non-finite, is recorded in
 //! its cell ([`Outcome::Failed`], [`Outcome::Diverged`]); only a sweep that is wrong as a whole
@@ -47,6 +48,10 @@ pub enum Param {
     MismatchPct,
     /// The `hall` sensor's joint resolution (needs `sensor: hall`).
     HallResolutionDeg,
+    /// Position increments per motor turn on every joint's drivetrain, the `drive` sensors'
+    /// resolution 2π / (increments × gear) (needs `sensor: drive` or `drive-rpm`). The
+    /// controller's nominal model gets the same value; it does not use it.
+    DriveIncrements,
     /// The control period of controller and plant; the plant's RK4 sub-step stays at most the
     /// base configuration's.
     PeriodMs,
@@ -56,10 +61,11 @@ pub enum Param {
 }
 
 impl Param {
-    pub const ALL: [Param; 5] = [
+    pub const ALL: [Param; 6] = [
         Param::DelayPeriods,
         Param::MismatchPct,
         Param::HallResolutionDeg,
+        Param::DriveIncrements,
         Param::PeriodMs,
         Param::DisturbanceNm,
     ];
@@ -70,6 +76,7 @@ impl Param {
             Param::DelayPeriods => "delay-periods",
             Param::MismatchPct => "mismatch-pct",
             Param::HallResolutionDeg => "hall-resolution-deg",
+            Param::DriveIncrements => "drive-increments",
             Param::PeriodMs => "period-ms",
             Param::DisturbanceNm => "disturbance-nm",
         }
@@ -86,6 +93,7 @@ impl Param {
             Param::DelayPeriods => "control path delay (periods)",
             Param::MismatchPct => "mass and inertia mismatch (%)",
             Param::HallResolutionDeg => "hall resolution (°)",
+            Param::DriveIncrements => "drive increments per motor turn",
             Param::PeriodMs => "control period (ms)",
             Param::DisturbanceNm => "sine disturbance amplitude (N·m)",
         }
@@ -102,6 +110,7 @@ impl Param {
                 Param::DelayPeriods => (0.0..=MAX_DELAY_PERIODS as f64).contains(&v),
                 Param::MismatchPct => v > -100.0,
                 Param::HallResolutionDeg => v >= 0.0,
+                Param::DriveIncrements => v >= 1.0,
                 Param::PeriodMs => v > 0.0 && v <= MAX_PERIOD_MS,
                 Param::DisturbanceNm => v >= 0.0,
             };
@@ -112,6 +121,7 @@ impl Param {
             Param::DelayPeriods => format!("in [0, {MAX_DELAY_PERIODS}]"),
             Param::MismatchPct => "> -100".into(),
             Param::HallResolutionDeg | Param::DisturbanceNm => "≥ 0".into(),
+            Param::DriveIncrements => "≥ 1".into(),
             Param::PeriodMs => format!("in (0, {MAX_PERIOD_MS}]"),
         };
         Err(format!("{} must be {range}, got {v}", self.name()))
@@ -385,13 +395,18 @@ impl<'a> Sweep<'a> {
                     .check(*v)
                     .map_err(|r| SweepError::axis(a.param.name().into(), r))?;
             }
-            if a.param == Param::HallResolutionDeg
-                && !matches!(cfg.base.sensor, SensorModel::Hall(_))
-            {
+            let needed = match (a.param, cfg.base.sensor) {
+                (Param::HallResolutionDeg, SensorModel::Hall(_)) => None,
+                (Param::HallResolutionDeg, _) => Some("the hall sensor"),
+                (Param::DriveIncrements, SensorModel::Drive(_)) => None,
+                (Param::DriveIncrements, _) => Some("a drive sensor (drive, drive-rpm)"),
+                _ => None,
+            };
+            if let Some(needed) = needed {
                 return Err(SweepError::axis(
                     a.param.name().into(),
                     format!(
-                        "needs the hall sensor, the sweep's sensor is {}",
+                        "needs {needed}, the sweep's sensor is {}",
                         cfg.base.sensor.name()
                     ),
                 ));
@@ -476,6 +491,37 @@ impl<'a> Sweep<'a> {
         c
     }
 
+    /// The arm at grid point `point` where a parameter changes it (`None`: the sweep's own).
+    pub fn point_model(&self, point: usize) -> Result<Option<ArmModel>, String> {
+        let values = self.values(point);
+        let Some(increments) = self
+            .cfg
+            .axes
+            .iter()
+            .zip(&values)
+            .find(|(a, _)| a.param == Param::DriveIncrements)
+            .map(|(_, v)| *v)
+        else {
+            return Ok(None);
+        };
+        let mut joints = self.model.joints().to_vec();
+        for (k, j) in joints.iter_mut().enumerate() {
+            let d = j
+                .drivetrain
+                .as_mut()
+                .ok_or_else(|| format!("drive-increments: joint[{k}] has no drivetrain"))?;
+            d.increments_per_motor_turn = increments;
+        }
+        ArmModel::new(
+            self.model.name(),
+            joints,
+            self.model.gravity_m_s2(),
+            *self.model.tool(),
+        )
+        .map(Some)
+        .map_err(|e| e.to_string())
+    }
+
     /// Runs cell `index` (point `index / controllers`, controller `index % controllers`).
     /// Deterministic: the same index gives the same cell, on any thread, in any order.
     pub fn run_cell(&self, index: usize) -> Cell {
@@ -483,13 +529,25 @@ impl<'a> Sweep<'a> {
         let gains = &self.gains[c];
         let loop_cfg = self.point_config(point);
         let ctl_cfg = ControllerConfig::new(gains.clone(), loop_cfg.plant.control_period_s);
-        let outcome = match Controller::new(self.model, ctl_cfg) {
+        let model = match self.point_model(point) {
+            Ok(m) => m,
+            Err(reason) => {
+                return Cell {
+                    point,
+                    values: self.values(point),
+                    controller: gains.kind(),
+                    outcome: Outcome::Failed { reason },
+                }
+            }
+        };
+        let model = model.as_ref().unwrap_or(self.model);
+        let outcome = match Controller::new(model, ctl_cfg) {
             Err(e) => Outcome::Failed {
                 reason: e.to_string(),
             },
-            Ok((mut ctl, _)) => match closed_loop::run(self.model, &mut ctl, &loop_cfg) {
+            Ok((mut ctl, _)) => match closed_loop::run(model, &mut ctl, &loop_cfg) {
                 Ok(rec) => Outcome::Ran {
-                    figures: figures::compute(&rec, &FiguresConfig::paper(self.model.dof())),
+                    figures: figures::compute(&rec, &FiguresConfig::paper(model.dof())),
                 },
                 Err(e @ (SimError::NonFinite { t_s } | SimError::Singular { t_s, .. })) => {
                     Outcome::Diverged {
@@ -545,6 +603,8 @@ fn apply(c: &mut ClosedLoopConfig, param: Param, v: f64, cfg: &SweepConfig) {
                 h.resolution_rad = v.to_radians();
             }
         }
+        // In the model, not the loop's configuration: [`Sweep::point_model`].
+        Param::DriveIncrements => {}
         Param::PeriodMs => {
             let base: &PlantConfig = &cfg.base.plant;
             let period_s = v / 1000.0;
@@ -644,6 +704,10 @@ mod tests {
         assert_eq!(
             e("delay-periods=0:1e9:1"),
             "delay-periods=0:1e9:1: 1000000001 values, at most 2500"
+        );
+        assert_eq!(
+            e("drive-increments=0,48"),
+            "drive-increments=0,48: drive-increments must be ≥ 1, got 0"
         );
         assert_eq!(
             e("disturbance-nm=1,nan"),

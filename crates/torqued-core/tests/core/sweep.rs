@@ -65,6 +65,42 @@ fn at_each_identity_value_a_cell_is_exactly_the_plain_run() {
 }
 
 #[test]
+fn drive_increments_change_the_twin_sensor_only_and_at_the_preset_value_nothing() {
+    let arm = ArmModel::paper_arm_geared();
+    let g = gains("paper-experiment");
+    let base = base("drive");
+    let cfg = SweepConfig::new(
+        base.clone(),
+        vec![Axis::parse("drive-increments=48,12").unwrap()],
+    );
+    let r = sweep::run(&arm, &g, &cfg, &mut |_| {}).unwrap();
+    // The preset has 48 increments per motor turn on every joint.
+    for (c, gains) in g.iter().enumerate() {
+        let plain_run = plain(&arm, gains, &base);
+        assert_eq!(figures_of(&r.cell(&[0], c).unwrap().outcome), &plain_run);
+        assert_ne!(figures_of(&r.cell(&[1], c).unwrap().outcome), &plain_run);
+    }
+    // 12 increments by hand: the same model with the drivetrains changed.
+    let joints = arm
+        .joints()
+        .iter()
+        .cloned()
+        .map(|mut j| {
+            j.drivetrain
+                .as_mut()
+                .expect("the preset is geared")
+                .increments_per_motor_turn = 12.0;
+            j
+        })
+        .collect();
+    let coarse = ArmModel::new(arm.name(), joints, arm.gravity_m_s2(), *arm.tool()).unwrap();
+    assert_eq!(
+        figures_of(&r.cell(&[1], 0).unwrap().outcome),
+        &plain(&coarse, &g[0], &base)
+    );
+}
+
+#[test]
 fn a_two_dimensional_grid_is_point_major_first_axis_outermost_and_each_cell_is_its_point() {
     let arm = ArmModel::paper_arm();
     let g = gains("paper-sim");
@@ -213,6 +249,11 @@ fn a_sweep_that_cannot_run_is_refused_before_anything_runs() {
     assert_eq!(
         refused(c(vec![axis("hall-resolution-deg=0.1")]), &g),
         "hall-resolution-deg: needs the hall sensor, the sweep's sensor is ideal"
+    );
+    let hall = SweepConfig::new(base("hall"), vec![axis("drive-increments=48")]);
+    assert_eq!(
+        refused(hall, &g),
+        "drive-increments: needs a drive sensor (drive, drive-rpm), the sweep's sensor is hall"
     );
     assert_eq!(
         refused(c(vec![axis("delay-periods=0")]), &[]),
