@@ -187,6 +187,10 @@ fn bad_arguments_are_refused_with_the_flag_named() {
         "--param2: hall-resolution-deg: needs the hall sensor, the sweep's sensor is ideal",
     );
     refused(
+        &["--param", "drive-increments=12,48"],
+        "--param: drive-increments: needs a drive sensor (drive, drive-rpm), the sweep's sensor is ideal",
+    );
+    refused(
         &["--param", "delay-periods=0", "--sensor", "drive"],
         "--sensor drive on --model paper-arm: sensor.drive: joint[0]",
     );
