@@ -10,7 +10,8 @@
 //! - this crate holds the edges: [`wire`] (the generated proto and its conversions), [`server`]
 //!   (the gRPC handlers), [`experiment`] (queue, stores, scheduler, arm orchestration),
 //!   [`edge`] (the agent next to the arm: transports, cycle, link), [`telemetry`] (counters,
-//!   histograms, Prometheus), [`tune`] (CMA-ES over the core's tuning problem) and [`client`].
+//!   histograms, Prometheus), [`tune`] (CMA-ES over the core's tuning problem), [`client`] and
+//!   [`sweep_pool`] (a sweep's cells on the machine's cores).
 
 // No unwrap() in library code (CODE_STYLE.md): a value that cannot be absent says why with
 // expect(), everything else is an error the caller handles.
@@ -21,7 +22,7 @@
 // The control core, under the paths the project has always used.
 pub use torqued_core::{
     closed_loop, control, differentiator, dynamics, figures, fractional, kinematics, linalg, math,
-    model, model_file, reproduce, safety, session, sim, trajectory, tuning,
+    model, model_file, reproduce, safety, session, sim, sweep, trajectory, tuning,
 };
 // The drive layer.
 pub use torqued_canopen::{canopen, cia402, drive, epos4};
@@ -32,6 +33,7 @@ pub mod edge;
 pub mod experiment;
 pub mod http;
 pub mod server;
+pub mod sweep_pool;
 pub mod telemetry;
 pub mod tune;
 pub mod wire;

@@ -111,17 +111,7 @@ pub fn problem(model: &ArmModel, setup: &Setup, kind: ControllerKind) -> Result<
 
 /// A built-in model by name, or a model file.
 pub fn load_model(name: &str) -> Result<ArmModel> {
-    if let Some(m) = ArmModel::preset(name) {
-        return Ok(m);
-    }
-    let path = Path::new(name);
-    if !path.exists() {
-        bail!(
-            "--model: '{name}' is neither a built-in model ({}) nor a file",
-            ArmModel::PRESETS.join(", ")
-        );
-    }
-    Ok(torqued::model_file::load(path)?)
+    super::model_from_flag(name)
 }
 
 fn kinds(arg: &str) -> Result<Vec<ControllerKind>> {
