@@ -8,7 +8,8 @@
 //!   crash) or PostgreSQL (replicas, `SKIP LOCKED` claims, leases);
 //! - [`series`]: one run's time series in a compact binary layout, and its CSV;
 //! - [`runner`]: one experiment, run (blocking);
-//! - [`scheduler`]: the worker pool and the change announcements.
+//! - [`scheduler`]: the worker pool and the change announcements;
+//! - [`tune_job`]: a tuning job (`spec.tune`), its candidates scored by any worker of any replica.
 //!
 //! Runs on a real arm are dispatched by `service::agents` (the `AgentService` its edge agent
 //! connects to), one at a time per arm.
@@ -21,6 +22,7 @@ pub mod scheduler;
 pub mod series;
 pub mod spec_file;
 pub mod store;
+pub mod tune_job;
 
 use crate::figures::Figures;
 use crate::wire::convert;
@@ -36,23 +38,29 @@ pub fn run_result(spec: &pb::ExperimentSpec, row: &RunRow) -> Result<pb::RunResu
         .controllers
         .get(row.controller as usize)
         .map_or(0, |c| c.kind);
-    let t = m.terminal_rmse_mm;
     Ok(pb::RunResult {
         index: row.index,
         controller: row.controller,
         kind,
         repetition: row.repetition,
-        metrics: Some(pb::RunMetrics {
-            convergence_s: m.convergence_s.iter().map(|c| c.unwrap_or(-1.0)).collect(),
-            chattering_nm: m.chattering_nm,
-            chattering_after_1s_nm: m.chattering_after_1s_nm,
-            joint_rmse_deg: m.joint_rmse_deg,
-            terminal_rmse_mm: vec![t.x, t.y, t.z, t.distance],
-            max_abs_torque_nm: m.max_abs_torque_nm,
-            torque_squared_integral_nm2_s: m.torque_squared_integral_nm2_s,
-        }),
+        metrics: Some(metrics_to_proto(&m)),
         warnings: row.warnings.clone(),
+        ..Default::default()
     })
+}
+
+/// A run's figures as their message.
+pub fn metrics_to_proto(m: &Figures) -> pb::RunMetrics {
+    let t = m.terminal_rmse_mm;
+    pb::RunMetrics {
+        convergence_s: m.convergence_s.iter().map(|c| c.unwrap_or(-1.0)).collect(),
+        chattering_nm: m.chattering_nm.clone(),
+        chattering_after_1s_nm: m.chattering_after_1s_nm.clone(),
+        joint_rmse_deg: m.joint_rmse_deg.clone(),
+        terminal_rmse_mm: vec![t.x, t.y, t.z, t.distance],
+        max_abs_torque_nm: m.max_abs_torque_nm.clone(),
+        torque_squared_integral_nm2_s: m.torque_squared_integral_nm2_s.clone(),
+    }
 }
 
 /// The inverse of [`run_result`]'s metrics (for reports built from the API's answers).

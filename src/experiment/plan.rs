@@ -8,9 +8,14 @@ use crate::linalg::JointArray;
 use crate::model::{ArmModel, ModelScaling, MAX_JOINTS};
 use crate::sim::{Disturbance, HallConfig, SensorModel};
 use crate::trajectory::Case;
+use crate::tune;
+use crate::tuning::{self, Objective, Problem};
 use crate::wire::arm_name::{check_arm_name, SIM_TARGET};
 use crate::wire::convert::{self, FieldError};
 use crate::wire::proto::v1 as pb;
+
+/// The largest budget of a tuning job (runs).
+pub const MAX_TUNE_BUDGET: u32 = 10_000;
 
 /// The most controllers one experiment compares.
 pub const MAX_CONTROLLERS: usize = 8;
@@ -68,6 +73,16 @@ pub enum Target {
     Arm(String),
 }
 
+/// A checked tuning job (`spec.tune`): what every worker rebuilds the optimiser from.
+#[derive(Debug, Clone)]
+pub struct TunePlan {
+    pub settings: tune::Settings,
+    pub shape: tune::Shape,
+    /// The controller's gains are `problem.start`; the case, sensor, mismatch and disturbance
+    /// those of the spec.
+    pub problem: Problem,
+}
+
 /// A checked experiment.
 #[derive(Debug, Clone)]
 pub struct Plan {
@@ -76,7 +91,18 @@ pub struct Plan {
     pub controllers: Vec<ControllerPlan>,
     pub closed_loop: ClosedLoopConfig,
     pub repetitions: u32,
+    /// A comparison's runs (empty for a tuning job: its candidates are its runs).
     pub runs: Vec<RunPlan>,
+    pub tune: Option<TunePlan>,
+}
+
+impl Plan {
+    /// Runs in all: a comparison's, or a tuning job's budget in whole generations.
+    pub fn runs_total(&self) -> usize {
+        self.tune
+            .as_ref()
+            .map_or(self.runs.len(), |t| t.shape.runs())
+    }
 }
 
 /// Checks `spec`; the plan of its runs.
@@ -204,8 +230,14 @@ pub fn plan(spec: &pb::ExperimentSpec) -> Result<Plan, SpecError> {
             "must be ≥ 0 (0: as soon as possible)",
         ));
     }
+    let tune = match &spec.tune {
+        None => None,
+        Some(t) => Some(tune_plan(t, spec, &target, &model, &controllers, &closed_loop)?),
+    };
     let mut runs = Vec::new();
-    for c in 0..controllers.len() as u32 {
+    // A tuning job's runs are its candidates, asked of the optimiser as it goes.
+    let compared = if tune.is_some() { 0 } else { controllers.len() as u32 };
+    for c in 0..compared {
         for r in 0..repetitions {
             runs.push(RunPlan {
                 index: runs.len() as u32,
@@ -221,6 +253,87 @@ pub fn plan(spec: &pb::ExperimentSpec) -> Result<Plan, SpecError> {
         closed_loop,
         repetitions,
         runs,
+        tune,
+    })
+}
+
+fn tune_plan(
+    t: &pb::TuneSpec,
+    spec: &pb::ExperimentSpec,
+    target: &Target,
+    model: &ArmModel,
+    controllers: &[ControllerPlan],
+    closed_loop: &ClosedLoopConfig,
+) -> Result<TunePlan, SpecError> {
+    if *target != Target::Sim {
+        return Err(err(
+            "spec.target",
+            "a tuning job (spec.tune) runs on \"sim\" only",
+        ));
+    }
+    if controllers.len() != 1 {
+        return Err(err(
+            "spec.controllers",
+            format!(
+                "a tuning job tunes exactly one controller (its gains are the start point), got {}",
+                controllers.len()
+            ),
+        ));
+    }
+    if spec.repetitions > 1 {
+        return Err(err(
+            "spec.repetitions",
+            format!(
+                "a tuning job runs each candidate once (0 or 1), got {}",
+                spec.repetitions
+            ),
+        ));
+    }
+    if t.budget == 0 || t.budget > MAX_TUNE_BUDGET {
+        return Err(err(
+            "spec.tune.budget",
+            format!("must be 1 to {MAX_TUNE_BUDGET} runs, got {}", t.budget),
+        ));
+    }
+    let sigma0 = if t.sigma0 == 0.0 { 1.0 } else { t.sigma0 };
+    if !(sigma0.is_finite() && sigma0 > 0.0) {
+        return Err(err(
+            "spec.tune.sigma0",
+            format!("must be a finite number > 0 (0: 1), got {sigma0}"),
+        ));
+    }
+    let mut objective = Objective::for_model(model);
+    if let Some(w) = t.chattering_weight_mm_per_nm {
+        if !(w.is_finite() && w >= 0.0) {
+            return Err(err(
+                "spec.tune.chattering_weight_mm_per_nm",
+                format!("must be a finite number ≥ 0, got {w}"),
+            ));
+        }
+        objective.chattering_weight_mm_per_nm = w;
+    }
+    let settings = tune::Settings {
+        budget_runs: t.budget as usize,
+        seed: t.seed,
+        sigma0,
+    };
+    let start = controllers[0].config.gains.clone();
+    let shape = tune::shape(tuning::dimension(&start), &settings).map_err(|e| match e {
+        tune::TuneError::Budget { budget, population } => err(
+            "spec.tune.budget",
+            format!("{budget} runs is less than one generation of {population} candidates"),
+        ),
+        other => err("spec.tune", other.to_string()),
+    })?;
+    Ok(TunePlan {
+        settings,
+        shape,
+        problem: Problem {
+            model: model.clone(),
+            start,
+            closed_loop: closed_loop.clone(),
+            objective,
+        },
     })
 }
 

@@ -1,6 +1,12 @@
 //! The worker pool: `workers` tasks each take the next runnable simulated experiment from the
 //! store (priority, then submission order, earliest start respected) and run it on a blocking
 //! thread. Changes are announced on a broadcast channel (the experiment's id) for `Watch`.
+//!
+//! A running tuning job ([`super::tune_job`]) comes before starting another experiment: a free
+//! worker scores one of its candidates per turn, then looks again, so every worker of every
+//! replica shares it. A worker with no candidate to claim (the rest of a generation is being
+//! scored by others) starts the next queued experiment if there is one, else waits at most
+//! [`SHARED_POLL`], or until a candidate of this replica is stored — never a busy loop.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -10,6 +16,7 @@ use tokio::sync::{broadcast, Notify};
 
 use super::plan;
 use super::runner::{self, Outcome};
+use super::tune_job;
 use super::store::{now_ms, State, Store};
 use crate::wire::arm_name::SIM_TARGET;
 
@@ -59,14 +66,105 @@ pub fn spawn(
         .collect()
 }
 
+/// How long a worker with no candidate to claim waits before it looks again at a running tuning
+/// job (the other replicas' workers store candidates without waking this one; this replica's
+/// wake it at once).
+const SHARED_POLL: Duration = Duration::from_millis(100);
+
+/// What a worker found on a pass over the running tuning jobs.
+enum Shared {
+    /// It scored a candidate (or ended a job): look again at once.
+    Worked,
+    /// Jobs run, but every candidate of their current generations is stored or being scored.
+    Waiting,
+    /// No tuning job runs.
+    None,
+}
+
+/// One step of worker `w` on the first running tuning job that has work for it.
+async fn shared_pass(queue: &Arc<Queue>, w: usize) -> Shared {
+    let q = queue.clone();
+    let pass = tokio::task::spawn_blocking(move || -> Result<Shared, super::store::StoreError> {
+        let jobs = q.store.shared_running(SIM_TARGET)?;
+        if jobs.is_empty() {
+            return Ok(Shared::None);
+        }
+        let worker = format!("w{w}");
+        for rec in jobs {
+            let plan = match plan::plan(&rec.spec) {
+                Ok(p) if p.tune.is_some() => p,
+                // Validated on submission; a newer server may be stricter.
+                Ok(_) => continue,
+                Err(e) => {
+                    let reason = format!("the spec is no longer valid: {e}");
+                    q.store.finish_shared(&rec.id, State::Failed, &reason)?;
+                    q.announce(&rec.id);
+                    return Ok(Shared::Worked);
+                }
+            };
+            let changed = || {
+                q.announce(&rec.id);
+                // A stored candidate may complete a generation: this replica's idle workers
+                // can claim the next one.
+                q.wake.notify_waiters();
+            };
+            match tune_job::step(q.store.as_ref(), &rec.id, &plan, &worker, &q.stopping, &changed) {
+                Ok(tune_job::Step::Scored(index)) => {
+                    tracing::debug!(worker = w, id = %rec.id, index, "candidate scored");
+                    return Ok(Shared::Worked);
+                }
+                Ok(tune_job::Step::Waiting) => {}
+                Ok(tune_job::Step::Ended(Some(o))) => {
+                    tracing::info!(worker = w, id = %rec.id, outcome = ?o, "tuning job ended");
+                    return Ok(Shared::Worked);
+                }
+                Ok(tune_job::Step::Ended(None)) => return Ok(Shared::Worked),
+                Err(e) => {
+                    let reason = format!("the store failed: {e}");
+                    tracing::error!(worker = w, id = %rec.id, error = %e, "tuning job store error");
+                    if let Err(e) = q.store.finish_shared(&rec.id, State::Failed, &reason) {
+                        tracing::error!(id = %rec.id, error = %e, "cannot record the end of an experiment");
+                    }
+                    q.announce(&rec.id);
+                    return Ok(Shared::Worked);
+                }
+            }
+        }
+        Ok(Shared::Waiting)
+    })
+    .await;
+    match pass {
+        Ok(Ok(s)) => s,
+        Ok(Err(e)) => {
+            tracing::error!(worker = w, error = %e, "cannot read the running tuning jobs");
+            Shared::Waiting
+        }
+        Err(e) => {
+            tracing::error!(worker = w, error = %e, "tuning worker task failed");
+            Shared::Waiting
+        }
+    }
+}
+
 async fn worker(queue: Arc<Queue>, w: usize, mut shutdown: tokio::sync::watch::Receiver<bool>) {
     loop {
-        if *shutdown.borrow() {
+        if *shutdown.borrow() || queue.stopping.load(Ordering::Relaxed) {
             return;
+        }
+        // A running tuning job first: every free worker of every replica scores its candidates.
+        let shared = shared_pass(&queue, w).await;
+        if matches!(shared, Shared::Worked) {
+            continue;
         }
         let store = queue.store.clone();
         let claimed = tokio::task::spawn_blocking(move || store.claim(SIM_TARGET, now_ms())).await;
         match claimed {
+            Ok(Ok(Some(rec))) if rec.spec.tune.is_some() => {
+                // Running now: the next pass over the shared jobs starts scoring it.
+                tracing::info!(worker = w, id = %rec.id, name = %rec.spec.name, attempt = rec.attempts, runs = rec.runs_total, "tuning job started");
+                queue.announce(&rec.id);
+                queue.wake.notify_waiters();
+            }
             Ok(Ok(Some(rec))) => {
                 tracing::info!(worker = w, id = %rec.id, name = %rec.spec.name, attempt = rec.attempts, "experiment started");
                 queue.announce(&rec.id);
@@ -118,7 +216,10 @@ async fn worker(queue: Arc<Queue>, w: usize, mut shutdown: tokio::sync::watch::R
                     .ok()
                     .and_then(Result::ok)
                     .flatten();
-                let wait_ms = next.map_or(1000, |t| (t - now_ms()).clamp(10, 1000));
+                let mut wait_ms = next.map_or(1000, |t| (t - now_ms()).clamp(10, 1000));
+                if matches!(shared, Shared::Waiting) {
+                    wait_ms = wait_ms.min(SHARED_POLL.as_millis() as i64);
+                }
                 tokio::select! {
                     _ = queue.wake.notified() => {}
                     _ = tokio::time::sleep(Duration::from_millis(wait_ms as u64)) => {}

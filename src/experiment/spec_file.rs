@@ -22,6 +22,16 @@
 //! gains = "paper-sim"            # a preset, or one [[controllers.joints]] table per joint
 //! ```
 //!
+//! A tuning job instead of a comparison (one controller, whose gains are the start point):
+//!
+//! ```toml
+//! [tune]
+//! budget = 200                   # simulated runs, whole generations of CMA-ES
+//! seed = 1                       # optional (1)
+//! chattering_weight_mm_per_nm = 1.0   # optional (1)
+//! sigma0 = 1.0                   # optional (1)
+//! ```
+//!
 //! A custom case is a sinusoid per joint:
 //! `[custom_case] initial_q_rad = [...]`, `duration_s = 5.0`, and one `[[custom_case.joints]]`
 //! with `amplitude_rad`, `frequency_hz`, `phase_rad`, `offset_rad` per joint. Waypoint and
@@ -72,7 +82,25 @@ struct FileSpec {
     not_before: Option<Spanned<toml::value::Datetime>>,
     control_period_s: Option<Spanned<f64>>,
     sim: Option<Spanned<FileSim>>,
+    tune: Option<Spanned<FileTune>>,
     controllers: Vec<Spanned<FileController>>,
+}
+
+/// `[tune]`: the spec is a tuning job (`spec.tune`).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FileTune {
+    budget: u32,
+    #[serde(default = "default_seed")]
+    seed: u64,
+    chattering_weight_mm_per_nm: Option<f64>,
+    #[serde(default)]
+    sigma0: f64,
+}
+
+/// `torqued tune`'s default seed.
+fn default_seed() -> u64 {
+    1
 }
 
 #[derive(Debug, Deserialize)]
@@ -353,6 +381,16 @@ pub fn parse(text: &str, path: &Path) -> Result<pb::ExperimentSpec, SpecFileErro
             })
         }
     };
+    let tune = f.tune.as_ref().map(|t| {
+        lines.push(("spec.tune", line(t.span())));
+        let t = t.get_ref();
+        pb::TuneSpec {
+            budget: t.budget,
+            seed: t.seed,
+            chattering_weight_mm_per_nm: t.chattering_weight_mm_per_nm,
+            sigma0: t.sigma0,
+        }
+    });
     let mut controllers = Vec::new();
     let mut controller_lines = Vec::new();
     for (i, c) in f.controllers.iter().enumerate() {
@@ -375,6 +413,7 @@ pub fn parse(text: &str, path: &Path) -> Result<pb::ExperimentSpec, SpecFileErro
         priority: f.priority,
         not_before_unix_ms,
         control_period_s,
+        tune,
     };
     plan::plan(&spec).map_err(|e| {
         // The line of the field the error names (its first part after "spec.").

@@ -204,7 +204,7 @@ impl ExperimentService for Experiments {
                 spec.priority
             )));
         }
-        let runs = p.runs.len() as u32;
+        let runs = p.runs_total() as u32;
         // Held until the experiment is stored: with the queued ones counted by the store, a
         // principal's burst of submissions cannot pass the limit between count and insert.
         let _submitting = self.submitting.take(&who)?;
@@ -388,21 +388,29 @@ impl ExperimentService for Experiments {
         let who = principal_of(&request)?;
         let rec = self.visible(&who, &request.get_ref().experiment_id).await?;
         let q = self.queue()?.clone();
-        let id = rec.id.clone();
-        let spec = rec.spec.clone();
-        let runs = blocking(move || {
-            q.store
-                .runs(&id)?
+        let r = rec.clone();
+        let (runs, tables, tuned) = blocking(move || {
+            let rows = q.store.runs(&r.id)?;
+            if r.spec.tune.is_some() {
+                // Validated on submission; a newer server may be stricter.
+                let plan = plan::plan(&r.spec).map_err(|e| {
+                    StoreError::Corrupt(format!("{}: the spec is no longer valid: {e}", r.id))
+                })?;
+                return experiment::tune_job::results(&r, &plan, &rows);
+            }
+            let runs = rows
                 .iter()
-                .map(|row| experiment::run_result(&spec, row))
-                .collect::<Result<Vec<_>, _>>()
+                .map(|row| experiment::run_result(&r.spec, row))
+                .collect::<Result<Vec<_>, _>>()?;
+            let tables = experiment::tables(&r.spec, &runs);
+            Ok((runs, tables, None))
         })
         .await?;
-        let tables = experiment::tables(&rec.spec, &runs);
         Ok(Response::new(pb::ExperimentResults {
             experiment: Some(rec.to_proto()),
             runs,
             tables,
+            tuned,
         }))
     }
 

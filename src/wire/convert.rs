@@ -80,6 +80,57 @@ pub fn kind_to_proto(k: ControllerKind) -> pb::ControllerKind {
     }
 }
 
+/// The inverse of [`gains`]: per-joint gains as the proto's controller (a tuning job's result).
+pub fn gains_to_proto(g: &ControllerGains) -> pb::ControllerSpec {
+    use pb::controller_spec::Gains;
+    let gains = match g {
+        ControllerGains::Fontsm(js) => Gains::Fontsm(pb::FontsmGainSet {
+            joints: js
+                .iter()
+                .map(|g| pb::FontsmGains {
+                    k: g.k,
+                    alpha: g.alpha,
+                    lambda: g.lambda,
+                    k1: g.k1,
+                    k2: g.k2,
+                    b: g.b,
+                })
+                .collect(),
+        }),
+        ControllerGains::FontsmSta(js) => Gains::FontsmSta(pb::FontsmStaGainSet {
+            joints: js
+                .iter()
+                .map(|g| pb::FontsmStaGains {
+                    k: g.k,
+                    alpha: g.alpha,
+                    lambda: g.lambda,
+                    rho1: g.rho1,
+                    rho3: g.rho3,
+                })
+                .collect(),
+        }),
+        ControllerGains::DfontsmSta(js) => Gains::DfontsmSta(pb::DfontsmStaGainSet {
+            joints: js
+                .iter()
+                .map(|g| pb::DfontsmStaGains {
+                    k0: g.k0,
+                    delta0: g.delta0,
+                    rho0: g.rho0,
+                    alpha_kappa: g.alpha_kappa,
+                    alpha: g.alpha,
+                    lambda: g.lambda,
+                    rho1: g.rho1,
+                    rho3: g.rho3,
+                })
+                .collect(),
+        }),
+    };
+    pb::ControllerSpec {
+        kind: kind_to_proto(g.kind()) as i32,
+        gains: Some(gains),
+    }
+}
+
 pub fn gains(spec: &pb::ControllerSpec) -> Result<ControllerGains, FieldError> {
     use pb::controller_spec::Gains;
     let k = kind(spec.kind)?;

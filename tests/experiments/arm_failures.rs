@@ -94,6 +94,24 @@ impl Store for FailsOnce {
     fn cancel(&self, id: &str) -> Result<Option<Record>, StoreError> {
         self.inner.cancel(id)
     }
+    fn shared_running(&self, target: &str) -> Result<Vec<Record>, StoreError> {
+        self.inner.shared_running(target)
+    }
+    fn claim_candidate(&self, id: &str, index: u32, worker: &str) -> Result<bool, StoreError> {
+        self.inner.claim_candidate(id, index, worker)
+    }
+    fn renew_candidate(&self, id: &str, index: u32, worker: &str) -> Result<bool, StoreError> {
+        self.inner.renew_candidate(id, index, worker)
+    }
+    fn add_candidate(&self, id: &str, run: &RunRow) -> Result<bool, StoreError> {
+        self.inner.add_candidate(id, run)
+    }
+    fn finish_shared(&self, id: &str, state: State, reason: &str) -> Result<bool, StoreError> {
+        self.inner.finish_shared(id, state, reason)
+    }
+    fn candidate_claims(&self, id: &str) -> Result<Vec<(u32, String, u32)>, StoreError> {
+        self.inner.candidate_claims(id)
+    }
 }
 
 /// A server on 127.0.0.1 with experiments in `dir` (on `store`, if given) and `margin` as its

@@ -173,6 +173,18 @@ impl Problem {
     /// Simulates the candidate at `x` and scores it. Deterministic: the same `x` gives the same
     /// bits.
     pub fn evaluate(&self, x: &[f64]) -> Evaluation {
+        self.evaluate_observed(x, &mut |_| closed_loop::Go::On)
+            .expect("an observer that never stops lets the run finish")
+    }
+
+    /// [`Problem::evaluate`] with an observer called during the run with the fraction done (a
+    /// queue worker renews its claim and reads the cancel flag there); `None` when it stopped
+    /// the run. The same bits as `evaluate` when it does not.
+    pub fn evaluate_observed(
+        &self,
+        x: &[f64],
+        observe: &mut dyn FnMut(f64) -> closed_loop::Go,
+    ) -> Option<Evaluation> {
         let failed = |why: String| Evaluation {
             objective: FAILED_OBJECTIVE,
             figures: None,
@@ -180,29 +192,36 @@ impl Problem {
         };
         let gains = match gains_at(&self.start, x) {
             Ok(g) => g,
-            Err(e) => return failed(e.to_string()),
+            Err(e) => return Some(failed(e.to_string())),
         };
-        match self.run(gains) {
-            Ok(m) => Evaluation {
+        match self.run_observed(gains, observe) {
+            Ok(Some(m)) => Some(Evaluation {
                 objective: (self.objective.score(&m) + outside_bounds_penalty(x))
                     .min(FAILED_OBJECTIVE),
                 figures: Some(m),
                 failure: None,
-            },
-            Err(why) => failed(why),
+            }),
+            Ok(None) => None,
+            Err(why) => Some(failed(why)),
         }
     }
 
     /// One run of `gains` on this problem, and its figures.
     pub fn run(&self, gains: ControllerGains) -> Result<Figures, String> {
+        self.run_observed(gains, &mut |_| closed_loop::Go::On)
+            .map(|m| m.expect("an observer that never stops lets the run finish"))
+    }
+
+    fn run_observed(
+        &self,
+        gains: ControllerGains,
+        observe: &mut dyn FnMut(f64) -> closed_loop::Go,
+    ) -> Result<Option<Figures>, String> {
         let cfg = ControllerConfig::new(gains, self.closed_loop.plant.control_period_s);
         let (mut ctl, _) = Controller::new(&self.model, cfg).map_err(|e| e.to_string())?;
-        let rec = closed_loop::run(&self.model, &mut ctl, &self.closed_loop)
+        let rec = closed_loop::run_observed(&self.model, &mut ctl, &self.closed_loop, observe)
             .map_err(|e| format!("simulation failed: {e}"))?;
-        Ok(figures::compute(
-            &rec,
-            &FiguresConfig::paper(self.model.dof()),
-        ))
+        Ok(rec.map(|rec| figures::compute(&rec, &FiguresConfig::paper(self.model.dof()))))
     }
 
     /// Section 4's sufficient condition on `gains` (the tuned ones are reported with it).

@@ -220,7 +220,33 @@ pub trait Store: Send + Sync {
     /// Cancels: a queued experiment at once; a running one is flagged (its runner stops at the
     /// next progress point). `None` if there is no such experiment.
     fn cancel(&self, id: &str) -> Result<Option<Record>, StoreError>;
+
+    // ---- Shared experiments (tuning jobs): every worker of every replica scores candidates.
+
+    /// Running tuning jobs of `target` (priority, then submission order): any worker may help.
+    fn shared_running(&self, target: &str) -> Result<Vec<Record>, StoreError>;
+    /// Takes candidate `index` of the running experiment `id` for `worker`, atomically: only if
+    /// it is not stored yet and not claimed by another worker whose claim is still live (a
+    /// claim lasts [`CANDIDATE_LEASE`] on SQLite, the store's lease on PostgreSQL, renewed by
+    /// [`Store::renew_candidate`]). An expired claim taken over is counted (`takeovers`).
+    fn claim_candidate(&self, id: &str, index: u32, worker: &str) -> Result<bool, StoreError>;
+    /// Renews `worker`'s claim on a candidate (and, PostgreSQL, the experiment's lease);
+    /// `false` when the claim is no longer its own or the experiment no longer runs.
+    fn renew_candidate(&self, id: &str, index: u32, worker: &str) -> Result<bool, StoreError>;
+    /// Stores a scored candidate (no series) and the experiment's progress (runs stored of
+    /// `runs_total`), atomically, if the experiment still runs and the candidate is not stored
+    /// yet; `true` when this call stored it.
+    fn add_candidate(&self, id: &str, run: &RunRow) -> Result<bool, StoreError>;
+    /// Ends a running shared experiment, whoever claimed it; `true` if this call ended it.
+    fn finish_shared(&self, id: &str, state: State, reason: &str) -> Result<bool, StoreError>;
+    /// Who holds (or held, for a stored candidate) each candidate's claim:
+    /// `(index, holder, takeovers)`, by index.
+    fn candidate_claims(&self, id: &str) -> Result<Vec<(u32, String, u32)>, StoreError>;
 }
+
+/// How long a candidate claim lasts on SQLite without renewal (one server: it only matters if a
+/// worker dies without the server; the claims of a dead server are dropped when it reopens).
+pub const CANDIDATE_LEASE: std::time::Duration = std::time::Duration::from_secs(10);
 
 fn new_id() -> Result<String, StoreError> {
     let mut b = [0u8; 8];

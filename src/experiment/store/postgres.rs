@@ -69,6 +69,18 @@ const MIGRATIONS: &[&str] = &[
     // 2: series stored uncompressed out of line, so a chunk of one (`substring`) reads only its
     // own TOAST pages instead of decompressing the value from its start (new rows only).
     "ALTER TABLE runs ALTER COLUMN series SET STORAGE EXTERNAL;",
+    // 3: tuning jobs, shared by every replica's workers: who scores which candidate (a row
+    // stays once its candidate is stored, naming who scored it; a candidate has an empty
+    // series: none is stored).
+    "ALTER TABLE experiments ADD COLUMN shared BOOLEAN NOT NULL DEFAULT FALSE;
+    CREATE TABLE candidate_claims (
+        experiment_id TEXT NOT NULL REFERENCES experiments (id),
+        idx INTEGER NOT NULL,
+        holder TEXT NOT NULL,
+        expires_ms BIGINT NOT NULL,
+        takeovers INTEGER NOT NULL DEFAULT 0,
+        PRIMARY KEY (experiment_id, idx)
+    );",
 ];
 
 /// The database's clock in ms since the Unix epoch: every time the store compares or stamps is
@@ -159,6 +171,11 @@ impl PgStore {
         self.client.lock().unwrap_or_else(|p| p.into_inner())
     }
 
+    /// A worker's name in `candidate_claims.holder`: `REPLICA#WORKER`.
+    fn holder(&self, worker: &str) -> String {
+        format!("{}#{worker}", self.replica)
+    }
+
     fn lease_ms(&self) -> i64 {
         self.lease.as_millis() as i64
     }
@@ -202,8 +219,8 @@ impl Store for PgStore {
         let id = new_id()?;
         let row = self.client().query_one(
             &format!(
-                "INSERT INTO experiments (id, owner, name, target, priority, not_before_ms, spec, state, runs_total, submitted_ms)
-                 VALUES ($1, $2, $3, $4, $5, $6, $7, 'queued', $8, {DB_NOW_MS}) RETURNING {COLUMNS}"
+                "INSERT INTO experiments (id, owner, name, target, priority, not_before_ms, spec, state, runs_total, submitted_ms, shared)
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, 'queued', $8, {DB_NOW_MS}, $9) RETURNING {COLUMNS}"
             ),
             &[
                 &id,
@@ -214,6 +231,7 @@ impl Store for PgStore {
                 &spec.not_before_unix_ms,
                 &spec.encode_to_vec(),
                 &(runs_total as i32),
+                &spec.tune.is_some(),
             ],
         )?;
         record(&row)
@@ -377,7 +395,7 @@ impl Store for PgStore {
     fn series_header(&self, id: &str, index: u32) -> Result<Option<series::Header>, StoreError> {
         let row = self.client().query_opt(
             "SELECT substring(series FROM 1 FOR $3), octet_length(series) FROM runs
-             WHERE experiment_id = $1 AND idx = $2",
+             WHERE experiment_id = $1 AND idx = $2 AND octet_length(series) > 0",
             &[&id, &(index as i32), &(series::HEADER_BYTES as i32)],
         )?;
         row.map(|r| {
@@ -444,5 +462,123 @@ impl Store for PgStore {
             tx.commit()?;
         }
         self.get(id)
+    }
+
+    fn shared_running(&self, target: &str) -> Result<Vec<Record>, StoreError> {
+        let rows = self.client().query(
+            &format!(
+                "SELECT {COLUMNS} FROM experiments WHERE state = 'running' AND shared AND target = $1
+                 ORDER BY priority DESC, seq"
+            ),
+            &[&target],
+        )?;
+        rows.iter().map(record).collect()
+    }
+
+    /// A concurrent claim of the same candidate waits for the other's insert to commit, then
+    /// finds its claim live and takes nothing.
+    fn claim_candidate(&self, id: &str, index: u32, worker: &str) -> Result<bool, StoreError> {
+        let n = self.client().execute(
+            &format!(
+                "INSERT INTO candidate_claims (experiment_id, idx, holder, expires_ms)
+                 SELECT $1, $2, $3, {DB_NOW_MS} + $4
+                 WHERE EXISTS (SELECT 1 FROM experiments WHERE id = $1 AND state = 'running')
+                   AND NOT EXISTS (SELECT 1 FROM runs WHERE experiment_id = $1 AND idx = $2)
+                 ON CONFLICT (experiment_id, idx) DO UPDATE
+                   SET holder = EXCLUDED.holder, expires_ms = EXCLUDED.expires_ms,
+                       takeovers = candidate_claims.takeovers + 1
+                   WHERE candidate_claims.expires_ms < {DB_NOW_MS}"
+            ),
+            &[&id, &(index as i32), &self.holder(worker), &self.lease_ms()],
+        )?;
+        Ok(n == 1)
+    }
+
+    fn renew_candidate(&self, id: &str, index: u32, worker: &str) -> Result<bool, StoreError> {
+        let mut client = self.client();
+        let mut tx = client.transaction()?;
+        let n = tx.execute(
+            &format!(
+                "UPDATE candidate_claims SET expires_ms = {DB_NOW_MS} + $4
+                 WHERE experiment_id = $1 AND idx = $2 AND holder = $3
+                   AND EXISTS (SELECT 1 FROM experiments WHERE id = $1 AND state = 'running')"
+            ),
+            &[&id, &(index as i32), &self.holder(worker), &self.lease_ms()],
+        )?;
+        // Any replica working on a shared experiment keeps it from being taken over as dead.
+        tx.execute(
+            &format!(
+                "UPDATE experiments SET lease_expires_ms = {DB_NOW_MS} + $2 WHERE id = $1 AND state = 'running'"
+            ),
+            &[&id, &self.lease_ms()],
+        )?;
+        tx.commit()?;
+        Ok(n == 1)
+    }
+
+    fn add_candidate(&self, id: &str, run: &RunRow) -> Result<bool, StoreError> {
+        let warnings =
+            serde_json::to_string(&run.warnings).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+        let mut client = self.client();
+        let mut tx = client.transaction()?;
+        let running = tx.execute(
+            &format!(
+                "UPDATE experiments SET lease_expires_ms = {DB_NOW_MS} + $2 WHERE id = $1 AND state = 'running'"
+            ),
+            &[&id, &self.lease_ms()],
+        )?;
+        let mut stored = 0;
+        if running == 1 {
+            stored = tx.execute(
+                "INSERT INTO runs (experiment_id, idx, controller, repetition, metrics, warnings, series)
+                 VALUES ($1, $2, $3, $4, $5, $6, ''::BYTEA) ON CONFLICT (experiment_id, idx) DO NOTHING",
+                &[
+                    &id,
+                    &(run.index as i32),
+                    &(run.controller as i32),
+                    &(run.repetition as i32),
+                    &run.metrics_json,
+                    &warnings,
+                ],
+            )?;
+            if stored == 1 {
+                tx.execute(
+                    "UPDATE experiments SET runs_done = c.n, progress = 100.0 * c.n / GREATEST(runs_total, 1)
+                     FROM (SELECT COUNT(*)::INTEGER AS n FROM runs WHERE experiment_id = $1) c
+                     WHERE id = $1",
+                    &[&id],
+                )?;
+            }
+        }
+        tx.commit()?;
+        Ok(stored == 1)
+    }
+
+    fn finish_shared(&self, id: &str, state: State, reason: &str) -> Result<bool, StoreError> {
+        let n = self.client().execute(
+            &format!(
+                "UPDATE experiments SET state = $2, reason = $3, finished_ms = {DB_NOW_MS},
+                        progress = CASE WHEN $2 = 'succeeded' THEN 100.0 ELSE progress END
+                 WHERE id = $1 AND state = 'running'"
+            ),
+            &[&id, &state.as_str(), &reason],
+        )?;
+        Ok(n == 1)
+    }
+
+    fn candidate_claims(&self, id: &str) -> Result<Vec<(u32, String, u32)>, StoreError> {
+        let rows = self.client().query(
+            "SELECT idx, holder, takeovers FROM candidate_claims WHERE experiment_id = $1 ORDER BY idx",
+            &[&id],
+        )?;
+        rows.iter()
+            .map(|r| {
+                Ok((
+                    r.try_get::<_, i32>(0)? as u32,
+                    r.try_get(1)?,
+                    r.try_get::<_, i32>(2)? as u32,
+                ))
+            })
+            .collect()
     }
 }

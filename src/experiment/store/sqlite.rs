@@ -64,6 +64,17 @@ const MIGRATIONS: &[&str] = &[
         series_file TEXT NOT NULL,
         PRIMARY KEY (experiment_id, idx)
     );",
+    // 2: tuning jobs, shared by the workers: who scores which candidate (a row stays once its
+    // candidate is stored, naming who scored it; series_file '' for a candidate: none stored).
+    "ALTER TABLE experiments ADD COLUMN shared INTEGER NOT NULL DEFAULT 0;
+    CREATE TABLE candidate_claims (
+        experiment_id TEXT NOT NULL REFERENCES experiments (id),
+        idx INTEGER NOT NULL,
+        holder TEXT NOT NULL,
+        expires_ms INTEGER NOT NULL,
+        takeovers INTEGER NOT NULL DEFAULT 0,
+        PRIMARY KEY (experiment_id, idx)
+    );",
 ];
 
 /// The lock file of a data directory (see the module's comment).
@@ -226,6 +237,12 @@ impl SqliteStore {
             "UPDATE experiments SET state = 'failed', reason = ?1, finished_ms = ?2 WHERE state = 'running'",
             params![INTERRUPTED, now],
         )?;
+        // The dead server's candidates in flight: free again (those stored keep their row).
+        tx.execute(
+            "DELETE FROM candidate_claims WHERE NOT EXISTS (SELECT 1 FROM runs r
+               WHERE r.experiment_id = candidate_claims.experiment_id AND r.idx = candidate_claims.idx)",
+            [],
+        )?;
         tx.commit()?;
         Ok(Recovery {
             requeued,
@@ -248,7 +265,7 @@ impl SqliteStore {
         let file: Option<String> = self
             .conn()
             .query_row(
-                "SELECT series_file FROM runs WHERE experiment_id = ?1 AND idx = ?2",
+                "SELECT series_file FROM runs WHERE experiment_id = ?1 AND idx = ?2 AND series_file != ''",
                 params![id, index],
                 |r| r.get(0),
             )
@@ -267,8 +284,8 @@ impl Store for SqliteStore {
         let id = new_id()?;
         let conn = self.conn();
         conn.execute(
-            "INSERT INTO experiments (id, owner, name, target, priority, not_before_ms, spec, state, runs_total, submitted_ms)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, 'queued', ?8, ?9)",
+            "INSERT INTO experiments (id, owner, name, target, priority, not_before_ms, spec, state, runs_total, submitted_ms, shared)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, 'queued', ?8, ?9, ?10)",
             params![
                 id,
                 owner,
@@ -278,7 +295,8 @@ impl Store for SqliteStore {
                 spec.not_before_unix_ms,
                 spec.encode_to_vec(),
                 runs_total,
-                now_ms()
+                now_ms(),
+                spec.tune.is_some()
             ],
         )?;
         drop(conn);
@@ -483,6 +501,112 @@ impl Store for SqliteStore {
         tx.commit()?;
         drop(conn);
         self.get(id)
+    }
+
+    fn shared_running(&self, target: &str) -> Result<Vec<Record>, StoreError> {
+        let conn = self.conn();
+        let mut st = conn.prepare(&format!(
+            "SELECT {COLUMNS} FROM experiments WHERE state = 'running' AND shared = 1 AND target = ?1
+             ORDER BY priority DESC, seq"
+        ))?;
+        let rows = st.query_map([target], record)?;
+        rows.map(|r| decode(r?)).collect()
+    }
+
+    fn claim_candidate(&self, id: &str, index: u32, worker: &str) -> Result<bool, StoreError> {
+        let now = now_ms();
+        let n = self.conn().execute(
+            "INSERT INTO candidate_claims (experiment_id, idx, holder, expires_ms)
+             SELECT ?1, ?2, ?3, ?4 + ?5
+             WHERE EXISTS (SELECT 1 FROM experiments WHERE id = ?1 AND state = 'running')
+               AND NOT EXISTS (SELECT 1 FROM runs WHERE experiment_id = ?1 AND idx = ?2)
+             ON CONFLICT (experiment_id, idx) DO UPDATE
+               SET holder = excluded.holder, expires_ms = excluded.expires_ms,
+                   takeovers = candidate_claims.takeovers + 1
+               WHERE candidate_claims.expires_ms < ?4",
+            params![
+                id,
+                index,
+                worker,
+                now,
+                super::CANDIDATE_LEASE.as_millis() as i64
+            ],
+        )?;
+        Ok(n == 1)
+    }
+
+    fn renew_candidate(&self, id: &str, index: u32, worker: &str) -> Result<bool, StoreError> {
+        let n = self.conn().execute(
+            "UPDATE candidate_claims SET expires_ms = ?4 + ?5
+             WHERE experiment_id = ?1 AND idx = ?2 AND holder = ?3
+               AND EXISTS (SELECT 1 FROM experiments WHERE id = ?1 AND state = 'running')",
+            params![
+                id,
+                index,
+                worker,
+                now_ms(),
+                super::CANDIDATE_LEASE.as_millis() as i64
+            ],
+        )?;
+        Ok(n == 1)
+    }
+
+    fn add_candidate(&self, id: &str, run: &RunRow) -> Result<bool, StoreError> {
+        let warnings =
+            serde_json::to_string(&run.warnings).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+        let mut conn = self.conn();
+        let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
+        let stored = tx.execute(
+            "INSERT OR IGNORE INTO runs (experiment_id, idx, controller, repetition, metrics, warnings, series_file)
+             SELECT ?1, ?2, ?3, ?4, ?5, ?6, ''
+             WHERE EXISTS (SELECT 1 FROM experiments WHERE id = ?1 AND state = 'running')",
+            params![
+                id,
+                run.index,
+                run.controller,
+                run.repetition,
+                run.metrics_json,
+                warnings
+            ],
+        )?;
+        if stored == 1 {
+            tx.execute(
+                "UPDATE experiments SET runs_done = (SELECT COUNT(*) FROM runs WHERE experiment_id = ?1)
+                 WHERE id = ?1",
+                [id],
+            )?;
+            tx.execute(
+                "UPDATE experiments SET progress = 100.0 * runs_done / MAX(runs_total, 1) WHERE id = ?1",
+                [id],
+            )?;
+        }
+        tx.commit()?;
+        Ok(stored == 1)
+    }
+
+    fn finish_shared(&self, id: &str, state: State, reason: &str) -> Result<bool, StoreError> {
+        let progress = if state == State::Succeeded {
+            "100.0"
+        } else {
+            "progress"
+        };
+        let n = self.conn().execute(
+            &format!(
+                "UPDATE experiments SET state = ?2, reason = ?3, finished_ms = ?4, progress = {progress}
+                 WHERE id = ?1 AND state = 'running'"
+            ),
+            params![id, state.as_str(), reason, now_ms()],
+        )?;
+        Ok(n == 1)
+    }
+
+    fn candidate_claims(&self, id: &str) -> Result<Vec<(u32, String, u32)>, StoreError> {
+        let conn = self.conn();
+        let mut st = conn.prepare(
+            "SELECT idx, holder, takeovers FROM candidate_claims WHERE experiment_id = ?1 ORDER BY idx",
+        )?;
+        let rows = st.query_map([id], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?;
+        Ok(rows.collect::<Result<_, _>>()?)
     }
 }
 
