@@ -502,9 +502,61 @@ pub fn paper_comparison(gains: &str, duration_s: f64) -> pb::ExperimentSpec {
     }
 }
 
+/// A tuning job: `kind` from its `start` gain preset on `paper-benchmark` with hall sensors (as
+/// `torqued tune` runs it), `budget` runs, `seed`; `duration_s` 0: the case's 10 s.
+pub fn tuning_job(
+    kind: ControllerKind,
+    start: &str,
+    budget: u32,
+    seed: u64,
+    duration_s: f64,
+) -> pb::ExperimentSpec {
+    let mut spec = paper_comparison(start, duration_s);
+    spec.name = format!("tune {} from {start} gains (budget {budget}, seed {seed})", kind.label());
+    spec.controllers.retain(|c| c.kind == convert::kind_to_proto(kind) as i32);
+    spec.tune = Some(pb::TuneSpec {
+        budget,
+        seed,
+        chattering_weight_mm_per_nm: None,
+        sigma0: 0.0,
+    });
+    spec
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_tuning_job_plans_whole_generations_and_errors_name_the_field() {
+        let spec = tuning_job(ControllerKind::DfontsmSta, "paper-sim", 25, 3, 0.5);
+        let p = plan(&spec).unwrap();
+        let t = p.tune.as_ref().unwrap();
+        assert_eq!((t.shape.population, t.shape.generations), (11, 2));
+        assert_eq!(p.runs_total(), 22);
+        assert!(p.runs.is_empty());
+        assert_eq!(t.settings.sigma0, 1.0);
+        assert_eq!(t.problem.objective.chattering_weight_mm_per_nm, 1.0);
+        let bad = |f: &dyn Fn(&mut pb::ExperimentSpec)| {
+            let mut s = spec.clone();
+            f(&mut s);
+            plan(&s).unwrap_err().to_string()
+        };
+        assert!(bad(&|s| s.tune.as_mut().unwrap().budget = 0).starts_with("spec.tune.budget: "));
+        assert!(bad(&|s| s.tune.as_mut().unwrap().budget = 5)
+            .starts_with("spec.tune.budget: 5 runs is less than one generation of 11"));
+        assert!(bad(&|s| s.tune.as_mut().unwrap().sigma0 = -1.0).starts_with("spec.tune.sigma0: "));
+        assert!(bad(&|s| s.tune.as_mut().unwrap().chattering_weight_mm_per_nm = Some(f64::NAN))
+            .starts_with("spec.tune.chattering_weight_mm_per_nm: "));
+        assert!(bad(&|s| s.controllers.push(s.controllers[0].clone()))
+            .starts_with("spec.controllers: a tuning job tunes exactly one controller"));
+        assert!(bad(&|s| s.repetitions = 2).starts_with("spec.repetitions: "));
+        assert!(bad(&|s| {
+            s.target = "arm-1".into();
+            s.sim = None;
+        })
+        .starts_with("spec.target: a tuning job (spec.tune) runs on \"sim\" only"));
+    }
 
     #[test]
     fn the_paper_comparison_plans_three_runs() {

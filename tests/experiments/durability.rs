@@ -338,3 +338,64 @@ async fn a_series_file_is_renamed_into_place_then_its_directory_synced() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A tuning job killed mid-generation resumes from its stored candidates: none of them is lost or
+/// scored again, the generation in flight is finished, and the job ends with what
+/// `torqued::tune::run_local` finds with the same settings.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sigkilled_tuning_job_resumes_from_its_candidates() {
+    use torqued::control::ControllerKind;
+    use torqued::experiment::plan::tuning_job;
+    let dir = std::env::temp_dir().join(format!("torqued-tune-kill-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let data = dir.join("data");
+    let (mut first, url) = serve(&data, &dir.join("serve1.log"));
+    let mut c = client::experiments(&ClientConfig::plaintext(url))
+        .await
+        .unwrap();
+    // Five generations of 11: the kill lands in the second or a later one.
+    let spec = tuning_job(ControllerKind::DfontsmSta, "paper-sim", 55, 2, 5.0);
+    let job = c
+        .submit(pb::SubmitExperimentRequest {
+            spec: Some(spec.clone()),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let running = until(&mut c, &job.id, |e| e.runs_done >= 12).await;
+    assert!(is(&running, pb::ExperimentState::Running), "{running:?}");
+    first.kill().unwrap();
+    first.wait().unwrap();
+
+    let before = {
+        let (store, recovery) = SqliteStore::open(&data).unwrap();
+        assert_eq!(recovery.requeued, std::slice::from_ref(&job.id));
+        store.runs(&job.id).unwrap()
+    };
+    assert!(before.len() >= 12 && before.len() < 55, "{}", before.len());
+
+    let (mut second, url) = serve(&data, &dir.join("serve2.log"));
+    let mut c = client::experiments(&ClientConfig::plaintext(url))
+        .await
+        .unwrap();
+    let done = until(&mut c, &job.id, |e| is(e, pb::ExperimentState::Succeeded)).await;
+    assert_eq!((done.attempts, done.runs_done), (2, 55), "{done:?}");
+    let r = crate::tuning::results(&mut c, &job.id).await;
+    let expected = crate::tuning::local(&spec).await;
+    crate::tuning::check_against_local(&r, &expected, 55);
+    second.kill().unwrap();
+    second.wait().unwrap();
+
+    let (store, _) = SqliteStore::open(&data).unwrap();
+    let after = store.runs(&job.id).unwrap();
+    for run in &before {
+        assert_eq!(Some(run), after.get(run.index as usize), "kept as it was");
+    }
+    // One claim per candidate, none taken over: nothing was scored twice.
+    let claims = store.candidate_claims(&job.id).unwrap();
+    assert_eq!(claims.len(), 55);
+    assert!(claims.iter().all(|(_, _, takeovers)| *takeovers == 0), "{claims:?}");
+    drop(store);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

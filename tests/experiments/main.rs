@@ -13,3 +13,4 @@ mod cli;
 mod durability;
 mod postgres;
 mod service;
+mod tuning;

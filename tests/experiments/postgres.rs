@@ -460,3 +460,82 @@ async fn watch_sees_another_replicas_change_while_others_are_announced() {
     eprintln!("another replica's progress seen by Watch after {took:?}");
     assert!(took < Duration::from_secs(3), "{took:?}");
 }
+
+/// Issue 16 item 2: two `torqued serve` replicas (two workers each) on one database finish one
+/// tuning job together: every candidate stored exactly once, none taken over from another
+/// worker (so none run twice), both replicas scored some, and the job ends with what
+/// `torqued::tune::run_local` finds with the same settings.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "needs PostgreSQL (bash .ci/run starts one)"]
+async fn two_servers_share_one_tuning_job() {
+    use torqued::control::ControllerKind;
+    use torqued::experiment::plan::tuning_job;
+    let db = tokio::task::spawn_blocking(Database::new).await.unwrap();
+    let mut urls = Vec::new();
+    for _ in 0..2 {
+        let (listener, addr) = server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+        let options = ServeOptions {
+            experiments: Some(ExperimentOptions {
+                storage: Storage::Postgres {
+                    url: db.url.clone(),
+                    lease: Duration::from_secs(10),
+                },
+                workers: 2,
+                admins: vec![],
+                arm_run_margin: torqued::experiment::arm_worker::DEFAULT_RUN_MARGIN,
+                arms: torqued::server::arms::ArmAccess::open(),
+                limits: Default::default(),
+            }),
+            ..Default::default()
+        };
+        tokio::spawn(server::serve_on(listener, options, std::future::pending()));
+        urls.push(format!("http://{addr}"));
+    }
+    let mut a = client::experiments(&ClientConfig::plaintext(urls[0].clone()))
+        .await
+        .unwrap();
+    let mut b = client::experiments(&ClientConfig::plaintext(urls[1].clone()))
+        .await
+        .unwrap();
+    // Four generations of 11 runs of 10 s (≈ 0.2 s each here): long enough for the second
+    // replica to join in.
+    let spec = tuning_job(ControllerKind::DfontsmSta, "paper-sim", 44, 4, 10.0);
+    let job = a
+        .submit(pb::SubmitExperimentRequest {
+            spec: Some(spec.clone()),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(job.runs_total, 44);
+    // Followed through the other replica.
+    let done = crate::tuning::finished(&mut b, &job.id).await;
+    assert_eq!(done.state, pb::ExperimentState::Succeeded as i32, "{done:?}");
+    assert_eq!((done.runs_done, done.attempts), (44, 1), "{done:?}");
+    let via_a = crate::tuning::results(&mut a, &job.id).await;
+    let via_b = crate::tuning::results(&mut b, &job.id).await;
+    assert_eq!(via_a.runs, via_b.runs);
+    assert_eq!(via_a.tuned, via_b.tuned);
+    let expected = crate::tuning::local(&spec).await;
+    crate::tuning::check_against_local(&via_a, &expected, 44);
+
+    let url = db.url.clone();
+    let id = job.id.clone();
+    let claims = tokio::task::spawn_blocking(move || {
+        let store = PgStore::connect(&url, Duration::from_secs(10)).unwrap();
+        store.candidate_claims(&id).unwrap()
+    })
+    .await
+    .unwrap();
+    assert_eq!(
+        claims.iter().map(|c| c.0).collect::<Vec<_>>(),
+        (0..44).collect::<Vec<u32>>()
+    );
+    assert!(claims.iter().all(|c| c.2 == 0), "a claim taken over: {claims:?}");
+    let replicas: HashSet<&str> = claims
+        .iter()
+        .map(|c| c.1.split_once('#').map_or(c.1.as_str(), |(r, _)| r))
+        .collect();
+    assert_eq!(replicas.len(), 2, "both replicas scored candidates: {claims:?}");
+    tokio::task::spawn_blocking(move || drop(db)).await.unwrap();
+}
