@@ -442,6 +442,13 @@ pub fn results_text(r: &pb::ExperimentResults) -> String {
         out.push_str(&experiment::render_table(t));
         out.push('\n');
     }
+    if spec.tune.is_some() {
+        // A tuning job: one line per candidate whose run failed.
+        for run in r.runs.iter().filter(|r| !r.failure.is_empty()) {
+            out.push_str(&format!("candidate {}: failed: {}\n", run.index, run.failure));
+        }
+        return out;
+    }
     let labels = experiment::column_labels(&spec);
     // Repetitions share their controller's warnings: once per controller.
     for run in r.runs.iter().filter(|r| r.repetition == 0) {
@@ -463,15 +470,30 @@ fn results_json(r: &pb::ExperimentResults) -> serde_json::Value {
         .iter()
         .map(|run| {
             let m = experiment::metrics_of(&run.metrics.clone().unwrap_or_default());
-            json!({
+            let mut v = json!({
                 "index": run.index,
                 "controller": labels.get(run.controller as usize),
                 "repetition": run.repetition,
-                "metrics": m,
+                "metrics": run.metrics.as_ref().map(|_| m),
                 "warnings": run.warnings,
-            })
+            });
+            if !run.candidate.is_empty() {
+                v["objective"] = json!(run.objective);
+                v["candidate"] = json!(run.candidate);
+                v["failure"] = json!((!run.failure.is_empty()).then_some(&run.failure));
+            }
+            v
         })
         .collect();
+    // A tuning job's best candidate, its gains in the proto's gain message shape.
+    let tuned = r.tuned.as_ref().and_then(|t| {
+        let gains = torqued::wire::convert::gains(t.controller.as_ref()?).ok()?;
+        Some(json!({
+            "gains": super::tune_cmd::gains_json(&gains),
+            "objective": t.objective,
+            "run_index": t.run_index,
+        }))
+    });
     let tables: Vec<_> = r
         .tables
         .iter()
@@ -489,6 +511,7 @@ fn results_json(r: &pb::ExperimentResults) -> serde_json::Value {
         "reason": e.reason,
         "runs": runs,
         "tables": tables,
+        "tuned": tuned,
     })
 }
 
@@ -549,6 +572,9 @@ pub async fn report(c: &mut ExperimentClient, id: &str, dir: &Path) -> Result<Ve
     let r = results(c, id).await?;
     if r.runs.is_empty() {
         bail!("{id}: no finished runs to report yet");
+    }
+    if r.tuned.is_some() || r.runs.iter().any(|run| !run.candidate.is_empty()) {
+        bail!("{id} is a tuning job, which keeps no series: `torqued experiment results {id} --format json` gives its candidates and tuned gains (run them in a comparison for a report)");
     }
     std::fs::create_dir_all(dir).with_context(|| format!("--out {}", dir.display()))?;
     let mut written = Vec::new();

@@ -620,14 +620,34 @@ gains = "paper-sim"
             "experiment-paper.toml",
             "experiment-custom.toml",
             "experiment-arm.toml",
+            "experiment-tune.toml",
         ] {
             let path = Path::new(env!("CARGO_MANIFEST_DIR"))
                 .join("examples")
                 .join(name);
             let spec = load(&path).unwrap_or_else(|e| panic!("{e}"));
             let p = plan::plan(&spec).unwrap();
-            assert!(!p.runs.is_empty(), "{name}");
+            assert!(p.runs_total() > 0, "{name}");
         }
+    }
+
+    #[test]
+    fn a_tune_table_makes_a_tuning_job_and_its_errors_have_a_line() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/experiment-tune.toml");
+        let text = std::fs::read_to_string(&path).unwrap();
+        let spec = parse(&text, &path).unwrap();
+        let t = spec.tune.unwrap();
+        assert_eq!((t.budget, t.seed, t.sigma0), (200, 1, 1.0));
+        assert_eq!(t.chattering_weight_mm_per_nm, Some(1.0));
+        let p = plan::plan(&spec).unwrap();
+        assert_eq!(p.runs_total(), 198);
+        let bad = text.replace("budget = 200", "budget = 4");
+        let e = parse(&bad, Path::new("t.toml")).unwrap_err().to_string();
+        let line = text.lines().position(|l| l == "[tune]").unwrap() + 1;
+        assert!(
+            e.starts_with(&format!("t.toml:{line}: tune.budget: 4 runs is less than one generation")),
+            "{e}"
+        );
     }
 
     #[test]

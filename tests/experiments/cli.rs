@@ -229,3 +229,46 @@ fn the_demo_runs_through_an_edge_agent_and_writes_the_report() {
 fn the_demo_in_the_server_runs_the_simulator_with_hall_sensors() {
     demo(&["--in-server"], "paper-experiment gains, hall sensors");
 }
+
+#[test]
+fn a_tuning_job_from_a_spec_file_gives_its_tuned_gains() {
+    let dir = tmp("tune");
+    let server = serve(&dir.join("data"));
+    let example = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/examples/experiment-tune.toml"
+    ))
+    .unwrap();
+    let small = example
+        .replace("duration_s = 10.0", "duration_s = 0.5")
+        .replace("budget = 200", "budget = 22");
+    assert_ne!(small, example);
+    let spec = dir.join("tune.toml");
+    std::fs::write(&spec, small).unwrap();
+    let out = experiment(&server, &["submit", spec.to_str().unwrap(), "--watch"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let id = text(&out.stdout).trim().to_string();
+    let progress = text(&out.stderr);
+    assert!(
+        progress.contains(&format!("{id} succeeded 100 % (22 of 22 runs done)")),
+        "{progress}"
+    );
+    let out = experiment(&server, &["results", &id]);
+    let table = text(&out.stdout);
+    assert!(table.contains("Tuned gains"), "{table}");
+    assert!(table.contains("best objective"), "{table}");
+    let out = experiment(&server, &["results", &id, "--format", "json"]);
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(json["runs"].as_array().unwrap().len(), 22);
+    let joints = json["tuned"]["gains"]["dfontsm_sta"]["joints"]
+        .as_array()
+        .unwrap();
+    assert_eq!(joints.len(), 4);
+    let best = json["tuned"]["run_index"].as_u64().unwrap() as usize;
+    assert!(json["runs"][best]["objective"].as_f64().unwrap() <= json["runs"][0]["objective"].as_f64().unwrap());
+    // No series per candidate: the report says what to do instead.
+    let out = experiment(&server, &["report", &id, "--out", dir.join("r").to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(text(&out.stderr).contains("is a tuning job, which keeps no series"), "{}", text(&out.stderr));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
