@@ -737,6 +737,56 @@ mod tests {
     }
 
     #[test]
+    fn a_candidate_is_claimed_once_stored_once_and_freed_when_the_store_reopens() {
+        let dir = tmp("candidates");
+        let (s, _) = SqliteStore::open(&dir).unwrap();
+        let mut tuning = spec("tune", 0, "sim");
+        tuning.tune = Some(pb::TuneSpec::default());
+        let job = s.submit("alice", &tuning, 22).unwrap();
+        let plain = s.submit("alice", &spec("plain", 0, "sim"), 1).unwrap();
+        // Only a running experiment's candidates can be claimed.
+        assert!(!s.claim_candidate(&job.id, 0, "w0").unwrap());
+        assert!(s.shared_running("sim").unwrap().is_empty());
+        assert_eq!(s.claim("sim", now_ms()).unwrap().unwrap().id, job.id);
+        assert_eq!(s.claim("sim", now_ms()).unwrap().unwrap().id, plain.id);
+        let shared: Vec<String> = s.shared_running("sim").unwrap().into_iter().map(|r| r.id).collect();
+        assert_eq!(shared, [job.id.clone()], "only the tuning job is shared");
+        assert!(s.claim_candidate(&job.id, 0, "w0").unwrap());
+        assert!(!s.claim_candidate(&job.id, 0, "w1").unwrap(), "claimed once");
+        assert!(s.claim_candidate(&job.id, 1, "w1").unwrap());
+        assert!(s.renew_candidate(&job.id, 0, "w0").unwrap());
+        assert!(!s.renew_candidate(&job.id, 0, "w1").unwrap(), "not w1's");
+        let row = |index| RunRow {
+            index,
+            controller: 0,
+            repetition: 0,
+            metrics_json: "{}".into(),
+            warnings: vec![],
+        };
+        assert!(s.add_candidate(&job.id, &row(0)).unwrap());
+        assert!(!s.add_candidate(&job.id, &row(0)).unwrap(), "stored once");
+        let rec = s.get(&job.id).unwrap().unwrap();
+        assert_eq!(rec.runs_done, 1);
+        assert!((rec.progress_percent - 100.0 / 22.0).abs() < 1e-9);
+        assert!(s.series_header(&job.id, 0).unwrap().is_none(), "no series");
+        // Dead server: candidate 1 was in flight; the stored one keeps its claim.
+        drop(s);
+        let (s, rec) = SqliteStore::open(&dir).unwrap();
+        assert_eq!(rec.requeued, [job.id.clone(), plain.id.clone()]);
+        let claims = s.candidate_claims(&job.id).unwrap();
+        assert_eq!(claims, [(0, "w0".to_string(), 0)]);
+        assert_eq!(s.claim("sim", now_ms()).unwrap().unwrap().id, job.id);
+        assert!(!s.claim_candidate(&job.id, 0, "w1").unwrap(), "stored: never again");
+        assert!(s.claim_candidate(&job.id, 1, "w1").unwrap(), "freed");
+        assert!(s.finish_shared(&job.id, State::Succeeded, "").unwrap());
+        assert!(!s.finish_shared(&job.id, State::Failed, "late").unwrap(), "ended once");
+        assert!(!s.add_candidate(&job.id, &row(1)).unwrap(), "ended: nothing stored");
+        let rec = s.get(&job.id).unwrap().unwrap();
+        assert_eq!((rec.state, rec.progress_percent), (State::Succeeded, 100.0));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn list_filters_and_pages_newest_first() {
         let dir = tmp("list");
         let (s, _) = SqliteStore::open(&dir).unwrap();
