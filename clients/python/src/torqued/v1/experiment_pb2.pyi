@@ -33,7 +33,7 @@ EXPERIMENT_STATE_FAILED: ExperimentState
 EXPERIMENT_STATE_CANCELLED: ExperimentState
 
 class ExperimentSpec(_message.Message):
-    __slots__ = ("name", "target", "model", "controllers", "case", "duration_s", "sim", "repetitions", "priority", "not_before_unix_ms", "control_period_s")
+    __slots__ = ("name", "target", "model", "controllers", "case", "duration_s", "sim", "repetitions", "priority", "not_before_unix_ms", "control_period_s", "tune")
     NAME_FIELD_NUMBER: _ClassVar[int]
     TARGET_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
@@ -45,6 +45,7 @@ class ExperimentSpec(_message.Message):
     PRIORITY_FIELD_NUMBER: _ClassVar[int]
     NOT_BEFORE_UNIX_MS_FIELD_NUMBER: _ClassVar[int]
     CONTROL_PERIOD_S_FIELD_NUMBER: _ClassVar[int]
+    TUNE_FIELD_NUMBER: _ClassVar[int]
     name: str
     target: str
     model: _control_pb2.ArmModelSpec
@@ -56,7 +57,20 @@ class ExperimentSpec(_message.Message):
     priority: int
     not_before_unix_ms: int
     control_period_s: float
-    def __init__(self, name: _Optional[str] = ..., target: _Optional[str] = ..., model: _Optional[_Union[_control_pb2.ArmModelSpec, _Mapping]] = ..., controllers: _Optional[_Iterable[_Union[_control_pb2.ControllerSpec, _Mapping]]] = ..., case: _Optional[_Union[CaseSpec, _Mapping]] = ..., duration_s: _Optional[float] = ..., sim: _Optional[_Union[SimSpec, _Mapping]] = ..., repetitions: _Optional[int] = ..., priority: _Optional[int] = ..., not_before_unix_ms: _Optional[int] = ..., control_period_s: _Optional[float] = ...) -> None: ...
+    tune: TuneSpec
+    def __init__(self, name: _Optional[str] = ..., target: _Optional[str] = ..., model: _Optional[_Union[_control_pb2.ArmModelSpec, _Mapping]] = ..., controllers: _Optional[_Iterable[_Union[_control_pb2.ControllerSpec, _Mapping]]] = ..., case: _Optional[_Union[CaseSpec, _Mapping]] = ..., duration_s: _Optional[float] = ..., sim: _Optional[_Union[SimSpec, _Mapping]] = ..., repetitions: _Optional[int] = ..., priority: _Optional[int] = ..., not_before_unix_ms: _Optional[int] = ..., control_period_s: _Optional[float] = ..., tune: _Optional[_Union[TuneSpec, _Mapping]] = ...) -> None: ...
+
+class TuneSpec(_message.Message):
+    __slots__ = ("budget", "seed", "chattering_weight_mm_per_nm", "sigma0")
+    BUDGET_FIELD_NUMBER: _ClassVar[int]
+    SEED_FIELD_NUMBER: _ClassVar[int]
+    CHATTERING_WEIGHT_MM_PER_NM_FIELD_NUMBER: _ClassVar[int]
+    SIGMA0_FIELD_NUMBER: _ClassVar[int]
+    budget: int
+    seed: int
+    chattering_weight_mm_per_nm: float
+    sigma0: float
+    def __init__(self, budget: _Optional[int] = ..., seed: _Optional[int] = ..., chattering_weight_mm_per_nm: _Optional[float] = ..., sigma0: _Optional[float] = ...) -> None: ...
 
 class CaseSpec(_message.Message):
     __slots__ = ("preset", "custom")
@@ -201,30 +215,48 @@ class ResultsRequest(_message.Message):
     def __init__(self, experiment_id: _Optional[str] = ...) -> None: ...
 
 class ExperimentResults(_message.Message):
-    __slots__ = ("experiment", "runs", "tables")
+    __slots__ = ("experiment", "runs", "tables", "tuned")
     EXPERIMENT_FIELD_NUMBER: _ClassVar[int]
     RUNS_FIELD_NUMBER: _ClassVar[int]
     TABLES_FIELD_NUMBER: _ClassVar[int]
+    TUNED_FIELD_NUMBER: _ClassVar[int]
     experiment: Experiment
     runs: _containers.RepeatedCompositeFieldContainer[RunResult]
     tables: _containers.RepeatedCompositeFieldContainer[Table]
-    def __init__(self, experiment: _Optional[_Union[Experiment, _Mapping]] = ..., runs: _Optional[_Iterable[_Union[RunResult, _Mapping]]] = ..., tables: _Optional[_Iterable[_Union[Table, _Mapping]]] = ...) -> None: ...
+    tuned: TunedGains
+    def __init__(self, experiment: _Optional[_Union[Experiment, _Mapping]] = ..., runs: _Optional[_Iterable[_Union[RunResult, _Mapping]]] = ..., tables: _Optional[_Iterable[_Union[Table, _Mapping]]] = ..., tuned: _Optional[_Union[TunedGains, _Mapping]] = ...) -> None: ...
+
+class TunedGains(_message.Message):
+    __slots__ = ("controller", "objective", "run_index")
+    CONTROLLER_FIELD_NUMBER: _ClassVar[int]
+    OBJECTIVE_FIELD_NUMBER: _ClassVar[int]
+    RUN_INDEX_FIELD_NUMBER: _ClassVar[int]
+    controller: _control_pb2.ControllerSpec
+    objective: float
+    run_index: int
+    def __init__(self, controller: _Optional[_Union[_control_pb2.ControllerSpec, _Mapping]] = ..., objective: _Optional[float] = ..., run_index: _Optional[int] = ...) -> None: ...
 
 class RunResult(_message.Message):
-    __slots__ = ("index", "controller", "kind", "repetition", "metrics", "warnings")
+    __slots__ = ("index", "controller", "kind", "repetition", "metrics", "warnings", "objective", "candidate", "failure")
     INDEX_FIELD_NUMBER: _ClassVar[int]
     CONTROLLER_FIELD_NUMBER: _ClassVar[int]
     KIND_FIELD_NUMBER: _ClassVar[int]
     REPETITION_FIELD_NUMBER: _ClassVar[int]
     METRICS_FIELD_NUMBER: _ClassVar[int]
     WARNINGS_FIELD_NUMBER: _ClassVar[int]
+    OBJECTIVE_FIELD_NUMBER: _ClassVar[int]
+    CANDIDATE_FIELD_NUMBER: _ClassVar[int]
+    FAILURE_FIELD_NUMBER: _ClassVar[int]
     index: int
     controller: int
     kind: _control_pb2.ControllerKind
     repetition: int
     metrics: RunMetrics
     warnings: _containers.RepeatedScalarFieldContainer[str]
-    def __init__(self, index: _Optional[int] = ..., controller: _Optional[int] = ..., kind: _Optional[_Union[_control_pb2.ControllerKind, str]] = ..., repetition: _Optional[int] = ..., metrics: _Optional[_Union[RunMetrics, _Mapping]] = ..., warnings: _Optional[_Iterable[str]] = ...) -> None: ...
+    objective: float
+    candidate: _containers.RepeatedScalarFieldContainer[float]
+    failure: str
+    def __init__(self, index: _Optional[int] = ..., controller: _Optional[int] = ..., kind: _Optional[_Union[_control_pb2.ControllerKind, str]] = ..., repetition: _Optional[int] = ..., metrics: _Optional[_Union[RunMetrics, _Mapping]] = ..., warnings: _Optional[_Iterable[str]] = ..., objective: _Optional[float] = ..., candidate: _Optional[_Iterable[float]] = ..., failure: _Optional[str] = ...) -> None: ...
 
 class RunMetrics(_message.Message):
     __slots__ = ("convergence_s", "chattering_nm", "chattering_after_1s_nm", "joint_rmse_deg", "terminal_rmse_mm", "max_abs_torque_nm", "torque_squared_integral_nm2_s")

@@ -110,7 +110,8 @@ class ExperimentServiceServicer:
         raise NotImplementedError('Method not implemented!')
 
     def Results(self, request, context):
-        """Per run its metrics, and the paper's tables (one column per controller).
+        """Per run its metrics, and the paper's tables (one column per controller); for a tuning job,
+        its candidates, its settings and tuned gains as tables, and `tuned`.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
