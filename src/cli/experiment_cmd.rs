@@ -445,7 +445,10 @@ pub fn results_text(r: &pb::ExperimentResults) -> String {
     if spec.tune.is_some() {
         // A tuning job: one line per candidate whose run failed.
         for run in r.runs.iter().filter(|r| !r.failure.is_empty()) {
-            out.push_str(&format!("candidate {}: failed: {}\n", run.index, run.failure));
+            out.push_str(&format!(
+                "candidate {}: failed: {}\n",
+                run.index, run.failure
+            ));
         }
         return out;
     }

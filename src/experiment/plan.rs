@@ -232,11 +232,22 @@ pub fn plan(spec: &pb::ExperimentSpec) -> Result<Plan, SpecError> {
     }
     let tune = match &spec.tune {
         None => None,
-        Some(t) => Some(tune_plan(t, spec, &target, &model, &controllers, &closed_loop)?),
+        Some(t) => Some(tune_plan(
+            t,
+            spec,
+            &target,
+            &model,
+            &controllers,
+            &closed_loop,
+        )?),
     };
     let mut runs = Vec::new();
     // A tuning job's runs are its candidates, asked of the optimiser as it goes.
-    let compared = if tune.is_some() { 0 } else { controllers.len() as u32 };
+    let compared = if tune.is_some() {
+        0
+    } else {
+        controllers.len() as u32
+    };
     for c in 0..compared {
         for r in 0..repetitions {
             runs.push(RunPlan {
@@ -512,8 +523,12 @@ pub fn tuning_job(
     duration_s: f64,
 ) -> pb::ExperimentSpec {
     let mut spec = paper_comparison(start, duration_s);
-    spec.name = format!("tune {} from {start} gains (budget {budget}, seed {seed})", kind.label());
-    spec.controllers.retain(|c| c.kind == convert::kind_to_proto(kind) as i32);
+    spec.name = format!(
+        "tune {} from {start} gains (budget {budget}, seed {seed})",
+        kind.label()
+    );
+    spec.controllers
+        .retain(|c| c.kind == convert::kind_to_proto(kind) as i32);
     spec.tune = Some(pb::TuneSpec {
         budget,
         seed,
@@ -546,8 +561,10 @@ mod tests {
         assert!(bad(&|s| s.tune.as_mut().unwrap().budget = 5)
             .starts_with("spec.tune.budget: 5 runs is less than one generation of 11"));
         assert!(bad(&|s| s.tune.as_mut().unwrap().sigma0 = -1.0).starts_with("spec.tune.sigma0: "));
-        assert!(bad(&|s| s.tune.as_mut().unwrap().chattering_weight_mm_per_nm = Some(f64::NAN))
-            .starts_with("spec.tune.chattering_weight_mm_per_nm: "));
+        assert!(
+            bad(&|s| s.tune.as_mut().unwrap().chattering_weight_mm_per_nm = Some(f64::NAN))
+                .starts_with("spec.tune.chattering_weight_mm_per_nm: ")
+        );
         assert!(bad(&|s| s.controllers.push(s.controllers[0].clone()))
             .starts_with("spec.controllers: a tuning job tunes exactly one controller"));
         assert!(bad(&|s| s.repetitions = 2).starts_with("spec.repetitions: "));

@@ -16,8 +16,8 @@ use tokio::sync::{broadcast, Notify};
 
 use super::plan;
 use super::runner::{self, Outcome};
-use super::tune_job;
 use super::store::{now_ms, State, Store};
+use super::tune_job;
 use crate::wire::arm_name::SIM_TARGET;
 
 /// What the service and the workers share.

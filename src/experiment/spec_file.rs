@@ -645,7 +645,9 @@ gains = "paper-sim"
         let e = parse(&bad, Path::new("t.toml")).unwrap_err().to_string();
         let line = text.lines().position(|l| l == "[tune]").unwrap() + 1;
         assert!(
-            e.starts_with(&format!("t.toml:{line}: tune.budget: 4 runs is less than one generation")),
+            e.starts_with(&format!(
+                "t.toml:{line}: tune.budget: 4 runs is less than one generation"
+            )),
             "{e}"
         );
     }

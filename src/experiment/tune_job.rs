@@ -97,7 +97,13 @@ pub fn step(
         return Ok(Step::Ended(None));
     }
     if rec.cancel_requested {
-        return end(store, id, State::Cancelled, "cancelled by its owner", changed);
+        return end(
+            store,
+            id,
+            State::Cancelled,
+            "cancelled by its owner",
+            changed,
+        );
     }
     let rows = store.runs(id)?;
     let candidates = rows
@@ -199,7 +205,13 @@ fn score(
     }
     let Some(e) = evaluation else {
         if cancelled {
-            return end(store, id, State::Cancelled, "cancelled by its owner", changed);
+            return end(
+                store,
+                id,
+                State::Cancelled,
+                "cancelled by its owner",
+                changed,
+            );
         }
         if lost {
             tracing::warn!(%id, index, "candidate claim lost (expired, or the job ended)");
@@ -265,14 +277,20 @@ pub fn tuned(tp: &TunePlan, best: &(u32, Candidate)) -> Option<(ControllerGains,
     Some((gains, objective))
 }
 
+/// What `Results` answers for a tuning job.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TuneResults {
+    /// One per stored candidate.
+    pub runs: Vec<pb::RunResult>,
+    pub tables: Vec<pb::Table>,
+    /// The best candidate so far.
+    pub tuned: Option<pb::TunedGains>,
+}
+
 /// A tuning job's results: per candidate its run, and the tables — the job's settings and best
 /// candidate, the tuned gains per joint, and the paper's three tables of the best candidate's
 /// run.
-pub fn results(
-    rec: &Record,
-    plan: &Plan,
-    rows: &[RunRow],
-) -> Result<(Vec<pb::RunResult>, Vec<pb::Table>, Option<pb::TunedGains>), StoreError> {
+pub fn results(rec: &Record, plan: &Plan, rows: &[RunRow]) -> Result<TuneResults, StoreError> {
     let Some(tp) = &plan.tune else {
         return Err(StoreError::Corrupt(format!("{}: not a tuning job", rec.id)));
     };
@@ -355,7 +373,11 @@ pub fn results(
             run_index: index,
         });
     }
-    Ok((runs, tables, tuned_gains))
+    Ok(TuneResults {
+        runs,
+        tables,
+        tuned: tuned_gains,
+    })
 }
 
 /// Gain names and one row of values per joint.

@@ -396,7 +396,8 @@ impl ExperimentService for Experiments {
                 let plan = plan::plan(&r.spec).map_err(|e| {
                     StoreError::Corrupt(format!("{}: the spec is no longer valid: {e}", r.id))
                 })?;
-                return experiment::tune_job::results(&r, &plan, &rows);
+                let t = experiment::tune_job::results(&r, &plan, &rows)?;
+                return Ok((t.runs, t.tables, t.tuned));
             }
             let runs = rows
                 .iter()

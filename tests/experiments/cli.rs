@@ -265,10 +265,20 @@ fn a_tuning_job_from_a_spec_file_gives_its_tuned_gains() {
         .unwrap();
     assert_eq!(joints.len(), 4);
     let best = json["tuned"]["run_index"].as_u64().unwrap() as usize;
-    assert!(json["runs"][best]["objective"].as_f64().unwrap() <= json["runs"][0]["objective"].as_f64().unwrap());
+    assert!(
+        json["runs"][best]["objective"].as_f64().unwrap()
+            <= json["runs"][0]["objective"].as_f64().unwrap()
+    );
     // No series per candidate: the report says what to do instead.
-    let out = experiment(&server, &["report", &id, "--out", dir.join("r").to_str().unwrap()]);
+    let out = experiment(
+        &server,
+        &["report", &id, "--out", dir.join("r").to_str().unwrap()],
+    );
     assert!(!out.status.success());
-    assert!(text(&out.stderr).contains("is a tuning job, which keeps no series"), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stderr).contains("is a tuning job, which keeps no series"),
+        "{}",
+        text(&out.stderr)
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -395,7 +395,10 @@ async fn a_sigkilled_tuning_job_resumes_from_its_candidates() {
     // One claim per candidate, none taken over: nothing was scored twice.
     let claims = store.candidate_claims(&job.id).unwrap();
     assert_eq!(claims.len(), 55);
-    assert!(claims.iter().all(|(_, _, takeovers)| *takeovers == 0), "{claims:?}");
+    assert!(
+        claims.iter().all(|(_, _, takeovers)| *takeovers == 0),
+        "{claims:?}"
+    );
     drop(store);
     std::fs::remove_dir_all(&dir).unwrap();
 }

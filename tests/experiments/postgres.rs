@@ -510,7 +510,11 @@ async fn two_servers_share_one_tuning_job() {
     assert_eq!(job.runs_total, 44);
     // Followed through the other replica.
     let done = crate::tuning::finished(&mut b, &job.id).await;
-    assert_eq!(done.state, pb::ExperimentState::Succeeded as i32, "{done:?}");
+    assert_eq!(
+        done.state,
+        pb::ExperimentState::Succeeded as i32,
+        "{done:?}"
+    );
     assert_eq!((done.runs_done, done.attempts), (44, 1), "{done:?}");
     let via_a = crate::tuning::results(&mut a, &job.id).await;
     let via_b = crate::tuning::results(&mut b, &job.id).await;
@@ -531,11 +535,18 @@ async fn two_servers_share_one_tuning_job() {
         claims.iter().map(|c| c.0).collect::<Vec<_>>(),
         (0..44).collect::<Vec<u32>>()
     );
-    assert!(claims.iter().all(|c| c.2 == 0), "a claim taken over: {claims:?}");
+    assert!(
+        claims.iter().all(|c| c.2 == 0),
+        "a claim taken over: {claims:?}"
+    );
     let replicas: HashSet<&str> = claims
         .iter()
         .map(|c| c.1.split_once('#').map_or(c.1.as_str(), |(r, _)| r))
         .collect();
-    assert_eq!(replicas.len(), 2, "both replicas scored candidates: {claims:?}");
+    assert_eq!(
+        replicas.len(),
+        2,
+        "both replicas scored candidates: {claims:?}"
+    );
     tokio::task::spawn_blocking(move || drop(db)).await.unwrap();
 }

@@ -96,7 +96,10 @@ pub async fn local(spec: &pb::ExperimentSpec) -> tune::Tuned {
 pub fn check_against_local(r: &pb::ExperimentResults, expected: &tune::Tuned, runs_total: usize) {
     let indices: Vec<u32> = r.runs.iter().map(|x| x.index).collect();
     assert_eq!(indices, (0..runs_total as u32).collect::<Vec<_>>());
-    let t = r.tuned.as_ref().expect("a succeeded tuning job has tuned gains");
+    let t = r
+        .tuned
+        .as_ref()
+        .expect("a succeeded tuning job has tuned gains");
     assert_eq!(t.run_index as usize, expected.index);
     assert_eq!(t.objective, expected.objective);
     assert_eq!(
@@ -118,14 +121,17 @@ async fn a_tuning_job_scores_its_budget_and_finds_what_tune_finds_locally() {
     let b = finished(&mut c, &b.id).await;
     for e in [&a, &b] {
         assert_eq!(state(e), pb::ExperimentState::Succeeded, "{e:?}");
-        assert_eq!((e.runs_done, e.runs_total, e.attempts), (22, 22, 1), "{e:?}");
+        assert_eq!(
+            (e.runs_done, e.runs_total, e.attempts),
+            (22, 22, 1),
+            "{e:?}"
+        );
         assert_eq!(e.progress_percent, 100.0);
     }
     let (ra, rb) = (results(&mut c, &a.id).await, results(&mut c, &b.id).await);
     // The same seed: the same candidates, scored to the same bits, by whichever worker.
-    let objectives = |r: &pb::ExperimentResults| -> Vec<f64> {
-        r.runs.iter().map(|x| x.objective).collect()
-    };
+    let objectives =
+        |r: &pb::ExperimentResults| -> Vec<f64> { r.runs.iter().map(|x| x.objective).collect() };
     assert_eq!(objectives(&ra), objectives(&rb));
     assert_eq!(ra.tuned, rb.tuned);
     let expected = local(&spec).await;
@@ -191,7 +197,8 @@ async fn a_bad_tuning_spec_is_refused_naming_the_field_and_a_cancel_stops_a_job(
     let e = refused(&|s| s.tune.as_mut().unwrap().budget = 3).await;
     assert_eq!(e.code(), Code::InvalidArgument);
     assert!(
-        e.message().starts_with("spec.tune.budget: 3 runs is less than one generation"),
+        e.message()
+            .starts_with("spec.tune.budget: 3 runs is less than one generation"),
         "{e:?}"
     );
     let e = refused(&|s| {
@@ -219,7 +226,10 @@ async fn a_bad_tuning_spec_is_refused_naming_the_field_and_a_cancel_stops_a_job(
     .await;
     let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
     while get(&mut c, &long.id).await.runs_done < 1 {
-        assert!(tokio::time::Instant::now() < deadline, "no candidate scored");
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "no candidate scored"
+        );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     c.cancel(pb::CancelExperimentRequest {

@@ -252,7 +252,7 @@ mod tests {
     fn the_origin_is_the_start_preset_and_coordinates_scale_the_named_gains() {
         for kind in ControllerKind::ALL {
             let start = ControllerGains::preset(kind, "paper-sim").expect("preset");
-            assert_eq!(gains_at(&start, &vec![0.0; 12]).expect("fits"), start);
+            assert_eq!(gains_at(&start, &[0.0; 12]).expect("fits"), start);
             let mut x = vec![0.0; 12];
             x[3 + 1] = 2f64.ln(); // joint 2, second searched gain
             let g = gains_at(&start, &x).expect("fits");

@@ -749,10 +749,22 @@ mod tests {
         assert!(s.shared_running("sim").unwrap().is_empty());
         assert_eq!(s.claim("sim", now_ms()).unwrap().unwrap().id, job.id);
         assert_eq!(s.claim("sim", now_ms()).unwrap().unwrap().id, plain.id);
-        let shared: Vec<String> = s.shared_running("sim").unwrap().into_iter().map(|r| r.id).collect();
-        assert_eq!(shared, [job.id.clone()], "only the tuning job is shared");
+        let shared: Vec<String> = s
+            .shared_running("sim")
+            .unwrap()
+            .into_iter()
+            .map(|r| r.id)
+            .collect();
+        assert_eq!(
+            shared,
+            std::slice::from_ref(&job.id),
+            "only the tuning job is shared"
+        );
         assert!(s.claim_candidate(&job.id, 0, "w0").unwrap());
-        assert!(!s.claim_candidate(&job.id, 0, "w1").unwrap(), "claimed once");
+        assert!(
+            !s.claim_candidate(&job.id, 0, "w1").unwrap(),
+            "claimed once"
+        );
         assert!(s.claim_candidate(&job.id, 1, "w1").unwrap());
         assert!(s.renew_candidate(&job.id, 0, "w0").unwrap());
         assert!(!s.renew_candidate(&job.id, 0, "w1").unwrap(), "not w1's");
@@ -776,11 +788,20 @@ mod tests {
         let claims = s.candidate_claims(&job.id).unwrap();
         assert_eq!(claims, [(0, "w0".to_string(), 0)]);
         assert_eq!(s.claim("sim", now_ms()).unwrap().unwrap().id, job.id);
-        assert!(!s.claim_candidate(&job.id, 0, "w1").unwrap(), "stored: never again");
+        assert!(
+            !s.claim_candidate(&job.id, 0, "w1").unwrap(),
+            "stored: never again"
+        );
         assert!(s.claim_candidate(&job.id, 1, "w1").unwrap(), "freed");
         assert!(s.finish_shared(&job.id, State::Succeeded, "").unwrap());
-        assert!(!s.finish_shared(&job.id, State::Failed, "late").unwrap(), "ended once");
-        assert!(!s.add_candidate(&job.id, &row(1)).unwrap(), "ended: nothing stored");
+        assert!(
+            !s.finish_shared(&job.id, State::Failed, "late").unwrap(),
+            "ended once"
+        );
+        assert!(
+            !s.add_candidate(&job.id, &row(1)).unwrap(),
+            "ended: nothing stored"
+        );
         let rec = s.get(&job.id).unwrap().unwrap();
         assert_eq!((rec.state, rec.progress_percent), (State::Succeeded, 100.0));
         std::fs::remove_dir_all(&dir).unwrap();
