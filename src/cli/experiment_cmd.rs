@@ -142,6 +142,20 @@ fn client_file(explicit: Option<&Path>) -> Result<Option<(PathBuf, ClientFile)>>
 }
 
 impl ServerArgs {
+    /// The server at `url`, the rest as the flags' defaults would find it (the environment,
+    /// then the client config file).
+    pub fn for_url(url: &str) -> Self {
+        let env = |k: &str| std::env::var_os(k).filter(|v| !v.is_empty());
+        Self {
+            server: Some(url.to_string()),
+            client_config: env("TORQUED_CLIENT_CONFIG").map(PathBuf::from),
+            token: env("TORQUED_TOKEN").and_then(|v| v.into_string().ok()),
+            token_file: env("TORQUED_TOKEN_FILE").map(PathBuf::from),
+            ca: env("TORQUED_CA").map(PathBuf::from),
+            domain: None,
+        }
+    }
+
     pub fn config(&self) -> Result<ClientConfig> {
         let (path, file) = client_file(self.client_config.as_deref())?.unzip();
         let file = file.unwrap_or_default();

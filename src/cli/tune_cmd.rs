@@ -10,11 +10,13 @@ use anyhow::{bail, Context, Result};
 use serde_json::{json, Value};
 use torqued::closed_loop::ClosedLoopConfig;
 use torqued::control::{ControllerGains, ControllerKind};
+use torqued::experiment::plan;
 use torqued::model::ArmModel;
 use torqued::sim::SensorModel;
 use torqued::trajectory::Case;
 use torqued::tune::{self, Settings, Tuned};
 use torqued::tuning::{Objective, Problem};
+use torqued::wire::proto::v1 as pb;
 
 #[derive(clap::Args, Debug)]
 pub struct TuneArgs {
@@ -61,6 +63,13 @@ pub struct TuneArgs {
     /// Print exactly one JSON object instead of the table.
     #[arg(long)]
     json: bool,
+    /// Submit the job to this server's queue (http://HOST:PORT or https://…; token and CA as
+    /// `torqued experiment` finds them: TORQUED_TOKEN, TORQUED_CA, the client config file) and
+    /// wait for it, instead of tuning here: its workers — every replica's, on PostgreSQL —
+    /// score the candidates. The same seed gives the same gains either way. Sensors `ideal`
+    /// and `hall`, no delay, the model's own torque limits.
+    #[arg(long, value_name = "URL")]
+    target: Option<String>,
 }
 
 /// Everything a tuning result depends on besides the controller: written with the result.
@@ -181,22 +190,26 @@ pub fn run(args: &TuneArgs) -> Result<()> {
     });
     let started = Instant::now();
     let mut results = Vec::new();
-    for kind in kinds {
-        let p = problem(&model, &setup, kind)?;
-        // A bad delay or sensor shows here, once, rather than as every candidate failing.
-        p.run(p.start.clone())
-            .map_err(|e| anyhow::anyhow!("{}: {e}", kind.label()))?;
-        let t0 = Instant::now();
-        let label = kind.label();
-        let tuned = tune::run_local(&p, &setup.settings, threads, &mut |g| {
-            eprint!(
-                "\rtorqued tune {label}: {}/{} runs, best objective {:.4}   ",
-                g.runs_done, g.runs_total, g.best_objective
-            );
-        })
-        .with_context(|| format!("tuning {label}"))?;
-        eprintln!("({:.1} s)", t0.elapsed().as_secs_f64());
-        results.push(tuned);
+    if let Some(url) = &args.target {
+        results = remote(url, args, &setup, &kinds)?;
+    } else {
+        for kind in kinds {
+            let p = problem(&model, &setup, kind)?;
+            // A bad delay or sensor shows here, once, rather than as every candidate failing.
+            p.run(p.start.clone())
+                .map_err(|e| anyhow::anyhow!("{}: {e}", kind.label()))?;
+            let t0 = Instant::now();
+            let label = kind.label();
+            let tuned = tune::run_local(&p, &setup.settings, threads, &mut |g| {
+                eprint!(
+                    "\rtorqued tune {label}: {}/{} runs, best objective {:.4}   ",
+                    g.runs_done, g.runs_total, g.best_objective
+                );
+            })
+            .with_context(|| format!("tuning {label}"))?;
+            eprintln!("({:.1} s)", t0.elapsed().as_secs_f64());
+            results.push(tuned);
+        }
     }
     let elapsed_s = started.elapsed().as_secs_f64();
     if let Some(path) = &args.out {
@@ -223,6 +236,148 @@ pub fn run(args: &TuneArgs) -> Result<()> {
         println!("gains written to {}", path.display());
     }
     Ok(())
+}
+
+/// The queue's spec of tuning `kind` under `setup` (what `--target` submits).
+fn spec_for(args: &TuneArgs, setup: &Setup, kind: ControllerKind) -> Result<pb::ExperimentSpec> {
+    if !matches!(setup.sensor.as_str(), "ideal" | "hall") {
+        bail!(
+            "--sensor {}: a server's simulator has the ideal and hall sensors (tune here, without --target, for the others)",
+            setup.sensor
+        );
+    }
+    if setup.delay_periods != 0.0 {
+        bail!("--delay-periods: the experiment spec has no control path delay (tune here, without --target)");
+    }
+    if args.torque_limit_nm.is_some() {
+        bail!("--torque-limit-nm: a tuning job uses the model's own torque limits (tune here, without --target)");
+    }
+    let model = match ArmModel::preset(&setup.model) {
+        Some(_) => pb::arm_model_spec::Source::Preset(setup.model.clone()),
+        None => pb::arm_model_spec::Source::Toml(
+            std::fs::read_to_string(&setup.model)
+                .with_context(|| format!("--model {}", setup.model))?,
+        ),
+    };
+    let sensor = if setup.sensor == "hall" {
+        pb::SensorKind::Hall
+    } else {
+        pb::SensorKind::Ideal
+    };
+    let spec = pb::ExperimentSpec {
+        name: format!(
+            "torqued tune {} on {} ({} sensor, {} s runs, budget {}, seed {})",
+            kind.label(),
+            setup.case,
+            setup.sensor,
+            setup.duration_s,
+            setup.settings.budget_runs,
+            setup.settings.seed
+        ),
+        target: torqued::wire::arm_name::SIM_TARGET.into(),
+        model: Some(pb::ArmModelSpec {
+            source: Some(model),
+        }),
+        controllers: vec![pb::ControllerSpec {
+            kind: torqued::experiment::kind(kind),
+            gains: Some(pb::controller_spec::Gains::Preset(setup.start.clone())),
+        }],
+        case: Some(pb::CaseSpec {
+            kind: Some(pb::case_spec::Kind::Preset(setup.case.clone())),
+        }),
+        duration_s: setup.duration_s,
+        sim: Some(pb::SimSpec {
+            sensor: sensor as i32,
+            ..Default::default()
+        }),
+        tune: Some(pb::TuneSpec {
+            budget: u32::try_from(setup.settings.budget_runs).context("--budget: too large")?,
+            seed: setup.settings.seed,
+            chattering_weight_mm_per_nm: Some(setup.objective.chattering_weight_mm_per_nm),
+            sigma0: setup.settings.sigma0,
+        }),
+        ..Default::default()
+    };
+    // Checked here as the server will check it, so a bad flag is named before anything is sent.
+    plan::plan(&spec).map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok(spec)
+}
+
+/// `--target`: one job per controller on the server's queue, in turn; each result as a local
+/// run would give it.
+fn remote(
+    url: &str,
+    args: &TuneArgs,
+    setup: &Setup,
+    kinds: &[ControllerKind],
+) -> Result<Vec<Tuned>> {
+    let specs = kinds
+        .iter()
+        .map(|k| Ok((*k, spec_for(args, setup, *k)?)))
+        .collect::<Result<Vec<_>>>()?;
+    let cfg = super::experiment_cmd::ServerArgs::for_url(url).config()?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    rt.block_on(async {
+        let mut c = torqued::client::experiments(&cfg)
+            .await
+            .with_context(|| format!("--target {url}"))?;
+        let mut out = Vec::new();
+        for (kind, spec) in specs {
+            let e = super::experiment_cmd::submit(&mut c, spec.clone()).await?;
+            eprintln!("torqued tune {}: submitted {} to {url}", kind.label(), e.id);
+            let end = super::experiment_cmd::watch(&mut c, &e.id).await?;
+            if end.state != pb::ExperimentState::Succeeded as i32 {
+                bail!(
+                    "{}: {} ({})",
+                    e.id,
+                    super::experiment_cmd::state_name(end.state),
+                    end.reason
+                );
+            }
+            let r = super::experiment_cmd::results(&mut c, &e.id).await?;
+            out.push(tuned_of(kind, &spec, &end, &r)?);
+        }
+        Ok(out)
+    })
+}
+
+/// A finished job's results as [`Tuned`].
+fn tuned_of(
+    kind: ControllerKind,
+    spec: &pb::ExperimentSpec,
+    end: &pb::Experiment,
+    r: &pb::ExperimentResults,
+) -> Result<Tuned> {
+    let p = plan::plan(spec).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let t = p.tune.context("not a tuning job")?;
+    let best = r.tuned.as_ref().context("the job has no tuned gains")?;
+    let gains =
+        torqued::wire::convert::gains(best.controller.as_ref().context("tuned.controller")?)
+            .map_err(|e| anyhow::anyhow!("tuned.{e}"))?;
+    let run = r
+        .runs
+        .iter()
+        .find(|x| x.index == best.run_index)
+        .context("the best run is not among the results")?;
+    Ok(Tuned {
+        kind,
+        stability_warnings: Problem::stability_warnings(&gains)
+            .iter()
+            .map(ToString::to_string)
+            .collect(),
+        gains,
+        objective: best.objective,
+        figures: run.metrics.as_ref().map(torqued::experiment::metrics_of),
+        index: best.run_index as usize,
+        x: run.candidate.clone(),
+        runs: r.runs.len(),
+        shape: t.shape,
+        settings: t.settings,
+        stopped_early: (!end.reason.is_empty()).then(|| end.reason.clone()),
+    })
 }
 
 fn command_line() -> String {

@@ -282,3 +282,58 @@ fn a_tuning_job_from_a_spec_file_gives_its_tuned_gains() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn tune_with_a_target_runs_on_the_servers_queue_and_gives_what_tuning_here_gives() {
+    let dir = tmp("tune-target");
+    let server = serve(&dir.join("data"));
+    let args = [
+        "tune",
+        "--controller",
+        "fontsm_sta",
+        "--budget",
+        "22",
+        "--duration",
+        "0.5",
+        "--seed",
+        "3",
+        "--json",
+    ];
+    let here = common::torqued(&args);
+    assert!(here.status.success(), "{}", text(&here.stderr));
+    let mut queued: Vec<&str> = args.to_vec();
+    queued.extend(["--target", &server.url]);
+    let there = common::torqued(&queued);
+    assert!(there.status.success(), "{}", text(&there.stderr));
+    assert!(
+        text(&there.stderr).contains("succeeded 100 % (22 of 22 runs done)"),
+        "{}",
+        text(&there.stderr)
+    );
+    let (here, there): (serde_json::Value, serde_json::Value) = (
+        serde_json::from_slice(&here.stdout).unwrap(),
+        serde_json::from_slice(&there.stdout).unwrap(),
+    );
+    for key in [
+        "gains",
+        "objective",
+        "terminal_rmse_mm",
+        "chattering_nm",
+        "runs",
+        "best_index",
+        "settings",
+    ] {
+        assert_eq!(here[key], there[key], "{key}");
+    }
+    // What the queue cannot express is refused before anything is sent.
+    let mut delayed = queued.clone();
+    delayed.extend(["--delay-periods", "1"]);
+    let out = common::torqued(&delayed);
+    assert!(!out.status.success());
+    assert!(
+        text(&out.stderr).contains("--delay-periods"),
+        "{}",
+        text(&out.stderr)
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
