@@ -18,7 +18,7 @@ use std::time::Duration;
 
 use torqued::client::{self, ClientConfig};
 use torqued::experiment::plan::paper_comparison;
-use torqued::experiment::store::{now_ms, PgStore, State, Store, INTERRUPTED};
+use torqued::experiment::store::{now_ms, PgStore, RunRow, State, Store, INTERRUPTED};
 use torqued::server::experiments::{ExperimentOptions, Storage};
 use torqued::server::{self, ServeOptions};
 use torqued::wire::proto::v1 as pb;
@@ -549,4 +549,86 @@ async fn two_servers_share_one_tuning_job() {
         "both replicas scored candidates: {claims:?}"
     );
     tokio::task::spawn_blocking(move || drop(db)).await.unwrap();
+}
+
+/// A tuning job's candidate claims on PostgreSQL: one replica's live claim keeps the other out;
+/// an expired one (its replica died) is taken over and counted; the candidate is stored once,
+/// whoever finishes; any replica may end the job, once.
+#[test]
+#[ignore = "needs PostgreSQL (bash .ci/run starts one)"]
+fn a_candidate_claim_is_exclusive_until_it_expires_and_a_takeover_is_counted() {
+    let db = Database::new();
+    let dying = PgStore::connect(&db.url, Duration::from_secs(60)).unwrap();
+    let other = PgStore::connect(&db.url, Duration::from_secs(60)).unwrap();
+    let mut spec = short("tune");
+    spec.tune = Some(pb::TuneSpec {
+        budget: 22,
+        ..Default::default()
+    });
+    let job = dying.submit("lab", &spec, 22).unwrap();
+    assert!(
+        !dying.claim_candidate(&job.id, 0, "w0").unwrap(),
+        "queued: nothing to claim"
+    );
+    assert_eq!(dying.claim("sim", now_ms()).unwrap().unwrap().id, job.id);
+    // Running and shared: the other replica sees it and helps, without claiming it.
+    assert_eq!(other.shared_running("sim").unwrap()[0].id, job.id);
+    assert!(other.claim("sim", now_ms()).unwrap().is_none());
+    assert!(dying.claim_candidate(&job.id, 0, "w0").unwrap());
+    assert!(
+        !other.claim_candidate(&job.id, 0, "w0").unwrap(),
+        "live elsewhere"
+    );
+    assert!(other.claim_candidate(&job.id, 1, "w0").unwrap());
+    assert!(dying.renew_candidate(&job.id, 0, "w0").unwrap());
+    assert!(
+        !other.renew_candidate(&job.id, 0, "w0").unwrap(),
+        "not its claim"
+    );
+    // The first replica dies: its claim runs out (set here rather than waited for).
+    let mut c = postgres::Client::connect(&db.url, postgres::NoTls).unwrap();
+    c.execute(
+        "UPDATE candidate_claims SET expires_ms = 0 WHERE experiment_id = $1 AND idx = 0",
+        &[&job.id],
+    )
+    .unwrap();
+    assert!(
+        other.claim_candidate(&job.id, 0, "w1").unwrap(),
+        "taken over"
+    );
+    assert!(!dying.renew_candidate(&job.id, 0, "w0").unwrap(), "lost");
+    let row = |index| RunRow {
+        index,
+        controller: 0,
+        repetition: 0,
+        metrics_json: "{}".into(),
+        warnings: vec![],
+    };
+    assert!(other.add_candidate(&job.id, &row(0)).unwrap());
+    assert!(
+        !dying.add_candidate(&job.id, &row(0)).unwrap(),
+        "stored once"
+    );
+    let claims = other.candidate_claims(&job.id).unwrap();
+    assert_eq!(claims.len(), 2);
+    assert_eq!(
+        (claims[0].0, claims[0].2),
+        (0, 1),
+        "one takeover: {claims:?}"
+    );
+    assert!(claims[0].1.starts_with(other.replica()), "{claims:?}");
+    assert!(claims[0].1.ends_with("#w1"), "{claims:?}");
+    let rec = other.get(&job.id).unwrap().unwrap();
+    assert_eq!(rec.runs_done, 1);
+    assert!(
+        other.series_header(&job.id, 0).unwrap().is_none(),
+        "no series"
+    );
+    // Either replica may end it, once; then nothing more is claimed or stored.
+    assert!(other.finish_shared(&job.id, State::Succeeded, "").unwrap());
+    assert!(!dying.finish_shared(&job.id, State::Failed, "late").unwrap());
+    assert!(!dying.claim_candidate(&job.id, 2, "w0").unwrap());
+    assert!(!dying.add_candidate(&job.id, &row(2)).unwrap());
+    let rec = dying.get(&job.id).unwrap().unwrap();
+    assert_eq!((rec.state, rec.progress_percent), (State::Succeeded, 100.0));
 }
