@@ -22,6 +22,16 @@
 //! gains = "paper-sim"            # a preset, or one [[controllers.joints]] table per joint
 //! ```
 //!
+//! A tuning job instead of a comparison (one controller, whose gains are the start point):
+//!
+//! ```toml
+//! [tune]
+//! budget = 200                   # simulated runs, whole generations of CMA-ES
+//! seed = 1                       # optional (1)
+//! chattering_weight_mm_per_nm = 1.0   # optional (1)
+//! sigma0 = 1.0                   # optional (1)
+//! ```
+//!
 //! A custom case is a sinusoid per joint:
 //! `[custom_case] initial_q_rad = [...]`, `duration_s = 5.0`, and one `[[custom_case.joints]]`
 //! with `amplitude_rad`, `frequency_hz`, `phase_rad`, `offset_rad` per joint. Waypoint and
@@ -72,7 +82,25 @@ struct FileSpec {
     not_before: Option<Spanned<toml::value::Datetime>>,
     control_period_s: Option<Spanned<f64>>,
     sim: Option<Spanned<FileSim>>,
+    tune: Option<Spanned<FileTune>>,
     controllers: Vec<Spanned<FileController>>,
+}
+
+/// `[tune]`: the spec is a tuning job (`spec.tune`).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FileTune {
+    budget: u32,
+    #[serde(default = "default_seed")]
+    seed: u64,
+    chattering_weight_mm_per_nm: Option<f64>,
+    #[serde(default)]
+    sigma0: f64,
+}
+
+/// `torqued tune`'s default seed.
+fn default_seed() -> u64 {
+    1
 }
 
 #[derive(Debug, Deserialize)]
@@ -353,6 +381,16 @@ pub fn parse(text: &str, path: &Path) -> Result<pb::ExperimentSpec, SpecFileErro
             })
         }
     };
+    let tune = f.tune.as_ref().map(|t| {
+        lines.push(("spec.tune", line(t.span())));
+        let t = t.get_ref();
+        pb::TuneSpec {
+            budget: t.budget,
+            seed: t.seed,
+            chattering_weight_mm_per_nm: t.chattering_weight_mm_per_nm,
+            sigma0: t.sigma0,
+        }
+    });
     let mut controllers = Vec::new();
     let mut controller_lines = Vec::new();
     for (i, c) in f.controllers.iter().enumerate() {
@@ -375,6 +413,7 @@ pub fn parse(text: &str, path: &Path) -> Result<pb::ExperimentSpec, SpecFileErro
         priority: f.priority,
         not_before_unix_ms,
         control_period_s,
+        tune,
     };
     plan::plan(&spec).map_err(|e| {
         // The line of the field the error names (its first part after "spec.").
@@ -581,14 +620,36 @@ gains = "paper-sim"
             "experiment-paper.toml",
             "experiment-custom.toml",
             "experiment-arm.toml",
+            "experiment-tune.toml",
         ] {
             let path = Path::new(env!("CARGO_MANIFEST_DIR"))
                 .join("examples")
                 .join(name);
             let spec = load(&path).unwrap_or_else(|e| panic!("{e}"));
             let p = plan::plan(&spec).unwrap();
-            assert!(!p.runs.is_empty(), "{name}");
+            assert!(p.runs_total() > 0, "{name}");
         }
+    }
+
+    #[test]
+    fn a_tune_table_makes_a_tuning_job_and_its_errors_have_a_line() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/experiment-tune.toml");
+        let text = std::fs::read_to_string(&path).unwrap();
+        let spec = parse(&text, &path).unwrap();
+        let t = spec.tune.unwrap();
+        assert_eq!((t.budget, t.seed, t.sigma0), (200, 1, 1.0));
+        assert_eq!(t.chattering_weight_mm_per_nm, Some(1.0));
+        let p = plan::plan(&spec).unwrap();
+        assert_eq!(p.runs_total(), 198);
+        let bad = text.replace("budget = 200", "budget = 4");
+        let e = parse(&bad, Path::new("t.toml")).unwrap_err().to_string();
+        let line = text.lines().position(|l| l == "[tune]").unwrap() + 1;
+        assert!(
+            e.starts_with(&format!(
+                "t.toml:{line}: tune.budget: 4 runs is less than one generation"
+            )),
+            "{e}"
+        );
     }
 
     #[test]

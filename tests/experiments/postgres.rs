@@ -18,7 +18,7 @@ use std::time::Duration;
 
 use torqued::client::{self, ClientConfig};
 use torqued::experiment::plan::paper_comparison;
-use torqued::experiment::store::{now_ms, PgStore, State, Store, INTERRUPTED};
+use torqued::experiment::store::{now_ms, PgStore, RunRow, State, Store, INTERRUPTED};
 use torqued::server::experiments::{ExperimentOptions, Storage};
 use torqued::server::{self, ServeOptions};
 use torqued::wire::proto::v1 as pb;
@@ -459,4 +459,176 @@ async fn watch_sees_another_replicas_change_while_others_are_announced() {
     );
     eprintln!("another replica's progress seen by Watch after {took:?}");
     assert!(took < Duration::from_secs(3), "{took:?}");
+}
+
+/// Issue 16 item 2: two `torqued serve` replicas (two workers each) on one database finish one
+/// tuning job together: every candidate stored exactly once, none taken over from another
+/// worker (so none run twice), both replicas scored some, and the job ends with what
+/// `torqued::tune::run_local` finds with the same settings.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "needs PostgreSQL (bash .ci/run starts one)"]
+async fn two_servers_share_one_tuning_job() {
+    use torqued::control::ControllerKind;
+    use torqued::experiment::plan::tuning_job;
+    let db = tokio::task::spawn_blocking(Database::new).await.unwrap();
+    let mut urls = Vec::new();
+    for _ in 0..2 {
+        let (listener, addr) = server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+        let options = ServeOptions {
+            experiments: Some(ExperimentOptions {
+                storage: Storage::Postgres {
+                    url: db.url.clone(),
+                    lease: Duration::from_secs(10),
+                },
+                workers: 2,
+                admins: vec![],
+                arm_run_margin: torqued::experiment::arm_worker::DEFAULT_RUN_MARGIN,
+                arms: torqued::server::arms::ArmAccess::open(),
+                limits: Default::default(),
+            }),
+            ..Default::default()
+        };
+        tokio::spawn(server::serve_on(listener, options, std::future::pending()));
+        urls.push(format!("http://{addr}"));
+    }
+    let mut a = client::experiments(&ClientConfig::plaintext(urls[0].clone()))
+        .await
+        .unwrap();
+    let mut b = client::experiments(&ClientConfig::plaintext(urls[1].clone()))
+        .await
+        .unwrap();
+    // Four generations of 11 runs of 10 s (≈ 0.2 s each here): long enough for the second
+    // replica to join in.
+    let spec = tuning_job(ControllerKind::DfontsmSta, "paper-sim", 44, 4, 10.0);
+    let job = a
+        .submit(pb::SubmitExperimentRequest {
+            spec: Some(spec.clone()),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(job.runs_total, 44);
+    // Followed through the other replica.
+    let done = crate::tuning::finished(&mut b, &job.id).await;
+    assert_eq!(
+        done.state,
+        pb::ExperimentState::Succeeded as i32,
+        "{done:?}"
+    );
+    assert_eq!((done.runs_done, done.attempts), (44, 1), "{done:?}");
+    let via_a = crate::tuning::results(&mut a, &job.id).await;
+    let via_b = crate::tuning::results(&mut b, &job.id).await;
+    assert_eq!(via_a.runs, via_b.runs);
+    assert_eq!(via_a.tuned, via_b.tuned);
+    let expected = crate::tuning::local(&spec).await;
+    crate::tuning::check_against_local(&via_a, &expected, 44);
+
+    let url = db.url.clone();
+    let id = job.id.clone();
+    let claims = tokio::task::spawn_blocking(move || {
+        let store = PgStore::connect(&url, Duration::from_secs(10)).unwrap();
+        store.candidate_claims(&id).unwrap()
+    })
+    .await
+    .unwrap();
+    assert_eq!(
+        claims.iter().map(|c| c.0).collect::<Vec<_>>(),
+        (0..44).collect::<Vec<u32>>()
+    );
+    assert!(
+        claims.iter().all(|c| c.2 == 0),
+        "a claim taken over: {claims:?}"
+    );
+    let replicas: HashSet<&str> = claims
+        .iter()
+        .map(|c| c.1.split_once('#').map_or(c.1.as_str(), |(r, _)| r))
+        .collect();
+    assert_eq!(
+        replicas.len(),
+        2,
+        "both replicas scored candidates: {claims:?}"
+    );
+    tokio::task::spawn_blocking(move || drop(db)).await.unwrap();
+}
+
+/// A tuning job's candidate claims on PostgreSQL: one replica's live claim keeps the other out;
+/// an expired one (its replica died) is taken over and counted; the candidate is stored once,
+/// whoever finishes; any replica may end the job, once.
+#[test]
+#[ignore = "needs PostgreSQL (bash .ci/run starts one)"]
+fn a_candidate_claim_is_exclusive_until_it_expires_and_a_takeover_is_counted() {
+    let db = Database::new();
+    let dying = PgStore::connect(&db.url, Duration::from_secs(60)).unwrap();
+    let other = PgStore::connect(&db.url, Duration::from_secs(60)).unwrap();
+    let mut spec = short("tune");
+    spec.tune = Some(pb::TuneSpec {
+        budget: 22,
+        ..Default::default()
+    });
+    let job = dying.submit("lab", &spec, 22).unwrap();
+    assert!(
+        !dying.claim_candidate(&job.id, 0, "w0").unwrap(),
+        "queued: nothing to claim"
+    );
+    assert_eq!(dying.claim("sim", now_ms()).unwrap().unwrap().id, job.id);
+    // Running and shared: the other replica sees it and helps, without claiming it.
+    assert_eq!(other.shared_running("sim").unwrap()[0].id, job.id);
+    assert!(other.claim("sim", now_ms()).unwrap().is_none());
+    assert!(dying.claim_candidate(&job.id, 0, "w0").unwrap());
+    assert!(
+        !other.claim_candidate(&job.id, 0, "w0").unwrap(),
+        "live elsewhere"
+    );
+    assert!(other.claim_candidate(&job.id, 1, "w0").unwrap());
+    assert!(dying.renew_candidate(&job.id, 0, "w0").unwrap());
+    assert!(
+        !other.renew_candidate(&job.id, 0, "w0").unwrap(),
+        "not its claim"
+    );
+    // The first replica dies: its claim runs out (set here rather than waited for).
+    let mut c = postgres::Client::connect(&db.url, postgres::NoTls).unwrap();
+    c.execute(
+        "UPDATE candidate_claims SET expires_ms = 0 WHERE experiment_id = $1 AND idx = 0",
+        &[&job.id],
+    )
+    .unwrap();
+    assert!(
+        other.claim_candidate(&job.id, 0, "w1").unwrap(),
+        "taken over"
+    );
+    assert!(!dying.renew_candidate(&job.id, 0, "w0").unwrap(), "lost");
+    let row = |index| RunRow {
+        index,
+        controller: 0,
+        repetition: 0,
+        metrics_json: "{}".into(),
+        warnings: vec![],
+    };
+    assert!(other.add_candidate(&job.id, &row(0)).unwrap());
+    assert!(
+        !dying.add_candidate(&job.id, &row(0)).unwrap(),
+        "stored once"
+    );
+    let claims = other.candidate_claims(&job.id).unwrap();
+    assert_eq!(claims.len(), 2);
+    assert_eq!(
+        (claims[0].0, claims[0].2),
+        (0, 1),
+        "one takeover: {claims:?}"
+    );
+    assert!(claims[0].1.starts_with(other.replica()), "{claims:?}");
+    assert!(claims[0].1.ends_with("#w1"), "{claims:?}");
+    let rec = other.get(&job.id).unwrap().unwrap();
+    assert_eq!(rec.runs_done, 1);
+    assert!(
+        other.series_header(&job.id, 0).unwrap().is_none(),
+        "no series"
+    );
+    // Either replica may end it, once; then nothing more is claimed or stored.
+    assert!(other.finish_shared(&job.id, State::Succeeded, "").unwrap());
+    assert!(!dying.finish_shared(&job.id, State::Failed, "late").unwrap());
+    assert!(!dying.claim_candidate(&job.id, 2, "w0").unwrap());
+    assert!(!dying.add_candidate(&job.id, &row(2)).unwrap());
+    let rec = dying.get(&job.id).unwrap().unwrap();
+    assert_eq!((rec.state, rec.progress_percent), (State::Succeeded, 100.0));
 }
