@@ -201,57 +201,6 @@ pub fn gains(spec: &pb::ControllerSpec) -> Result<ControllerGains, FieldError> {
     }
 }
 
-/// The inverse of [`gains`]: explicit per-joint gains as a controller message.
-pub fn gains_to_proto(g: &ControllerGains) -> pb::ControllerSpec {
-    use pb::controller_spec::Gains;
-    let gains = match g {
-        ControllerGains::Fontsm(js) => Gains::Fontsm(pb::FontsmGainSet {
-            joints: js
-                .iter()
-                .map(|g| pb::FontsmGains {
-                    k: g.k,
-                    alpha: g.alpha,
-                    lambda: g.lambda,
-                    k1: g.k1,
-                    k2: g.k2,
-                    b: g.b,
-                })
-                .collect(),
-        }),
-        ControllerGains::FontsmSta(js) => Gains::FontsmSta(pb::FontsmStaGainSet {
-            joints: js
-                .iter()
-                .map(|g| pb::FontsmStaGains {
-                    k: g.k,
-                    alpha: g.alpha,
-                    lambda: g.lambda,
-                    rho1: g.rho1,
-                    rho3: g.rho3,
-                })
-                .collect(),
-        }),
-        ControllerGains::DfontsmSta(js) => Gains::DfontsmSta(pb::DfontsmStaGainSet {
-            joints: js
-                .iter()
-                .map(|g| pb::DfontsmStaGains {
-                    k0: g.k0,
-                    delta0: g.delta0,
-                    rho0: g.rho0,
-                    alpha_kappa: g.alpha_kappa,
-                    alpha: g.alpha,
-                    lambda: g.lambda,
-                    rho1: g.rho1,
-                    rho3: g.rho3,
-                })
-                .collect(),
-        }),
-    };
-    pb::ControllerSpec {
-        kind: kind_to_proto(g.kind()) as i32,
-        gains: Some(gains),
-    }
-}
-
 /// A trajectory message; `field` prefixes every error path.
 pub fn trajectory(t: Option<&pb::Trajectory>, field: &str) -> Result<Trajectory, FieldError> {
     use pb::trajectory::Kind;
