@@ -5,6 +5,8 @@
 #   bash examples/edge-sim-demo.sh [path/to/torqued]
 #   DEMO_SECONDS=10 bash examples/edge-sim-demo.sh   # the figures in docs/edge.md
 #   MAX_MISSES=25 bash examples/edge-sim-demo.sh      # ride through more missed periods (CI)
+#   RT_PRIORITY=80 bash examples/edge-sim-demo.sh     # the cycle thread under SCHED_FIFO 80 (where
+#                                                     # the process may; refused: a warning, runs on)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bin="${1:-target/release/torqued}"
@@ -20,6 +22,7 @@ server="$(sed -n 's/^torqued serve: listening on //p' "$dir/serve.out")"
 sed -e "s|url = \"http://127.0.0.1:50051\"|url = \"http://$server\"|" \
     -e 's|control_listen = "127.0.0.1:9310"|control_listen = "127.0.0.1:0"|' \
     -e "s|^max_misses = 5 |max_misses = ${MAX_MISSES:-5} |" \
+    -e "s|^rt_priority = 0 |rt_priority = ${RT_PRIORITY:-0} |" \
     examples/edge-sim.toml >"$dir/edge.toml"
 "$bin" edge run --config "$dir/edge.toml" --log warn >"$dir/edge.out" 2>"$dir/edge.err" &
 for _ in $(seq 300); do grep -q "control endpoint on" "$dir/edge.out" && break; sleep 0.1; done

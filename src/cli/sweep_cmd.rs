@@ -322,11 +322,9 @@ pub fn run(args: &SweepArgs) -> Result<()> {
     let gains: Vec<ControllerGains> = ControllerKind::ALL
         .iter()
         .map(|k| match &tuned {
-            Some(t) => t
-                .iter()
-                .find(|g| g.kind() == *k)
-                .cloned()
-                .with_context(|| format!("--gains tuned: the gains file has no {} controller", k.id())),
+            Some(t) => t.iter().find(|g| g.kind() == *k).cloned().with_context(|| {
+                format!("--gains tuned: the gains file has no {} controller", k.id())
+            }),
             None => ControllerGains::preset(*k, &args.gains)
                 .with_context(|| format!("--gains: unknown preset '{}'", args.gains)),
         })

@@ -167,7 +167,14 @@ impl Shared {
 
     /// The newest state sample, if any.
     pub fn latest_state(&self) -> Option<JointState> {
-        self.state.read().map(|(_, w)| JointState::from_words(&w))
+        self.latest_state_versioned().map(|(_, s)| s)
+    }
+
+    /// The newest state sample with its version (see [`handoff::Latest::read`]).
+    pub fn latest_state_versioned(&self) -> Option<(u64, JointState)> {
+        self.state
+            .read()
+            .map(|(v, w)| (v, JointState::from_words(&w)))
     }
 
     pub(crate) fn publish_state(&self, s: &JointState) {
