@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 use torqued::client::{self, ClientConfig, ClientTls, ExperimentClient};
-use torqued::control::{ControllerGains, ControllerKind};
+use torqued::control::ControllerKind;
 use torqued::experiment::{self, series, spec_file};
 use torqued::reproduce::Run;
 use torqued::wire::proto::v1 as pb;
@@ -760,46 +760,7 @@ fn settings_md(spec: &pb::ExperimentSpec, server_version: &str) -> String {
                 let _ = writeln!(t, "not readable: {e}\n");
             }
             Ok(g) => {
-                let (names, rows): (Vec<&str>, Vec<Vec<f64>>) = match &g {
-                    ControllerGains::Fontsm(v) => (
-                        vec!["k", "alpha", "lambda", "k1", "k2", "b"],
-                        v.iter()
-                            .map(|g| vec![g.k, g.alpha, g.lambda, g.k1, g.k2, g.b])
-                            .collect(),
-                    ),
-                    ControllerGains::FontsmSta(v) => (
-                        vec!["k", "alpha", "lambda", "rho1", "rho3"],
-                        v.iter()
-                            .map(|g| vec![g.k, g.alpha, g.lambda, g.rho1, g.rho3])
-                            .collect(),
-                    ),
-                    ControllerGains::DfontsmSta(v) => (
-                        vec![
-                            "k0",
-                            "delta0",
-                            "rho0",
-                            "alpha_kappa",
-                            "alpha",
-                            "lambda",
-                            "rho1",
-                            "rho3",
-                        ],
-                        v.iter()
-                            .map(|g| {
-                                vec![
-                                    g.k0,
-                                    g.delta0,
-                                    g.rho0,
-                                    g.alpha_kappa,
-                                    g.alpha,
-                                    g.lambda,
-                                    g.rho1,
-                                    g.rho3,
-                                ]
-                            })
-                            .collect(),
-                    ),
-                };
+                let (names, rows) = g.table();
                 let _ = writeln!(t, "| joint | {} |", names.join(" | "));
                 let _ = writeln!(t, "|---|{}", "---:|".repeat(names.len()));
                 for (j, r) in rows.iter().enumerate() {

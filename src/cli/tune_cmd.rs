@@ -377,20 +377,20 @@ fn command_line() -> String {
 
 /// The gains in the proto's gain message shape: `{"dfontsm_sta": {"joints": [...]}}`.
 pub fn gains_json(g: &ControllerGains) -> Value {
-    match g {
-        ControllerGains::Fontsm(js) => json!({"fontsm": {"joints": js.iter().map(|g| json!({
-            "k": g.k, "alpha": g.alpha, "lambda": g.lambda, "k1": g.k1, "k2": g.k2, "b": g.b,
-        })).collect::<Vec<_>>()}}),
-        ControllerGains::FontsmSta(js) => json!({"fontsm_sta": {"joints": js.iter().map(|g| json!({
-            "k": g.k, "alpha": g.alpha, "lambda": g.lambda, "rho1": g.rho1, "rho3": g.rho3,
-        })).collect::<Vec<_>>()}}),
-        ControllerGains::DfontsmSta(js) => {
-            json!({"dfontsm_sta": {"joints": js.iter().map(|g| json!({
-            "k0": g.k0, "delta0": g.delta0, "rho0": g.rho0, "alpha_kappa": g.alpha_kappa,
-            "alpha": g.alpha, "lambda": g.lambda, "rho1": g.rho1, "rho3": g.rho3,
-        })).collect::<Vec<_>>()}})
-        }
-    }
+    let (names, rows) = g.table();
+    let joints: Vec<Value> = rows
+        .iter()
+        .map(|r| {
+            Value::Object(
+                names
+                    .iter()
+                    .map(|n| n.to_string())
+                    .zip(r.iter().map(|v| json!(v)))
+                    .collect(),
+            )
+        })
+        .collect();
+    json!({ g.kind().id(): { "joints": joints } })
 }
 
 fn result_json(t: &Tuned) -> Value {
@@ -488,35 +488,18 @@ pub fn gains_file(s: &Setup, results: &[Tuned], command: &str) -> String {
             "\n[[controllers]]\nkind = \"{}\"\njoints = [",
             t.kind.id()
         );
-        let rows: Vec<String> = match &t.gains {
-            ControllerGains::Fontsm(js) => js
-                .iter()
-                .map(|g| {
-                    format!(
-                        "  {{ k = {:?}, alpha = {:?}, lambda = {:?}, k1 = {:?}, k2 = {:?}, b = {:?} }}",
-                        g.k, g.alpha, g.lambda, g.k1, g.k2, g.b
-                    )
-                })
-                .collect(),
-            ControllerGains::FontsmSta(js) => js
-                .iter()
-                .map(|g| {
-                    format!(
-                        "  {{ k = {:?}, alpha = {:?}, lambda = {:?}, rho1 = {:?}, rho3 = {:?} }}",
-                        g.k, g.alpha, g.lambda, g.rho1, g.rho3
-                    )
-                })
-                .collect(),
-            ControllerGains::DfontsmSta(js) => js
-                .iter()
-                .map(|g| {
-                    format!(
-                        "  {{ k0 = {:?}, delta0 = {:?}, rho0 = {:?}, alpha_kappa = {:?}, alpha = {:?}, lambda = {:?}, rho1 = {:?}, rho3 = {:?} }}",
-                        g.k0, g.delta0, g.rho0, g.alpha_kappa, g.alpha, g.lambda, g.rho1, g.rho3
-                    )
-                })
-                .collect(),
-        };
+        let (names, values) = t.gains.table();
+        let rows: Vec<String> = values
+            .iter()
+            .map(|r| {
+                let cells: Vec<String> = names
+                    .iter()
+                    .zip(r)
+                    .map(|(n, v)| format!("{n} = {v:?}"))
+                    .collect();
+                format!("  {{ {} }}", cells.join(", "))
+            })
+            .collect();
         let _ = writeln!(out, "{}\n]", rows.join(",\n"));
     }
     out

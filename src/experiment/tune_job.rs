@@ -351,7 +351,7 @@ pub fn results(rec: &Record, plan: &Plan, rows: &[RunRow]) -> Result<TuneResults
     }];
     let mut tuned_gains = None;
     if let Some((index, (gains, objective))) = tuned {
-        let (names, per_joint) = gain_table(&gains);
+        let (names, per_joint) = gains.table();
         tables.push(pb::Table {
             title: "Tuned gains".into(),
             columns: names.iter().map(|n| n.to_string()).collect(),
@@ -378,50 +378,6 @@ pub fn results(rec: &Record, plan: &Plan, rows: &[RunRow]) -> Result<TuneResults
         tables,
         tuned: tuned_gains,
     })
-}
-
-/// Gain names and one row of values per joint.
-fn gain_table(g: &ControllerGains) -> (Vec<&'static str>, Vec<Vec<f64>>) {
-    match g {
-        ControllerGains::Fontsm(js) => (
-            vec!["k", "alpha", "lambda", "k1", "k2", "b"],
-            js.iter()
-                .map(|g| vec![g.k, g.alpha, g.lambda, g.k1, g.k2, g.b])
-                .collect(),
-        ),
-        ControllerGains::FontsmSta(js) => (
-            vec!["k", "alpha", "lambda", "rho1", "rho3"],
-            js.iter()
-                .map(|g| vec![g.k, g.alpha, g.lambda, g.rho1, g.rho3])
-                .collect(),
-        ),
-        ControllerGains::DfontsmSta(js) => (
-            vec![
-                "k0",
-                "delta0",
-                "rho0",
-                "alpha_kappa",
-                "alpha",
-                "lambda",
-                "rho1",
-                "rho3",
-            ],
-            js.iter()
-                .map(|g| {
-                    vec![
-                        g.k0,
-                        g.delta0,
-                        g.rho0,
-                        g.alpha_kappa,
-                        g.alpha,
-                        g.lambda,
-                        g.rho1,
-                        g.rho3,
-                    ]
-                })
-                .collect(),
-        ),
-    }
 }
 
 #[cfg(test)]

@@ -179,6 +179,51 @@ impl ControllerGains {
         }
     }
 
+    /// The gains' names, as the proto and spec files spell them, and one row of values per
+    /// joint in that order (for tables, reports and gain files).
+    pub fn table(&self) -> (&'static [&'static str], Vec<Vec<f64>>) {
+        match self {
+            ControllerGains::Fontsm(js) => (
+                &["k", "alpha", "lambda", "k1", "k2", "b"],
+                js.iter()
+                    .map(|g| vec![g.k, g.alpha, g.lambda, g.k1, g.k2, g.b])
+                    .collect(),
+            ),
+            ControllerGains::FontsmSta(js) => (
+                &["k", "alpha", "lambda", "rho1", "rho3"],
+                js.iter()
+                    .map(|g| vec![g.k, g.alpha, g.lambda, g.rho1, g.rho3])
+                    .collect(),
+            ),
+            ControllerGains::DfontsmSta(js) => (
+                &[
+                    "k0",
+                    "delta0",
+                    "rho0",
+                    "alpha_kappa",
+                    "alpha",
+                    "lambda",
+                    "rho1",
+                    "rho3",
+                ],
+                js.iter()
+                    .map(|g| {
+                        vec![
+                            g.k0,
+                            g.delta0,
+                            g.rho0,
+                            g.alpha_kappa,
+                            g.alpha,
+                            g.lambda,
+                            g.rho1,
+                            g.rho3,
+                        ]
+                    })
+                    .collect(),
+            ),
+        }
+    }
+
     pub fn dof(&self) -> usize {
         match self {
             ControllerGains::Fontsm(g) => g.len(),
