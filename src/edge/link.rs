@@ -304,7 +304,6 @@ async fn one_session(
     let mut seen = shared.state.version();
     // Each sample sent, and when, by seq modulo the ring (round trips, the recorder).
     let mut sent = [None::<(JointState, Instant)>; 64];
-    let mut last_seq_sent = u64::MAX;
     let n = cfg.dof;
     loop {
         tokio::select! {
@@ -315,10 +314,6 @@ async fn one_session(
                 // past what was read, or the next wake-up sends this same sample twice (the
                 // server refuses the second: "state.t_s … is not at least half a period after").
                 seen = seen.max(read);
-                if s.seq == last_seq_sent {
-                    continue;
-                }
-                last_seq_sent = s.seq;
                 if let Some(h) = pending.take_if(|h| s.t_s >= h.at_s) {
                     // Switch before this sample: it is the new stream's time 0.
                     (tx, inbound) = h.stream.split();

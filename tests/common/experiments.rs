@@ -21,6 +21,30 @@ pub async fn get(c: &mut ExperimentClient, id: &str) -> pb::Experiment {
     .into_inner()
 }
 
+/// Every message of a Watch of `id` until the experiment is finished, within `limit`.
+pub async fn watch_all(
+    c: &mut ExperimentClient,
+    id: &str,
+    limit: std::time::Duration,
+) -> Vec<pb::Experiment> {
+    let mut s = c
+        .watch(pb::WatchExperimentRequest {
+            experiment_id: id.into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut seen = Vec::new();
+    tokio::time::timeout(limit, async {
+        while let Some(e) = s.message().await.unwrap() {
+            seen.push(e);
+        }
+    })
+    .await
+    .unwrap_or_else(|_| panic!("{id} did not finish within {limit:?}"));
+    seen
+}
+
 pub fn state(e: &pb::Experiment) -> pb::ExperimentState {
     pb::ExperimentState::try_from(e.state).unwrap()
 }

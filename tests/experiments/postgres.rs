@@ -146,6 +146,28 @@ fn an_expired_lease_is_taken_over_and_a_hardware_run_fails_instead() {
     );
 }
 
+/// A `torqued serve` on the database at `url` (a 10 s lease, no admins, arms open) with
+/// `workers` workers, on an ephemeral loopback port.
+async fn pg_server(url: &str, workers: usize) -> std::net::SocketAddr {
+    let (listener, addr) = server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    let options = ServeOptions {
+        experiments: Some(ExperimentOptions {
+            storage: Storage::Postgres {
+                url: url.to_string(),
+                lease: Duration::from_secs(10),
+            },
+            workers,
+            admins: vec![],
+            arm_run_margin: torqued::experiment::arm_worker::DEFAULT_RUN_MARGIN,
+            arms: torqued::server::arms::ArmAccess::open(),
+            limits: Default::default(),
+        }),
+        ..Default::default()
+    };
+    tokio::spawn(server::serve_on(listener, options, std::future::pending()));
+    addr
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore = "needs PostgreSQL (bash .ci/run starts one)"]
 async fn two_servers_share_one_queue() {
@@ -153,22 +175,7 @@ async fn two_servers_share_one_queue() {
     let db = tokio::task::spawn_blocking(Database::new).await.unwrap();
     let mut urls = Vec::new();
     for _ in 0..2 {
-        let (listener, addr) = server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
-        let options = ServeOptions {
-            experiments: Some(ExperimentOptions {
-                storage: Storage::Postgres {
-                    url: db.url.clone(),
-                    lease: Duration::from_secs(10),
-                },
-                workers: 1,
-                admins: vec![],
-                arm_run_margin: torqued::experiment::arm_worker::DEFAULT_RUN_MARGIN,
-                arms: torqued::server::arms::ArmAccess::open(),
-                limits: Default::default(),
-            }),
-            ..Default::default()
-        };
-        tokio::spawn(server::serve_on(listener, options, std::future::pending()));
+        let addr = pg_server(&db.url, 1).await;
         urls.push(format!("http://{addr}"));
     }
     let mut a = client::experiments(&ClientConfig::plaintext(urls[0].clone()))
@@ -190,22 +197,10 @@ async fn two_servers_share_one_queue() {
     }
     // Followed through the other server, which did not take the submissions.
     for id in &ids {
-        let mut s = b
-            .watch(pb::WatchExperimentRequest {
-                experiment_id: id.clone(),
-            })
+        let last = crate::common::experiments::watch_all(&mut b, id, Duration::from_secs(60))
             .await
-            .unwrap()
-            .into_inner();
-        let mut last = None;
-        tokio::time::timeout(Duration::from_secs(60), async {
-            while let Some(e) = s.message().await.unwrap() {
-                last = Some(e);
-            }
-        })
-        .await
-        .expect("finished within a minute");
-        let last = last.unwrap();
+            .pop()
+            .expect("a Watch sends the experiment at least once");
         assert_eq!(
             last.state,
             pb::ExperimentState::Succeeded as i32,
@@ -351,22 +346,7 @@ fn a_replica_whose_clock_runs_behind_keeps_its_lease() {
 #[ignore = "needs PostgreSQL (bash .ci/run starts one)"]
 async fn watch_sees_another_replicas_change_while_others_are_announced() {
     let db = tokio::task::spawn_blocking(Database::new).await.unwrap();
-    let (listener, addr) = server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
-    let options = ServeOptions {
-        experiments: Some(ExperimentOptions {
-            storage: Storage::Postgres {
-                url: db.url.clone(),
-                lease: Duration::from_secs(10),
-            },
-            workers: 1,
-            admins: vec![],
-            arm_run_margin: torqued::experiment::arm_worker::DEFAULT_RUN_MARGIN,
-            arms: torqued::server::arms::ArmAccess::open(),
-            limits: Default::default(),
-        }),
-        ..Default::default()
-    };
-    tokio::spawn(server::serve_on(listener, options, std::future::pending()));
+    let addr = pg_server(&db.url, 1).await;
     let url = format!("http://{addr}");
     let mut c = client::experiments(&ClientConfig::plaintext(url.clone()))
         .await
@@ -473,22 +453,7 @@ async fn two_servers_share_one_tuning_job() {
     let db = tokio::task::spawn_blocking(Database::new).await.unwrap();
     let mut urls = Vec::new();
     for _ in 0..2 {
-        let (listener, addr) = server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
-        let options = ServeOptions {
-            experiments: Some(ExperimentOptions {
-                storage: Storage::Postgres {
-                    url: db.url.clone(),
-                    lease: Duration::from_secs(10),
-                },
-                workers: 2,
-                admins: vec![],
-                arm_run_margin: torqued::experiment::arm_worker::DEFAULT_RUN_MARGIN,
-                arms: torqued::server::arms::ArmAccess::open(),
-                limits: Default::default(),
-            }),
-            ..Default::default()
-        };
-        tokio::spawn(server::serve_on(listener, options, std::future::pending()));
+        let addr = pg_server(&db.url, 2).await;
         urls.push(format!("http://{addr}"));
     }
     let mut a = client::experiments(&ClientConfig::plaintext(urls[0].clone()))

@@ -56,22 +56,7 @@ async fn connect(addr: std::net::SocketAddr, token: Option<&str>) -> ExperimentC
 
 /// Every message of a Watch until the experiment is finished (bounded by a minute).
 async fn watch(c: &mut ExperimentClient, id: &str) -> Vec<pb::Experiment> {
-    let mut s = c
-        .watch(pb::WatchExperimentRequest {
-            experiment_id: id.into(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    let mut seen = Vec::new();
-    tokio::time::timeout(Duration::from_secs(60), async {
-        while let Some(e) = s.message().await.unwrap() {
-            seen.push(e);
-        }
-    })
-    .await
-    .expect("the experiment finishes within a minute");
-    seen
+    crate::common::experiments::watch_all(c, id, Duration::from_secs(60)).await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

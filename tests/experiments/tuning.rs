@@ -48,22 +48,10 @@ async fn serve(dir: &Path, workers: usize) -> ExperimentClient {
 
 /// Follows `id` until it is finished (a Watch, bounded by two minutes); the last message.
 pub async fn finished(c: &mut ExperimentClient, id: &str) -> pb::Experiment {
-    let mut s = c
-        .watch(pb::WatchExperimentRequest {
-            experiment_id: id.into(),
-        })
+    crate::common::experiments::watch_all(c, id, Duration::from_secs(120))
         .await
-        .unwrap()
-        .into_inner();
-    let mut last = None;
-    tokio::time::timeout(Duration::from_secs(120), async {
-        while let Some(e) = s.message().await.unwrap() {
-            last = Some(e);
-        }
-    })
-    .await
-    .expect("the tuning job finishes within two minutes");
-    last.unwrap()
+        .pop()
+        .expect("a Watch sends the experiment at least once")
 }
 
 pub async fn results(c: &mut ExperimentClient, id: &str) -> pb::ExperimentResults {

@@ -35,26 +35,13 @@ impl ServerChild {
             .stderr(Stdio::inherit())
             .spawn()
             .context("starting `torqued serve`")?;
-        let stdout = child.stdout.take().context("the server's stdout")?;
-        let mut stdout = BufReader::new(stdout);
         // One line per address, in the order of the --listen flags.
-        let mut addrs = Vec::with_capacity(2);
-        for _ in 0..1 + usize::from(unix.is_some()) {
-            let mut line = String::new();
-            stdout
-                .read_line(&mut line)
-                .context("reading the server's address")?;
-            match line.trim().strip_prefix("torqued serve: listening on ") {
-                Some(a) => addrs.push(a.to_string()),
-                None => {
-                    let _ = child.kill();
-                    bail!(
-                        "the server printed '{}' instead of its address",
-                        line.trim()
-                    );
-                }
-            }
-        }
+        let mut addrs = read_addresses(
+            &mut child,
+            1 + usize::from(unix.is_some()),
+            "torqued serve: listening on ",
+            "the server",
+        )?;
         let unix_addr = addrs.get(1).cloned();
         Ok(Self {
             addr: addrs.swap_remove(0),
@@ -67,6 +54,36 @@ impl ServerChild {
     pub(super) fn cpu_s(&self) -> Option<f64> {
         cpu_s_of(&self.child.id().to_string())
     }
+}
+
+/// The first `count` lines of a child's stdout, each `prefix` then an address (how `serve` and
+/// the echo partner announce where they listen); the child is killed if a line is not one.
+pub(super) fn read_addresses(
+    child: &mut Child,
+    count: usize,
+    prefix: &str,
+    who: &str,
+) -> Result<Vec<String>> {
+    let stdout = child
+        .stdout
+        .take()
+        .with_context(|| format!("{who}'s stdout"))?;
+    let mut stdout = BufReader::new(stdout);
+    let mut addrs = Vec::with_capacity(count);
+    for _ in 0..count {
+        let mut line = String::new();
+        stdout
+            .read_line(&mut line)
+            .with_context(|| format!("reading {who}'s address"))?;
+        match line.trim().strip_prefix(prefix) {
+            Some(a) => addrs.push(a.to_string()),
+            None => {
+                let _ = child.kill();
+                bail!("{who} printed '{}' instead of its address", line.trim());
+            }
+        }
+    }
+    Ok(addrs)
 }
 
 /// User + system CPU seconds of a process so far (Linux /proc; `None` elsewhere).

@@ -11,14 +11,14 @@
 //! With `--unix PATH` (for `loadgen --unix`) the same partner also echoes on a Unix domain
 //! socket there: the floor of the co-located transport, measured the same way.
 
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use tokio::sync::mpsc;
 
 use super::report::{histogram, Phase};
@@ -103,22 +103,12 @@ impl EchoChild {
             .stderr(Stdio::inherit())
             .spawn()
             .context("starting `torqued loadgen-tcp-echo`")?;
-        let stdout = child.stdout.take().context("the echo partner's stdout")?;
-        let mut stdout = BufReader::new(stdout);
-        let mut addrs = Vec::with_capacity(2);
-        for _ in 0..1 + usize::from(unix.is_some()) {
-            let mut line = String::new();
-            stdout
-                .read_line(&mut line)
-                .context("reading the echo partner's address")?;
-            match line.trim().strip_prefix("tcp-echo: listening on ") {
-                Some(a) => addrs.push(a.to_string()),
-                None => {
-                    let _ = child.kill();
-                    bail!("the echo partner printed '{}'", line.trim());
-                }
-            }
-        }
+        let mut addrs = super::server_child::read_addresses(
+            &mut child,
+            1 + usize::from(unix.is_some()),
+            "tcp-echo: listening on ",
+            "the echo partner",
+        )?;
         let unix = addrs
             .get(1)
             .and_then(|a| torqued::wire::unix_path(a))
