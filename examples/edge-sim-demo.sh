@@ -36,7 +36,7 @@ sleep "$seconds"
 status="$("$bin" edge status --agent "$agent")"
 echo "status after $seconds s armed: $status"
 curl -s "http://$agent/metrics" 2>/dev/null \
-  | grep -E '^torqued_edge_(cycles|misses|stops|overruns)_total|_seconds_(sum|count)|le="(2e-4|5e-4|1e-3|2e-3)"' || true
+  | grep -E '^torqued_edge_(cycles|misses|stops|overruns)_total|_seconds_(sum|count|max)|le="(2e-4|5e-4|1e-3|2e-3)"|longest_miss_streak' || true
 "$bin" edge stop --agent "$agent" >/dev/null
 grep -q '"phase":"running"' <<<"$status" || { echo "not running after the arm"; cat "$dir/edge.err"; exit 1; }
 echo "ok: the simulated arm ran under the server's torques, then stopped"

@@ -326,6 +326,10 @@ impl<B: CanBus> Cycle<B> {
         });
         self.shared.report.publish(&report.words());
         self.shared.stats.cycles.fetch_add(1, Ordering::Relaxed);
+        self.shared
+            .stats
+            .longest_miss_streak
+            .fetch_max(u64::from(report.misses), Ordering::Relaxed);
         self.shared.beat();
         self.k = self.k.saturating_add(1);
     }
@@ -441,7 +445,9 @@ impl<B: CanBus> Cycle<B> {
                 }
             }
             let now_s = self.k as f64 * self.period_s;
+            let began = Instant::now();
             self.step(now_s);
+            self.shared.stats.work.observe(began.elapsed());
             if self.cfg.lockstep {
                 self.wait_for_answer(LOCKSTEP_ANSWER_LIMIT);
             }

@@ -203,6 +203,36 @@ struct Current {
     reattach: bool,
 }
 
+/// Runs [`run`] on a thread of its own ("torqued-link"), on a current-thread runtime: the link
+/// task and its connection's task then share one thread, so a sample crosses one thread
+/// hand-off on its way out (the cycle's wake-up of this thread) and one on its way back (the
+/// cycle reading the command), none inside the link. With `rt_priority` > 0 the thread runs
+/// under SCHED_FIFO at that priority where the process may (a refusal is a warning; it runs
+/// on under the normal scheduler).
+pub fn spawn_thread(
+    cfg: LinkConfig,
+    shared: Arc<Shared>,
+    handovers: Option<mpsc::Receiver<Handover>>,
+    rt_priority: u8,
+) -> std::io::Result<std::thread::JoinHandle<()>> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    std::thread::Builder::new()
+        .name("torqued-link".into())
+        .spawn(move || {
+            let rt = crate::edge::config::Realtime {
+                priority: rt_priority,
+                cpu_core: None,
+                lock_memory: false,
+            };
+            for w in super::realtime::apply(&rt) {
+                tracing::warn!("link thread: {w}");
+            }
+            runtime.block_on(run(cfg, shared, handovers));
+        })
+}
+
 /// Runs until the shared shutdown flag: connect, create or re-attach, stream, reconnect; takes
 /// over the streams sent on `handovers` (`None`: no experiments).
 pub async fn run(
@@ -308,6 +338,7 @@ async fn one_session(
     loop {
         tokio::select! {
             v = next_state(shared, seen) => {
+                shared.stats.link_wake.observe(shared.since_state_published());
                 seen = v;
                 let Some((read, s)) = shared.latest_state_versioned() else { continue };
                 // The cycle may have published again between the wake-up and the read: wait

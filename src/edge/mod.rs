@@ -133,9 +133,24 @@ pub struct Stats {
     pub overruns: AtomicU64,
     /// Wake-up time minus the scheduled cycle start.
     pub jitter: Histogram,
+    /// The cycle's own work: read, update, write, feedback, publish.
+    pub work: Histogram,
+    /// The cycle published a state → the link sent it (the link's wake-up).
+    pub link_wake: Histogram,
     /// State sample sent → its torque command received (link side).
     pub round_trip: Histogram,
+    /// The longest run of consecutive cycles without a fresh torque while running (a stop for
+    /// missed deadlines ends one at `max_misses + 1`).
+    pub longest_miss_streak: AtomicU64,
     pub reconnects: AtomicU64,
+}
+
+/// Nanoseconds on the monotonic clock since the first call in this process: a time the cycle
+/// thread and the link can exchange in one atomic word.
+fn monotonic_ns() -> u64 {
+    static EPOCH: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
+    let epoch = EPOCH.get_or_init(std::time::Instant::now);
+    epoch.elapsed().as_nanos().min(u128::from(u64::MAX)) as u64
 }
 
 /// What the three parts share.
@@ -146,6 +161,8 @@ pub struct Shared {
     pub report: Latest<{ report::WORDS }>,
     /// Wakes the link when the cycle has published a state.
     pub state_waker: AtomicWaker,
+    /// When the cycle last published a state ([`monotonic_ns`]), for the link's wake-up time.
+    state_published_ns: AtomicU64,
     /// A Control stream is attached and answering.
     pub link_up: AtomicBool,
     /// Incremented by each operator request; the cycle acts on changes.
@@ -178,8 +195,17 @@ impl Shared {
     }
 
     pub(crate) fn publish_state(&self, s: &JointState) {
+        // Before the state, so a link that sees the state sees this time or a later one.
+        self.state_published_ns
+            .store(monotonic_ns(), Ordering::Release);
         self.state.publish(&s.words());
         self.state_waker.wake();
+    }
+
+    /// How long ago the cycle last published a state (the link's wake-up, when it just woke).
+    pub(crate) fn since_state_published(&self) -> std::time::Duration {
+        let at = self.state_published_ns.load(Ordering::Acquire);
+        std::time::Duration::from_nanos(monotonic_ns().saturating_sub(at))
     }
 
     pub(crate) fn publish_command(&self, c: &TorqueCommand) {
@@ -436,7 +462,10 @@ where
             (Some(rx), Some(tokio::spawn(experiments::run(ctx))))
         }
     };
-    let link = tokio::spawn(link::run(link_cfg, shared.clone(), handovers));
+    // One below the cycle: on a shared core the cycle comes first.
+    let link_priority = cfg.realtime.priority.saturating_sub(1);
+    let link = link::spawn_thread(link_cfg, shared.clone(), handovers, link_priority)
+        .map_err(|e| AgentError::Thread(format!("the link thread: {e}")))?;
     let control = tokio::spawn(operator::serve(listener, shared.clone(), token));
     let stats = tokio::spawn(log_stats(shared.clone()));
     let limit = watchdog::stall_limit(std::time::Duration::from_millis(u64::from(cfg.cycle_ms)));
@@ -476,7 +505,8 @@ where
     if let Some(x) = experiments {
         x.abort();
     }
-    let _ = link.await;
+    // The link sees the shutdown flag within its poll (20 ms) and ends.
+    let _ = tokio::task::spawn_blocking(move || link.join()).await;
     match shared.cycle_fault() {
         Some(f) => Err(AgentError::Cycle(f)),
         None => Ok(()),

@@ -121,10 +121,26 @@ pub fn metrics_text(shared: &Shared) -> String {
         "wake-up minus the scheduled cycle start",
         &mut out,
     );
+    s.work.render(
+        "torqued_edge_cycle_work_seconds",
+        "the cycle's own work: read, update, write, feedback, publish",
+        &mut out,
+    );
+    s.link_wake.render(
+        "torqued_edge_link_wake_seconds",
+        "the cycle published a state to the link sending it",
+        &mut out,
+    );
     s.round_trip.render(
         "torqued_edge_round_trip_seconds",
         "state sample sent to its torque received",
         &mut out,
+    );
+    let _ = writeln!(
+        out,
+        "# HELP torqued_edge_longest_miss_streak consecutive cycles without a fresh torque, at most\n\
+         # TYPE torqued_edge_longest_miss_streak gauge\ntorqued_edge_longest_miss_streak {}",
+        s.longest_miss_streak.load(Ordering::Relaxed)
     );
     out
 }

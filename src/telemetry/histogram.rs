@@ -1,5 +1,7 @@
 //! A fixed-bucket latency histogram on atomics: recording is one relaxed add per bucket search
-//! (no lock, no allocation), rendering is the Prometheus histogram text.
+//! (no lock, no allocation), rendering is the Prometheus histogram text, and beside it the
+//! largest observation (`NAME_max`, a gauge): where the worst stall of a long run shows, which a
+//! bucket past the last bound would not say.
 
 use std::fmt::Write as _;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -14,6 +16,7 @@ const BOUNDS_S: [f64; 16] = [
 pub struct Histogram {
     counts: [AtomicU64; BOUNDS_S.len() + 1],
     sum_ns: AtomicU64,
+    max_ns: AtomicU64,
 }
 
 impl Default for Histogram {
@@ -21,6 +24,7 @@ impl Default for Histogram {
         Self {
             counts: std::array::from_fn(|_| AtomicU64::new(0)),
             sum_ns: AtomicU64::new(0),
+            max_ns: AtomicU64::new(0),
         }
     }
 }
@@ -33,8 +37,14 @@ impl Histogram {
             .position(|&b| s <= b)
             .unwrap_or(BOUNDS_S.len());
         self.counts[i].fetch_add(1, Ordering::Relaxed);
-        self.sum_ns
-            .fetch_add(d.as_nanos().min(u64::MAX as u128) as u64, Ordering::Relaxed);
+        let ns = d.as_nanos().min(u64::MAX as u128) as u64;
+        self.sum_ns.fetch_add(ns, Ordering::Relaxed);
+        self.max_ns.fetch_max(ns, Ordering::Relaxed);
+    }
+
+    /// The largest observation so far (zero before the first).
+    pub fn max(&self) -> Duration {
+        Duration::from_nanos(self.max_ns.load(Ordering::Relaxed))
     }
 
     /// Observations so far.
@@ -59,6 +69,11 @@ impl Histogram {
         }
         let sum = self.sum_ns.load(Ordering::Relaxed) as f64 * 1e-9;
         let _ = writeln!(out, "{name}_sum {sum:e}\n{name}_count {cumulative}");
+        let max = self.max().as_secs_f64();
+        let _ = writeln!(
+            out,
+            "# HELP {name}_max the largest of {name}\n# TYPE {name}_max gauge\n{name}_max {max:e}"
+        );
     }
 }
 
@@ -84,5 +99,7 @@ mod tests {
             out.contains("x_bucket{le=\"+Inf\"} 5\nx_sum 1.000705e0\nx_count 5\n"),
             "{out}"
         );
+        assert_eq!(h.max(), Duration::from_secs(1));
+        assert!(out.contains("# TYPE x_max gauge\nx_max 1e0\n"), "{out}");
     }
 }

@@ -128,7 +128,11 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
     let server_socket = socket_dir.as_ref().map(|d| d.0.join("torqued.sock"));
     let server = match &args.target {
         Some(_) => None,
-        None => Some(ServerChild::start(args.sessions, server_socket.as_deref())?),
+        None => Some(ServerChild::start(
+            args.sessions,
+            args.sessions.div_ceil(n_connections),
+            server_socket.as_deref(),
+        )?),
     };
     let url = match (&args.target, &server) {
         (Some(t), _) => t.clone(),

@@ -7,6 +7,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
+use torqued::server::DEFAULT_MAX_STREAMS_PER_CONNECTION;
 
 /// The server child: killed (SIGTERM, then SIGKILL) when dropped.
 pub(super) struct ServerChild {
@@ -14,16 +15,39 @@ pub(super) struct ServerChild {
     pub(super) addr: String,
     /// `unix:PATH`, when it also listens on a Unix socket.
     pub(super) unix_addr: Option<String>,
+    /// The child's config file (only when it needs more streams per connection than the
+    /// default), removed when dropped.
+    config: Option<std::path::PathBuf>,
 }
 
 impl ServerChild {
     /// Starts `torqued serve` on an ephemeral loopback port and, with `unix`, also on a Unix
     /// socket at that path (one server for both, so the two transports are compared on the same
-    /// process).
-    pub(super) fn start(sessions: usize, unix: Option<&Path>) -> Result<Self> {
+    /// process). `streams_per_connection`: how many Control streams share one connection
+    /// (`--connections` fewer than `--sessions`); above the server's default a config file says
+    /// so, or the streams past it would wait for a free slot for ever.
+    pub(super) fn start(
+        sessions: usize,
+        streams_per_connection: usize,
+        unix: Option<&Path>,
+    ) -> Result<Self> {
         let exe = std::env::current_exe().context("locating the torqued binary")?;
         let mut cmd = Command::new(exe);
         cmd.args(["serve", "--listen", "127.0.0.1:0", "--log", "warn"]);
+        let config = if streams_per_connection > DEFAULT_MAX_STREAMS_PER_CONNECTION as usize {
+            let path = std::env::temp_dir()
+                .join(format!("torqued-loadgen-{}-serve.toml", std::process::id()));
+            // A Control stream, the unary calls beside it, and EchoStream's phase.
+            let text = format!(
+                "[server]\nmax_streams_per_connection = {}\n",
+                (streams_per_connection + 8).min(1000)
+            );
+            std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+            cmd.arg("--config").arg(&path);
+            Some(path)
+        } else {
+            None
+        };
         if let Some(p) = unix {
             cmd.arg("--listen").arg(format!("unix:{}", p.display()));
         }
@@ -47,6 +71,7 @@ impl ServerChild {
             addr: addrs.swap_remove(0),
             unix_addr,
             child,
+            config,
         })
     }
 
@@ -98,6 +123,9 @@ pub(super) fn cpu_s_of(pid: &str) -> Option<f64> {
 
 impl Drop for ServerChild {
     fn drop(&mut self) {
+        if let Some(p) = &self.config {
+            let _ = std::fs::remove_file(p);
+        }
         let pid = self.child.id().to_string();
         let _ = Command::new("kill").args(["-TERM", &pid]).status();
         for _ in 0..200 {

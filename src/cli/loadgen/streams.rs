@@ -165,6 +165,22 @@ pub(super) fn log_send(sent_at: &[AtomicU64], k: u64, epoch: Instant) {
     sent_at[k as usize].store(epoch.elapsed().as_nanos().max(1) as u64, Ordering::Release);
 }
 
+/// How long a stream may take to open before the run gives up on it.
+const OPEN_LIMIT: Duration = Duration::from_secs(10);
+
+/// `open` within [`OPEN_LIMIT`]: a server that takes fewer streams per connection than share
+/// one (`--connections`) keeps the rest waiting for a free slot, which would hang the run.
+async fn within_open_limit<T>(open: impl std::future::Future<Output = Result<T>>) -> Result<T> {
+    match tokio::time::timeout(OPEN_LIMIT, open).await {
+        Ok(r) => r,
+        Err(_) => bail!(
+            "a stream did not open within {} s: does the server take fewer concurrent streams \
+             per connection than --sessions/--connections? (server.max_streams_per_connection)",
+            OPEN_LIMIT.as_secs()
+        ),
+    }
+}
+
 pub(super) async fn control_stream(mut client: Client, ctx: StreamCtx) -> Result<StreamResult> {
     let StreamCtx {
         n,
@@ -185,8 +201,8 @@ pub(super) async fn control_stream(mut client: Client, ctx: StreamCtx) -> Result
             .id;
         let stream = client.open(&id).await.context("opening Control")?;
         anyhow::Ok((id, stream))
-    }
-    .await;
+    };
+    let opened = within_open_limit(opened).await;
     // Every stream passes the barrier, ready or not, so that a failure cannot hang the others.
     ready.wait().await;
     let (id, stream) = opened?;
@@ -242,11 +258,14 @@ pub(super) async fn echo_stream(mut client: Client, ctx: StreamCtx) -> Result<St
     }
     .encode_to_vec();
     let (tx, rx) = mpsc::channel::<pb::EchoRequest>(256);
-    let opened = client
-        .raw()
-        .echo_stream(ReceiverStream::new(rx))
-        .await
-        .context("opening EchoStream");
+    let opened = within_open_limit(async {
+        client
+            .raw()
+            .echo_stream(ReceiverStream::new(rx))
+            .await
+            .context("opening EchoStream")
+    })
+    .await;
     ready.wait().await;
     let inbound = opened?.into_inner();
     let sent_at = send_log(n);
