@@ -5,8 +5,12 @@
 #   bash examples/edge-sim-demo.sh [path/to/torqued]
 #   DEMO_SECONDS=10 bash examples/edge-sim-demo.sh   # the figures in docs/edge.md
 #   MAX_MISSES=25 bash examples/edge-sim-demo.sh      # ride through more missed periods (CI)
-#   RT_PRIORITY=80 bash examples/edge-sim-demo.sh     # the cycle thread under SCHED_FIFO 80 (where
-#                                                     # the process may; refused: a warning, runs on)
+#   RT_PRIORITY=80 bash examples/edge-sim-demo.sh     # the cycle thread under SCHED_FIFO 80, the
+#                                                     # link's at 79 (where the process may;
+#                                                     # refused: a warning, runs on)
+#   FLOOR=1 bash examples/edge-sim-demo.sh            # also cyclictest (rt-tests) over the armed
+#                                                     # seconds, at RT_PRIORITY + 1: the host's own
+#                                                     # wake-up floor in the same window
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bin="${1:-target/release/torqued}"
@@ -32,11 +36,22 @@ echo "agent up at $agent, server at $server"
 for _ in $(seq 100); do "$bin" edge status --agent "$agent" | grep -q '"link_up":true' && break; sleep 0.1; done
 "$bin" edge arm --agent "$agent" >/dev/null
 seconds="${DEMO_SECONDS:-3}"
+if [ -n "${FLOOR:-}" ]; then
+  command -v cyclictest >/dev/null || { echo "FLOOR=1: cyclictest not found (apt-get install rt-tests)"; exit 1; }
+  cyclictest -m -p "$(( ${RT_PRIORITY:-0} + 1 ))" -i 2000 -t 1 -D "$seconds" -q -h 50000 >"$dir/floor.out" 2>&1 &
+  floor_pid=$!
+fi
 sleep "$seconds"
 status="$("$bin" edge status --agent "$agent")"
 echo "status after $seconds s armed: $status"
 curl -s "http://$agent/metrics" 2>/dev/null \
   | grep -E '^torqued_edge_(cycles|misses|stops|overruns)_total|_seconds_(sum|count|max)|le="(2e-4|5e-4|1e-3|2e-3)"|longest_miss_streak' || true
+if [ -n "${FLOOR:-}" ]; then
+  wait "$floor_pid" || true
+  echo "host wake-up floor (cyclictest, 500 Hz, same window): $(grep -E '^# (Max|Avg) Latencies' "$dir/floor.out" | tr '\n' ' ')µs;" \
+    "wake-ups >= 1 ms: $(awk '/^[0-9]/ && $1 >= 1000 {n += $2} END {print n + 0}' "$dir/floor.out")," \
+    ">= 5 ms: $(awk '/^[0-9]/ && $1 >= 5000 {n += $2} END {print n + 0}' "$dir/floor.out")"
+fi
 "$bin" edge stop --agent "$agent" >/dev/null
 grep -q '"phase":"running"' <<<"$status" || { echo "not running after the arm"; cat "$dir/edge.err"; exit 1; }
 echo "ok: the simulated arm ran under the server's torques, then stopped"
