@@ -680,6 +680,7 @@ mod tests {
         let k = c.cfg.max_misses as u64;
         run(&mut c, &shared, k, None);
         assert_eq!(c.phase(), Phase::Running, "{k} misses are ridden through");
+        assert_eq!(shared.stats.longest_miss_streak.load(Ordering::Relaxed), k);
         run(&mut c, &shared, 1, None);
         assert_eq!(stopped_for(&c), StopReason::MissedDeadlines(k as u32 + 1));
     }

@@ -190,6 +190,11 @@ fn the_sim_twin_tracks_the_benchmark_as_well_as_the_closed_loop() {
     assert!(enabling_cycles <= 5, "{enabling_cycles} cycles to enable");
     assert_eq!(cycle.phase(), Phase::Running, "the run never stopped");
     assert_eq!(shared.stats.misses.load(Ordering::Relaxed), 0);
+    // Lockstep: every sample woke the link once, went out once and came back once.
+    assert_eq!(shared.stats.link_wake.count(), steps);
+    assert_eq!(shared.stats.round_trip.count(), steps);
+    assert!(shared.stats.round_trip.max() > Duration::ZERO);
+    assert_eq!(shared.stats.longest_miss_streak.load(Ordering::Relaxed), 0);
 
     let limits: Vec<f64> = cfg.envelope.torque_limit_nm[..4].to_vec();
     let (reference, _) = closed_loop_reference(&case, &limits);
