@@ -315,7 +315,8 @@ impl JointConfig {
 /// does not permit it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Realtime {
-    /// SCHED_FIFO priority 1..=99; 0 leaves the thread under the normal scheduler.
+    /// SCHED_FIFO priority 1..=99; 0 leaves the thread under the normal scheduler. The link's
+    /// thread runs one below it (`edge::link::spawn_thread`; at 1, the link stays normal).
     pub priority: u8,
     /// Pin the cycle thread to this core.
     pub cpu_core: Option<usize>,
