@@ -75,10 +75,11 @@ pub struct LoadgenArgs {
     json: bool,
 }
 
-/// A private directory for the run's Unix sockets (mode 0700), removed when dropped.
-struct SocketDir(std::path::PathBuf);
+/// The run's private directory (mode 0700): its Unix sockets and the server child's config,
+/// removed when dropped.
+struct RunDir(std::path::PathBuf);
 
-impl SocketDir {
+impl RunDir {
     fn create() -> Result<Self> {
         use std::os::unix::fs::DirBuilderExt;
         let dir = std::env::temp_dir().join(format!("torqued-loadgen-{}", std::process::id()));
@@ -92,7 +93,7 @@ impl SocketDir {
     }
 }
 
-impl Drop for SocketDir {
+impl Drop for RunDir {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.0);
     }
@@ -124,13 +125,14 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
     let per_slice = (args.rate * slice_s).round().max(1.0) as u64;
     let slices = n.div_ceil(per_slice);
     let period = Duration::from_secs_f64(1.0 / args.rate);
-    let socket_dir = args.unix.then(SocketDir::create).transpose()?;
-    let server_socket = socket_dir.as_ref().map(|d| d.0.join("torqued.sock"));
+    let run_dir = RunDir::create()?;
+    let server_socket = args.unix.then(|| run_dir.0.join("torqued.sock"));
     let server = match &args.target {
         Some(_) => None,
         None => Some(ServerChild::start(
             args.sessions,
             args.sessions.div_ceil(n_connections),
+            &run_dir.0,
             server_socket.as_deref(),
         )?),
     };
@@ -164,7 +166,7 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
             identity_pem: None,
         });
     }
-    let floor_socket = socket_dir.as_ref().map(|d| d.0.join("floor.sock"));
+    let floor_socket = args.unix.then(|| run_dir.0.join("floor.sock"));
     let floor = tcp_floor::EchoChild::start(floor_socket.as_deref())?;
     let unix_url = server.as_ref().and_then(|s| s.unix_addr.clone());
     if args.unix && (unix_url.is_none() || floor.unix.is_none()) {
@@ -340,7 +342,7 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
     })?;
     drop(server);
     drop(floor);
-    drop(socket_dir);
+    drop(run_dir);
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {

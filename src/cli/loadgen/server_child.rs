@@ -15,39 +15,33 @@ pub(super) struct ServerChild {
     pub(super) addr: String,
     /// `unix:PATH`, when it also listens on a Unix socket.
     pub(super) unix_addr: Option<String>,
-    /// The child's config file (only when it needs more streams per connection than the
-    /// default), removed when dropped.
-    config: Option<std::path::PathBuf>,
 }
 
 impl ServerChild {
     /// Starts `torqued serve` on an ephemeral loopback port and, with `unix`, also on a Unix
     /// socket at that path (one server for both, so the two transports are compared on the same
     /// process). `streams_per_connection`: how many Control streams share one connection
-    /// (`--connections` fewer than `--sessions`); above the server's default a config file says
-    /// so, or the streams past it would wait for a free slot for ever.
+    /// (`--connections` fewer than `--sessions`); above the server's default a config file in
+    /// `run_dir` says so, or the streams past it would wait for a free slot for ever.
     pub(super) fn start(
         sessions: usize,
         streams_per_connection: usize,
+        run_dir: &Path,
         unix: Option<&Path>,
     ) -> Result<Self> {
         let exe = std::env::current_exe().context("locating the torqued binary")?;
         let mut cmd = Command::new(exe);
         cmd.args(["serve", "--listen", "127.0.0.1:0", "--log", "warn"]);
-        let config = if streams_per_connection > DEFAULT_MAX_STREAMS_PER_CONNECTION as usize {
-            let path = std::env::temp_dir()
-                .join(format!("torqued-loadgen-{}-serve.toml", std::process::id()));
-            // A Control stream, the unary calls beside it, and EchoStream's phase.
+        if streams_per_connection > DEFAULT_MAX_STREAMS_PER_CONNECTION as usize {
+            let path = run_dir.join("serve.toml");
+            // A Control stream per session, and room for the unary calls beside them.
             let text = format!(
                 "[server]\nmax_streams_per_connection = {}\n",
                 (streams_per_connection + 8).min(1000)
             );
             std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
             cmd.arg("--config").arg(&path);
-            Some(path)
-        } else {
-            None
-        };
+        }
         if let Some(p) = unix {
             cmd.arg("--listen").arg(format!("unix:{}", p.display()));
         }
@@ -71,7 +65,6 @@ impl ServerChild {
             addr: addrs.swap_remove(0),
             unix_addr,
             child,
-            config,
         })
     }
 
@@ -123,9 +116,6 @@ pub(super) fn cpu_s_of(pid: &str) -> Option<f64> {
 
 impl Drop for ServerChild {
     fn drop(&mut self) {
-        if let Some(p) = &self.config {
-            let _ = std::fs::remove_file(p);
-        }
         let pid = self.child.id().to_string();
         let _ = Command::new("kill").args(["-TERM", &pid]).status();
         for _ in 0..200 {
