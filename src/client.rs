@@ -1,5 +1,6 @@
 //! A typed Rust client of `torqued.v1.ControlService`: connect (plaintext, TLS or mTLS, with or
-//! without a bearer token), manage sessions, and drive one over a Control stream. `torqued
+//! without a bearer token), manage sessions, and drive one over a Control stream (or several over
+//! one ControlBatch stream: [`Client::open_batch`]). `torqued
 //! loadgen`, the edge agent's link (`agent::link`) and the tests use it.
 //!
 //! ```no_run
@@ -16,6 +17,10 @@
 //!     Ok(())
 //! }
 //! ```
+
+mod batch;
+
+pub use batch::{BatchSender, BatchStream};
 
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;

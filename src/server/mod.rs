@@ -15,6 +15,7 @@
 pub mod agents;
 pub mod arms;
 pub mod auth;
+mod batch_stream;
 pub mod config;
 pub mod errors;
 pub mod experiments;
@@ -22,6 +23,8 @@ pub mod listener;
 pub mod quota;
 pub mod registry;
 mod stream;
+
+pub use batch_stream::MAX_BATCH_SESSIONS;
 
 use std::net::SocketAddr;
 use std::pin::Pin;
@@ -175,6 +178,7 @@ fn event(kind: pb::EventKind, message: String, field: String, seq: u64) -> pb::C
 }
 
 type ControlStream = Pin<Box<dyn Stream<Item = Result<pb::ControlResponse, Status>> + Send>>;
+type BatchStream = Pin<Box<dyn Stream<Item = Result<pb::BatchResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl ControlService for Service {
@@ -255,6 +259,16 @@ impl ControlService for Service {
         result
     }
 
+    type ControlBatchStream = BatchStream;
+
+    async fn control_batch(
+        &self,
+        request: Request<Streaming<pb::BatchRequest>>,
+    ) -> Result<Response<Self::ControlBatchStream>, Status> {
+        let result = self.attach_batch(request).await;
+        result
+    }
+
     type EchoStreamStream = Pin<Box<dyn Stream<Item = Result<pb::EchoResponse, Status>> + Send>>;
 
     async fn echo_stream(
@@ -296,34 +310,105 @@ impl Service {
     ) -> Result<Response<ControlStream>, Status> {
         let caller = principal_of(&request)?;
         let mut inbound = request.into_inner();
-        let limit = self.registry.limits().attach_timeout;
-        let first = tokio::time::timeout(limit, inbound.message())
-            .await
-            .map_err(|_| {
-                Status::deadline_exceeded(format!(
-                    "attach: none within {} s of opening the Control stream",
-                    limit.as_secs_f64()
-                ))
-            })??
-            .ok_or_else(|| Status::invalid_argument("attach: the stream ended before an attach"))?;
+        let first = self.first_message(&mut inbound, "Control").await?;
         let Some(pb::control_request::Msg::Attach(attach)) = first.msg else {
             return Err(Status::invalid_argument(
                 "attach: the first message of a Control stream must be an attach",
             ));
         };
-        let (core, info, closed) = self.registry.attach(&attach.session_id, &caller)?;
-        tracing::info!(session = %info.id, owner = %caller, "stream attached");
-        let attached = stream::Attached::new(
-            core,
-            info,
-            closed,
-            self.registry.clone(),
+        let held = self.hold(&attach.session_id, &caller)?;
+        tracing::info!(session = %held.info.id, owner = %caller, "stream attached");
+        let attached =
+            stream::Attached::new(held, self.metrics.clone(), self.stopping.clone(), inbound);
+        Ok(Response::new(
+            Box::pin(attached.into_stream()) as ControlStream
+        ))
+    }
+
+    /// Reads the batch attach, takes every session's core (all or none), and returns the reply
+    /// stream that serves them.
+    async fn attach_batch(
+        &self,
+        request: Request<Streaming<pb::BatchRequest>>,
+    ) -> Result<Response<BatchStream>, Status> {
+        let caller = principal_of(&request)?;
+        let mut inbound = request.into_inner();
+        let first = self.first_message(&mut inbound, "ControlBatch").await?;
+        let Some(pb::batch_request::Msg::Attach(attach)) = first.msg else {
+            return Err(Status::invalid_argument(
+                "attach: the first message of a ControlBatch stream must be an attach",
+            ));
+        };
+        let ids = &attach.session_ids;
+        if ids.is_empty() || ids.len() > MAX_BATCH_SESSIONS {
+            return Err(convert::invalid(
+                "attach.session_ids",
+                format!(
+                    "must name 1 to {MAX_BATCH_SESSIONS} sessions, got {}",
+                    ids.len()
+                ),
+            )
+            .into());
+        }
+        let mut held = Vec::with_capacity(ids.len());
+        for (i, id) in ids.iter().enumerate() {
+            if let Some(j) = ids[..i].iter().position(|earlier| earlier == id) {
+                return Err(convert::invalid(
+                    &format!("attach.session_ids[{i}]"),
+                    format!("session {id} is already named at [{j}]"),
+                )
+                .into());
+            }
+            // On an error the cores already taken go back to the registry as `held` drops.
+            let h = self.hold(id, &caller).map_err(|e| {
+                let field = format!("attach.session_ids[{i}]");
+                let mut s = Status::new(e.code(), format!("{field}: {}", e.message()));
+                if let Ok(v) = field.parse() {
+                    s.metadata_mut().insert(convert::FIELD_TRAILER, v);
+                }
+                s
+            })?;
+            held.push(h);
+        }
+        tracing::info!(sessions = held.len(), owner = %caller, "batch stream attached");
+        let attached = batch_stream::BatchAttached::new(
+            held,
             self.metrics.clone(),
             self.stopping.clone(),
             inbound,
         );
         Ok(Response::new(
-            Box::pin(attached.into_stream()) as ControlStream
+            Box::pin(attached.into_stream()) as BatchStream
+        ))
+    }
+
+    /// A stream's first message, within the attach timeout.
+    async fn first_message<T: prost::Message + Default>(
+        &self,
+        inbound: &mut Streaming<T>,
+        rpc: &str,
+    ) -> Result<T, Status> {
+        let limit = self.registry.limits().attach_timeout;
+        tokio::time::timeout(limit, inbound.message())
+            .await
+            .map_err(|_| {
+                Status::deadline_exceeded(format!(
+                    "attach: none within {} s of opening the {rpc} stream",
+                    limit.as_secs_f64()
+                ))
+            })??
+            .ok_or_else(|| Status::invalid_argument("attach: the stream ended before an attach"))
+    }
+
+    /// Takes one session's core from the registry for a stream.
+    fn hold(&self, id: &str, caller: &auth::Principal) -> Result<stream::Held, Status> {
+        let (core, info, closed) = self.registry.attach(id, caller)?;
+        Ok(stream::Held::new(
+            core,
+            info,
+            closed,
+            self.registry.clone(),
+            self.metrics.clone(),
         ))
     }
 }

@@ -1,10 +1,11 @@
-//! One attached Control stream: the loop read → step → reply, for one session.
+//! One attached Control stream: the loop read → step → reply, for one session; and [`Held`], a
+//! session's core while any stream (this one or a [`super::batch_stream`]) holds it.
 //!
 //! The reply stream *is* the loop: each poll by the transport reads the next client message,
 //! steps the controller and yields the answer. No task or channel sits between the inbound
 //! messages and the replies, so a sample costs no extra task wake-up. The session's core lives in
 //! the stream's state and goes back to the registry when the stream ends or is dropped (client
-//! gone, connection broken, server stopping), by [`Attached`]'s `Drop`.
+//! gone, connection broken, server stopping), by [`Held`]'s `Drop`.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -20,24 +21,20 @@ use crate::telemetry::Metrics;
 use crate::wire::convert;
 use crate::wire::proto::v1 as pb;
 
-/// A session's core while a stream holds it.
-pub(super) struct Attached {
+/// A session's core while a stream holds it, given back to the registry when dropped; and the
+/// per-sample work every stream kind shares (validate, step, count).
+pub(super) struct Held {
     /// `Some` until dropped.
     core: Option<Box<Session>>,
-    info: SessionInfo,
+    pub(super) info: SessionInfo,
     registry: Arc<Registry>,
     closed: Arc<AtomicBool>,
     metrics: Arc<Metrics>,
-    stopping: tokio::sync::watch::Receiver<bool>,
-    inbound: Streaming<pb::ControlRequest>,
+    /// The last step's output, overwritten by the next (no allocation per sample).
     cmd: Command,
-    /// A reply owed before the next message is read (the trajectory-end event after its torque).
-    pending: Option<pb::ControlResponse>,
-    greeted: bool,
-    ended: bool,
 }
 
-impl Drop for Attached {
+impl Drop for Held {
     fn drop(&mut self) {
         self.metrics
             .streams_attached
@@ -52,18 +49,25 @@ impl Drop for Attached {
     }
 }
 
-/// What the stream yields.
-pub(super) type Item = Result<pb::ControlResponse, Status>;
+/// What one state sample gave.
+pub(super) enum Stepped {
+    /// The torque; `ended` when the trajectory ended at this sample (an event follows).
+    Torque {
+        torque: pb::TorqueCommand,
+        ended: bool,
+    },
+    /// The sample was refused (a SAMPLE_REJECTED event); the session is unchanged.
+    Rejected(pb::Event),
+}
 
-impl Attached {
+impl Held {
+    /// Takes a core the registry handed out (`Registry::attach`).
     pub(super) fn new(
         core: Box<Session>,
         info: SessionInfo,
         closed: Arc<AtomicBool>,
         registry: Arc<Registry>,
         metrics: Arc<Metrics>,
-        stopping: tokio::sync::watch::Receiver<bool>,
-        inbound: Streaming<pb::ControlRequest>,
     ) -> Self {
         metrics.streams_attached.fetch_add(1, Ordering::Relaxed);
         Self {
@@ -72,9 +76,149 @@ impl Attached {
             registry,
             closed,
             metrics,
+            cmd: Command::default(),
+        }
+    }
+
+    /// Whether the session was closed (CloseSession) while the stream held it.
+    pub(super) fn is_closed(&self) -> bool {
+        self.closed.load(Ordering::Acquire)
+    }
+
+    /// One state sample: a torque, or a rejection that changed nothing.
+    pub(super) fn state(&mut self, s: &pb::StateSample, received: Instant) -> Stepped {
+        let Some(core) = self.core.as_mut() else {
+            return Stepped::Rejected(event_message(
+                pb::EventKind::SampleRejected,
+                "internal: the session's core is gone".into(),
+                String::new(),
+                s.seq,
+            ));
+        };
+        let sample = StateSample {
+            seq: s.seq,
+            t_s: s.t_s,
+            q_rad: &s.q_rad,
+            qd_rad_s: &s.qd_rad_s,
+            restart: s.restart,
+        };
+        let cmd = &mut self.cmd;
+        let stepped = core.step(&sample, cmd);
+        self.metrics.step.observe(received.elapsed());
+        match stepped {
+            Ok(()) => {
+                self.metrics.samples.fetch_add(1, Ordering::Relaxed);
+                Stepped::Torque {
+                    torque: convert::torque(cmd, core.dof()),
+                    ended: cmd.trajectory_ended,
+                }
+            }
+            Err(r) => {
+                self.metrics
+                    .samples_rejected
+                    .fetch_add(1, Ordering::Relaxed);
+                tracing::debug!(
+                    session = %self.info.id, seq = s.seq, field = %r.field, reason = %r.reason,
+                    "sample rejected"
+                );
+                Stepped::Rejected(event_message(
+                    pb::EventKind::SampleRejected,
+                    r.reason,
+                    r.field,
+                    s.seq,
+                ))
+            }
+        }
+    }
+
+    /// A trajectory update: `None` when accepted (no reply), else the rejection event.
+    pub(super) fn update(&mut self, u: &pb::TrajectoryUpdate) -> Option<pb::Event> {
+        let core = self.core.as_mut()?;
+        let result = convert::trajectory(u.trajectory.as_ref(), "trajectory")
+            .and_then(|t| convert::update_mode(u).map(|m| (t, m)))
+            .map_err(|e| (String::new(), e.to_string()))
+            .and_then(|(t, m)| {
+                core.update_trajectory(t, m)
+                    .map_err(|r| (r.field, r.reason))
+            });
+        match result {
+            Ok(()) => {
+                self.metrics
+                    .updates_accepted
+                    .fetch_add(1, Ordering::Relaxed);
+                tracing::debug!(session = %self.info.id, "trajectory updated");
+                None
+            }
+            Err((field, reason)) => {
+                self.metrics
+                    .updates_rejected
+                    .fetch_add(1, Ordering::Relaxed);
+                tracing::debug!(
+                    session = %self.info.id, field = %field, reason = %reason,
+                    "trajectory update rejected"
+                );
+                Some(event_message(
+                    pb::EventKind::UpdateRejected,
+                    reason,
+                    field,
+                    0,
+                ))
+            }
+        }
+    }
+}
+
+/// The event a sample whose trajectory ended is followed by.
+pub(super) fn trajectory_end_event(seq: u64) -> pb::Event {
+    event_message(
+        pb::EventKind::TrajectoryEnd,
+        "the trajectory ended; holding its last point".into(),
+        String::new(),
+        seq,
+    )
+}
+
+pub(super) fn event_message(
+    kind: pb::EventKind,
+    message: String,
+    field: String,
+    seq: u64,
+) -> pb::Event {
+    pb::Event {
+        kind: kind as i32,
+        message,
+        field,
+        seq,
+    }
+}
+
+/// A Control stream's session.
+pub(super) struct Attached {
+    held: Held,
+    metrics: Arc<Metrics>,
+    stopping: tokio::sync::watch::Receiver<bool>,
+    inbound: Streaming<pb::ControlRequest>,
+    /// A reply owed before the next message is read (the trajectory-end event after its torque).
+    pending: Option<pb::ControlResponse>,
+    greeted: bool,
+    ended: bool,
+}
+
+/// What the stream yields.
+pub(super) type Item = Result<pb::ControlResponse, Status>;
+
+impl Attached {
+    pub(super) fn new(
+        held: Held,
+        metrics: Arc<Metrics>,
+        stopping: tokio::sync::watch::Receiver<bool>,
+        inbound: Streaming<pb::ControlRequest>,
+    ) -> Self {
+        Self {
+            held,
+            metrics,
             stopping,
             inbound,
-            cmd: Command::default(),
             pending: None,
             greeted: false,
             ended: false,
@@ -109,7 +253,7 @@ impl Attached {
             // `Registry::attach` has already marked the info attached.
             return Some(Ok(pb::ControlResponse {
                 msg: Some(pb::control_response::Msg::Attached(pb::Attached {
-                    session: Some(session_message(&self.info)),
+                    session: Some(session_message(&self.held.info)),
                 })),
             }));
         }
@@ -128,15 +272,25 @@ impl Attached {
                     return None;
                 }
             };
-            if self.closed.load(Ordering::Acquire) {
+            if self.held.is_closed() {
                 return self.end_with(Status::not_found("the session was closed"));
             }
             let received = Instant::now();
             let reply = match msg.msg {
-                Some(pb::control_request::Msg::State(s)) => self.state(&s, received),
-                Some(pb::control_request::Msg::Trajectory(u)) => match self.update(&u) {
+                Some(pb::control_request::Msg::State(s)) => match self.held.state(&s, received) {
+                    Stepped::Torque { torque, ended } => {
+                        if ended {
+                            self.pending = Some(event_response(trajectory_end_event(s.seq)));
+                        }
+                        pb::ControlResponse {
+                            msg: Some(pb::control_response::Msg::Torque(torque)),
+                        }
+                    }
+                    Stepped::Rejected(e) => event_response(e),
+                },
+                Some(pb::control_request::Msg::Trajectory(u)) => match self.held.update(&u) {
                     None => continue,
-                    Some(rejection) => rejection,
+                    Some(rejection) => event_response(rejection),
                 },
                 Some(pb::control_request::Msg::Attach(_)) => event(
                     pb::EventKind::UpdateRejected,
@@ -155,85 +309,10 @@ impl Attached {
             return Some(Ok(reply));
         }
     }
+}
 
-    /// One state sample: a torque, or a rejection that changed nothing.
-    fn state(&mut self, s: &pb::StateSample, received: Instant) -> pb::ControlResponse {
-        let Some(core) = self.core.as_mut() else {
-            return event(
-                pb::EventKind::SampleRejected,
-                "internal: the session's core is gone".into(),
-                String::new(),
-                s.seq,
-            );
-        };
-        let sample = StateSample {
-            seq: s.seq,
-            t_s: s.t_s,
-            q_rad: &s.q_rad,
-            qd_rad_s: &s.qd_rad_s,
-            restart: s.restart,
-        };
-        let stepped = core.step(&sample, &mut self.cmd);
-        self.metrics.step.observe(received.elapsed());
-        match stepped {
-            Ok(()) => {
-                self.metrics.samples.fetch_add(1, Ordering::Relaxed);
-                if self.cmd.trajectory_ended {
-                    self.pending = Some(event(
-                        pb::EventKind::TrajectoryEnd,
-                        "the trajectory ended; holding its last point".into(),
-                        String::new(),
-                        s.seq,
-                    ));
-                }
-                pb::ControlResponse {
-                    msg: Some(pb::control_response::Msg::Torque(convert::torque(
-                        &self.cmd,
-                        core.dof(),
-                    ))),
-                }
-            }
-            Err(r) => {
-                self.metrics
-                    .samples_rejected
-                    .fetch_add(1, Ordering::Relaxed);
-                tracing::debug!(
-                    session = %self.info.id, seq = s.seq, field = %r.field, reason = %r.reason,
-                    "sample rejected"
-                );
-                event(pb::EventKind::SampleRejected, r.reason, r.field, s.seq)
-            }
-        }
-    }
-
-    /// A trajectory update: `None` when accepted (no reply), else the rejection event.
-    fn update(&mut self, u: &pb::TrajectoryUpdate) -> Option<pb::ControlResponse> {
-        let core = self.core.as_mut()?;
-        let result = convert::trajectory(u.trajectory.as_ref(), "trajectory")
-            .and_then(|t| convert::update_mode(u).map(|m| (t, m)))
-            .map_err(|e| (String::new(), e.to_string()))
-            .and_then(|(t, m)| {
-                core.update_trajectory(t, m)
-                    .map_err(|r| (r.field, r.reason))
-            });
-        match result {
-            Ok(()) => {
-                self.metrics
-                    .updates_accepted
-                    .fetch_add(1, Ordering::Relaxed);
-                tracing::debug!(session = %self.info.id, "trajectory updated");
-                None
-            }
-            Err((field, reason)) => {
-                self.metrics
-                    .updates_rejected
-                    .fetch_add(1, Ordering::Relaxed);
-                tracing::debug!(
-                    session = %self.info.id, field = %field, reason = %reason,
-                    "trajectory update rejected"
-                );
-                Some(event(pb::EventKind::UpdateRejected, reason, field, 0))
-            }
-        }
+fn event_response(e: pb::Event) -> pb::ControlResponse {
+    pb::ControlResponse {
+        msg: Some(pb::control_response::Msg::Event(e)),
     }
 }

@@ -77,6 +77,42 @@ fn a_short_run_prints_one_json_object_with_every_sample_answered() {
 }
 
 #[test]
+fn batch_puts_each_connections_sessions_on_one_stream_and_answers_every_sample() {
+    let out = common::torqued(&[
+        "loadgen",
+        "--sessions",
+        "5",
+        "--connections",
+        "2",
+        "--batch",
+        "--rate",
+        "200",
+        "--duration",
+        "0.5",
+        "--json",
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(v["batch"], true);
+    assert_eq!(v["streams"], 2, "a ControlBatch stream per connection (3 + 2 sessions)");
+    assert_eq!(v["sent"], 500, "5 sessions × 200 Hz × 0.5 s");
+    assert_eq!(v["received"], 500);
+    assert_eq!(v["lost"], 0);
+    assert_eq!(v["reordered"], 0);
+    assert_eq!(v["rejected"], 0);
+    assert_eq!(v["echo_lost"], 0);
+    assert_eq!(v["tcp_lost"], 0);
+    for key in ["server_cpu_us_per_sample", "echo_server_cpu_us_per_sample"] {
+        assert!(v[key].as_f64().is_some_and(|x| x >= 0.0), "{key} in {v}");
+    }
+}
+
+#[test]
 fn unix_adds_the_three_phases_over_unix_sockets_in_the_same_run() {
     let out = common::torqued(&[
         "loadgen",
@@ -174,6 +210,10 @@ fn bad_arguments_name_the_flag() {
         (
             &["loadgen", "--unix", "--target", "http://127.0.0.1:1"][..],
             "--unix",
+        ),
+        (
+            &["loadgen", "--sessions", "130", "--connections", "2", "--batch"][..],
+            "--batch",
         ),
     ] {
         let out = common::torqued(args);

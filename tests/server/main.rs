@@ -9,6 +9,7 @@ mod common;
 mod cli_loadgen;
 mod cli_serve;
 mod deploy_files;
+mod grpc_batch;
 mod grpc_security;
 mod grpc_service;
 mod limits;

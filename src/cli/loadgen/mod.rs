@@ -13,6 +13,10 @@
 //! `--unix` adds the same three phases over Unix domain sockets in a private temporary
 //! directory (the floor's partner and the server child each listen on one there too), in the
 //! same interleaving: tcp, echo, control, unix floor, unix echo, unix control, tcp, …
+//!
+//! `--batch` puts each connection's sessions on one ControlBatch stream (a message of samples
+//! per tick); its EchoStream phase echoes messages of the same size and its floor runs a
+//! ping-pong per stream, so the ratios still compare like with like.
 
 mod report;
 mod server_child;
@@ -28,7 +32,7 @@ use torqued::client::{Client, ClientConfig, ClientTls};
 
 use report::{print_report, Percentiles, Phase, Ratios, RatiosOut, Report, UnixRatios, UnixReport};
 use server_child::ServerChild;
-use streams::phase;
+use streams::{phase, Load, StreamPlan};
 
 #[derive(clap::Args, Debug)]
 pub struct LoadgenArgs {
@@ -70,6 +74,11 @@ pub struct LoadgenArgs {
     /// only).
     #[arg(long, conflicts_with = "target")]
     unix: bool,
+    /// Each connection's sessions share one ControlBatch stream: one message per tick carries
+    /// all their samples (at most 64), one message answers them; EchoStream echoes messages of
+    /// the same size. Pass --connections, or every batch carries one session.
+    #[arg(long)]
+    batch: bool,
     /// Print exactly one JSON object.
     #[arg(long)]
     json: bool,
@@ -99,6 +108,28 @@ impl Drop for RunDir {
     }
 }
 
+/// The streams of a phase: a Control stream per session, spread round-robin over the connections;
+/// or, with `batch`, one ControlBatch stream per connection carrying the sessions that fall to it.
+fn plan_streams(connections: &[Client], sessions: usize, batch: bool) -> Vec<StreamPlan> {
+    let c = connections.len();
+    if batch {
+        (0..c)
+            .map(|j| StreamPlan {
+                client: connections[j].clone(),
+                // Sessions j, j + c, j + 2c, … fall to connection j.
+                sessions: (sessions - j).div_ceil(c),
+            })
+            .collect()
+    } else {
+        (0..sessions)
+            .map(|i| StreamPlan {
+                client: connections[i % c].clone(),
+                sessions: 1,
+            })
+            .collect()
+    }
+}
+
 pub fn run(args: &LoadgenArgs) -> Result<()> {
     if args.sessions == 0 || args.sessions > 10_000 {
         bail!("--sessions: must be in 1..=10000, got {}", args.sessions);
@@ -118,6 +149,15 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
     }
     if !(args.slice.is_finite() && args.slice > 0.0) {
         bail!("--slice: must be > 0 s, got {}", args.slice);
+    }
+    let per_connection = args.sessions.div_ceil(n_connections);
+    if args.batch && per_connection > torqued::server::MAX_BATCH_SESSIONS {
+        bail!(
+            "--batch: {} sessions on {n_connections} connection(s) puts {per_connection} on one \
+             ControlBatch stream, more than its {}: raise --connections",
+            args.sessions,
+            torqued::server::MAX_BATCH_SESSIONS
+        );
     }
     // A run shorter than a slice is one slice.
     let slice_s = args.slice.min(args.duration);
@@ -181,9 +221,7 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
         for _ in 0..n_connections {
             connections.push(Client::connect(&cfg).await?);
         }
-        let clients: Vec<Client> = (0..args.sessions)
-            .map(|i| connections[i % n_connections].clone())
-            .collect();
+        let clients = plan_streams(&connections, args.sessions, args.batch);
         // The same sessions and connections again over the Unix socket (`--unix`).
         let mut unix_clients = Vec::new();
         if let Some(u) = &unix_url {
@@ -196,9 +234,7 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
                         .with_context(|| format!("connecting to {u}"))?,
                 );
             }
-            unix_clients = (0..args.sessions)
-                .map(|i| conns[i % n_connections].clone())
-                .collect();
+            unix_clients = plan_streams(&conns, args.sessions, args.batch);
         }
         let say = |m: String| {
             if !args.json {
@@ -206,9 +242,14 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
             }
         };
         say(format!(
-            "torqued loadgen: {} session(s) on {n_connections} connection(s) × {} Hz for {} s per \
-             phase against {url}{}",
+            "torqued loadgen: {} session(s) on {n_connections} connection(s){} × {} Hz for {} s \
+             per phase against {url}{}",
             args.sessions,
+            if args.batch {
+                format!(", {} ControlBatch stream(s)", clients.len())
+            } else {
+                String::new()
+            },
             args.rate,
             args.duration,
             if server.is_some() {
@@ -220,6 +261,12 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
         if let Some(u) = &unix_url {
             say(format!("and over the Unix socket {u}"));
         }
+        let echo_load = Load::Echo { batch: args.batch };
+        let control_load = if args.batch {
+            Load::Batch
+        } else {
+            Load::Control
+        };
         // a b c a b c …: the machine's noise lands on the three alike.
         let (mut tcp, mut echo, mut control): (Option<Phase>, Option<Phase>, Option<Phase>) =
             (None, None, None);
@@ -244,7 +291,7 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
                 }
             ));
             let addr = floor.addr.clone();
-            let streams = args.sessions;
+            let streams = clients.len();
             let t =
                 tokio::task::spawn_blocking(move || tcp_floor::phase(&addr, streams, k, period))
                     .await
@@ -252,14 +299,14 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
             add(&mut tcp, t)?;
             add(
                 &mut echo,
-                phase(&clients, true, k, period, server.as_ref()).await?,
+                phase(&clients, echo_load, k, period, server.as_ref()).await?,
             )?;
             add(
                 &mut control,
-                phase(&clients, false, k, period, server.as_ref()).await?,
+                phase(&clients, control_load, k, period, server.as_ref()).await?,
             )?;
             if let Some(addr) = floor.unix.clone() {
-                let streams = args.sessions;
+                let streams = unix_clients.len();
                 let t = tokio::task::spawn_blocking(move || {
                     tcp_floor::phase(&addr, streams, k, period)
                 })
@@ -268,11 +315,11 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
                 add(&mut ufloor, t)?;
                 add(
                     &mut uecho,
-                    phase(&unix_clients, true, k, period, server.as_ref()).await?,
+                    phase(&unix_clients, echo_load, k, period, server.as_ref()).await?,
                 )?;
                 add(
                     &mut ucontrol,
-                    phase(&unix_clients, false, k, period, server.as_ref()).await?,
+                    phase(&unix_clients, control_load, k, period, server.as_ref()).await?,
                 )?;
             }
         }
@@ -311,6 +358,8 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
             target: url.clone(),
             sessions: args.sessions,
             connections: n_connections,
+            batch: args.batch,
+            streams: clients.len(),
             rate_hz: args.rate,
             duration_s: args.duration,
             rtt_us: rtt,
@@ -334,6 +383,8 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
                 / args.sessions as f64,
             server_cpu_percent: control.percent(control.server_cpu_s),
             echo_server_cpu_percent: echo.percent(echo.server_cpu_s),
+            server_cpu_us_per_sample: control.server_us_per_sample(),
+            echo_server_cpu_us_per_sample: echo.server_us_per_sample(),
             loadgen_cpu_percent: control.percent(control.own_cpu_s),
             echo_lost: echo.sent - echo.received,
             tcp_lost: tcp.sent - tcp.received,

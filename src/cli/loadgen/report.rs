@@ -60,7 +60,15 @@ impl Phase {
         cpu_s.map(|s| 100.0 * s / self.elapsed.as_secs_f64())
     }
 
-    /// Adds one stream's results (it was sent `n` ticks).
+    /// The server's CPU time per answered sample, µs.
+    pub(super) fn server_us_per_sample(&self) -> Option<f64> {
+        let answered = self.received + self.rejected;
+        self.server_cpu_s
+            .filter(|_| answered > 0)
+            .map(|s| 1e6 * s / answered as f64)
+    }
+
+    /// Adds one stream's results (it was sent `n` samples).
     pub(super) fn add(&mut self, r: &super::streams::StreamResult, n: u64) -> anyhow::Result<()> {
         self.rtt
             .add(&r.rtt)
@@ -182,6 +190,11 @@ pub(super) struct Report {
     pub(super) target: String,
     pub(super) sessions: usize,
     pub(super) connections: usize,
+    /// `--batch`: each connection's sessions on one ControlBatch stream.
+    pub(super) batch: bool,
+    /// Streams per phase: one per session, or one per connection with `--batch` (the TCP floor
+    /// runs as many ping-pongs).
+    pub(super) streams: usize,
     pub(super) rate_hz: f64,
     pub(super) duration_s: f64,
     pub(super) rtt_us: Percentiles,
@@ -209,6 +222,10 @@ pub(super) struct Report {
     pub(super) server_cpu_percent: Option<f64>,
     /// The same over the echo phase.
     pub(super) echo_server_cpu_percent: Option<f64>,
+    /// The server's CPU time over the control phase per answered sample, µs (own server only).
+    pub(super) server_cpu_us_per_sample: Option<f64>,
+    /// The same over the echo phase, per sample its payloads stood for.
+    pub(super) echo_server_cpu_us_per_sample: Option<f64>,
     /// This load generator's own CPU time over the control phase, percent of one core.
     pub(super) loadgen_cpu_percent: Option<f64>,
     pub(super) echo_lost: u64,
@@ -300,5 +317,19 @@ pub(super) fn print_report(r: &Report) {
         pct(r.server_cpu_percent),
         pct(r.echo_server_cpu_percent),
         pct(r.loadgen_cpu_percent)
+    );
+    let us = |c: Option<f64>| c.map_or("not measured".to_string(), |c| format!("{c:.2} µs"));
+    println!(
+        "server CPU per sample: control {} (echo phase {}){}",
+        us(r.server_cpu_us_per_sample),
+        us(r.echo_server_cpu_us_per_sample),
+        if r.batch {
+            format!(
+                ", {} sessions on {} ControlBatch stream(s)",
+                r.sessions, r.streams
+            )
+        } else {
+            String::new()
+        }
     );
 }

@@ -39,23 +39,43 @@ pub(super) struct StreamResult {
     pub(super) rejected: u64,
 }
 
-/// A stream of answers: `(seq, accepted)`, `None` at its end.
+/// One message of answers: the tick it answers and how many of its samples were answered with a
+/// torque and how many refused (1 and 0 for a single session's torque; a batch's counts).
+pub(super) struct Answer {
+    pub(super) seq: u64,
+    pub(super) accepted: u64,
+    pub(super) rejected: u64,
+}
+
+impl Answer {
+    fn one(seq: u64, accepted: bool) -> Self {
+        Self {
+            seq,
+            accepted: u64::from(accepted),
+            rejected: u64::from(!accepted),
+        }
+    }
+}
+
+/// A stream of answers, `None` at its end.
 pub(super) trait Replies {
-    async fn next_reply(&mut self) -> Result<Option<(u64, bool)>, tonic::Status>;
+    async fn next_reply(&mut self) -> Result<Option<Answer>, tonic::Status>;
 }
 
 pub(super) struct ControlReplies(tonic::Streaming<pb::ControlResponse>);
 
 impl Replies for ControlReplies {
-    async fn next_reply(&mut self) -> Result<Option<(u64, bool)>, tonic::Status> {
+    async fn next_reply(&mut self) -> Result<Option<Answer>, tonic::Status> {
         loop {
             match self.0.message().await?.and_then(|m| m.msg) {
                 None => return Ok(None),
-                Some(pb::control_response::Msg::Torque(t)) => return Ok(Some((t.seq, true))),
+                Some(pb::control_response::Msg::Torque(t)) => {
+                    return Ok(Some(Answer::one(t.seq, true)))
+                }
                 Some(pb::control_response::Msg::Event(e))
                     if e.kind == pb::EventKind::SampleRejected as i32 =>
                 {
-                    return Ok(Some((e.seq, false)))
+                    return Ok(Some(Answer::one(e.seq, false)))
                 }
                 Some(_) => continue,
             }
@@ -63,11 +83,57 @@ impl Replies for ControlReplies {
     }
 }
 
-pub(super) struct EchoReplies(tonic::Streaming<pb::EchoResponse>);
+pub(super) struct BatchReplies(tonic::Streaming<pb::BatchResponse>);
+
+impl Replies for BatchReplies {
+    async fn next_reply(&mut self) -> Result<Option<Answer>, tonic::Status> {
+        loop {
+            let Some(pb::batch_response::Msg::Replies(batch)) =
+                self.0.message().await?.and_then(|m| m.msg)
+            else {
+                return Ok(None);
+            };
+            let mut answer = Answer {
+                seq: 0,
+                accepted: 0,
+                rejected: 0,
+            };
+            for r in &batch.replies {
+                match &r.reply {
+                    Some(pb::batch_reply::Reply::Torque(t)) => {
+                        answer.seq = t.seq;
+                        answer.accepted += 1;
+                    }
+                    Some(pb::batch_reply::Reply::Event(e))
+                        if e.kind == pb::EventKind::SampleRejected as i32 =>
+                    {
+                        answer.seq = e.seq;
+                        answer.rejected += 1;
+                    }
+                    _ => {}
+                }
+            }
+            if answer.accepted + answer.rejected > 0 {
+                return Ok(Some(answer));
+            }
+        }
+    }
+}
+
+/// Echo replies, each counted as the `samples` samples its payload stands for (a batch's worth
+/// in a `--batch` run, so the two phases' histograms weigh alike).
+pub(super) struct EchoReplies {
+    inbound: tonic::Streaming<pb::EchoResponse>,
+    samples: u64,
+}
 
 impl Replies for EchoReplies {
-    async fn next_reply(&mut self) -> Result<Option<(u64, bool)>, tonic::Status> {
-        Ok(self.0.message().await?.map(|m| (seq_of(&m.payload), true)))
+    async fn next_reply(&mut self) -> Result<Option<Answer>, tonic::Status> {
+        Ok(self.inbound.message().await?.map(|m| Answer {
+            seq: seq_of(&m.payload),
+            accepted: self.samples,
+            rejected: 0,
+        }))
     }
 }
 
@@ -79,10 +145,13 @@ pub(super) fn seq_of(payload: &[u8]) -> u64 {
     u64::from_le_bytes(seq)
 }
 
-/// Reads replies until `n` answers arrived or the stream went quiet for 2 s after the last send.
+/// Reads replies until every one of `n` ticks × `per_tick` samples was answered or the stream
+/// went quiet for 2 s after the last send. Each answered sample's RTT is recorded (a batch's
+/// samples share one).
 pub(super) async fn read_replies(
     replies: &mut impl Replies,
     n: u64,
+    per_tick: u64,
     sent_at: &[AtomicU64],
     start: Instant,
     period: Duration,
@@ -97,7 +166,7 @@ pub(super) async fn read_replies(
     };
     let mut expected = 0u64;
     let mut sending = true;
-    while r.received + r.rejected < n {
+    while r.received + r.rejected < n * per_tick {
         let reply = if sending {
             tokio::select! {
                 m = replies.next_reply() => m,
@@ -109,7 +178,14 @@ pub(super) async fn read_replies(
                 Err(_) => break,
             }
         };
-        let Some((seq, accepted)) = reply? else { break };
+        let Some(Answer {
+            seq,
+            accepted,
+            rejected,
+        }) = reply?
+        else {
+            break;
+        };
         let now = start.elapsed().as_nanos() as u64;
         let Some(t0) = sent_at.get(seq as usize).map(|a| a.load(Ordering::Acquire)) else {
             bail!("the server answered seq {seq}, which was never sent");
@@ -118,16 +194,16 @@ pub(super) async fn read_replies(
             r.reordered += 1;
         }
         expected = seq + 1;
-        if !accepted {
-            r.rejected += 1;
+        r.rejected += rejected;
+        if accepted == 0 {
             continue;
         }
         let rtt = now.saturating_sub(t0).max(1);
-        r.rtt.record(rtt).context("recording an RTT")?;
+        r.rtt.record_n(rtt, accepted).context("recording an RTT")?;
         if rtt > period.as_nanos() as u64 {
-            r.late += 1;
+            r.late += accepted;
         }
-        r.received += 1;
+        r.received += accepted;
     }
     Ok(r)
 }
@@ -190,15 +266,7 @@ pub(super) async fn control_stream(mut client: Client, ctx: StreamCtx) -> Result
         ready,
     } = ctx;
     let opened = async {
-        let mut req = preset_request("paper-sim");
-        req.control_period_s = period.as_secs_f64();
-        let id = client
-            .create_session(req)
-            .await
-            .context("CreateSession")?
-            .session
-            .context("CreateSession returned no session")?
-            .id;
+        let id = create_session(&mut client, period).await?;
         let stream = client.open(&id).await.context("opening Control")?;
         anyhow::Ok((id, stream))
     };
@@ -225,6 +293,7 @@ pub(super) async fn control_stream(mut client: Client, ctx: StreamCtx) -> Result
     let result = read_replies(
         &mut ControlReplies(inbound),
         n,
+        1,
         &sent_at,
         epoch,
         period,
@@ -237,7 +306,43 @@ pub(super) async fn control_stream(mut client: Client, ctx: StreamCtx) -> Result
     result
 }
 
-pub(super) async fn echo_stream(mut client: Client, ctx: StreamCtx) -> Result<StreamResult> {
+/// A session as loadgen drives it: the paper-sim preset at the run's period.
+async fn create_session(client: &mut Client, period: Duration) -> Result<String> {
+    let mut req = preset_request("paper-sim");
+    req.control_period_s = period.as_secs_f64();
+    Ok(client
+        .create_session(req)
+        .await
+        .context("CreateSession")?
+        .session
+        .context("CreateSession returned no session")?
+        .id)
+}
+
+/// One tick's samples for `sessions` sessions on a ControlBatch stream (the same sample for
+/// each: what matters here is the bytes and the steps, not the trajectories).
+pub(super) fn batch_samples(sessions: usize, k: u64, period_s: f64) -> Vec<pb::BatchSample> {
+    let (t, q, qd) = sample(k, period_s);
+    (0..sessions as u32)
+        .map(|session| pb::BatchSample {
+            session,
+            state: Some(pb::StateSample {
+                seq: k,
+                t_s: t,
+                q_rad: q.to_vec(),
+                qd_rad_s: qd.to_vec(),
+                restart: false,
+            }),
+        })
+        .collect()
+}
+
+/// `sessions` sessions on one ControlBatch stream: a message of samples per tick.
+pub(super) async fn batch_stream(
+    mut client: Client,
+    sessions: usize,
+    ctx: StreamCtx,
+) -> Result<StreamResult> {
     let StreamCtx {
         n,
         epoch,
@@ -245,18 +350,90 @@ pub(super) async fn echo_stream(mut client: Client, ctx: StreamCtx) -> Result<St
         mut ticks,
         ready,
     } = ctx;
-    // The same bytes a state sample takes on the wire.
-    let (t, q, qd) = sample(1, period.as_secs_f64());
-    let payload = pb::ControlRequest {
-        msg: Some(pb::control_request::Msg::State(pb::StateSample {
-            seq: 1,
-            t_s: t,
-            q_rad: q.to_vec(),
-            qd_rad_s: qd.to_vec(),
-            restart: false,
-        })),
+    let opened = async {
+        let mut ids = Vec::with_capacity(sessions);
+        for _ in 0..sessions {
+            ids.push(create_session(&mut client, period).await?);
+        }
+        let stream = client
+            .open_batch(&ids)
+            .await
+            .context("opening ControlBatch")?;
+        anyhow::Ok((ids, stream))
+    };
+    let opened = within_open_limit(opened).await;
+    ready.wait().await;
+    let (ids, stream) = opened?;
+    let (sender, inbound) = stream.split();
+    let sent_at = send_log(n);
+    let done = Arc::new(tokio::sync::Notify::new());
+    let (log, notify) = (sent_at.clone(), done.clone());
+    let period_s = period.as_secs_f64();
+    let sending = tokio::spawn(async move {
+        while let Some(k) = ticks.recv().await {
+            let samples = batch_samples(sessions, k, period_s);
+            log_send(&log, k, epoch);
+            if sender.send_samples(samples).await.is_err() {
+                break;
+            }
+        }
+        notify.notify_one();
+        sender
+    });
+    let result = read_replies(
+        &mut BatchReplies(inbound),
+        n,
+        sessions as u64,
+        &sent_at,
+        epoch,
+        period,
+        &done,
+    )
+    .await;
+    drop(sending.await.context("the sender task")?);
+    for id in &ids {
+        let _ = client.close_session(id).await;
     }
-    .encode_to_vec();
+    result
+}
+
+/// EchoStream with payloads the size of what the control phase sends per tick: a state sample,
+/// or a batch of `sessions` of them.
+pub(super) async fn echo_stream(
+    mut client: Client,
+    sessions: usize,
+    batch: bool,
+    ctx: StreamCtx,
+) -> Result<StreamResult> {
+    let StreamCtx {
+        n,
+        epoch,
+        period,
+        mut ticks,
+        ready,
+    } = ctx;
+    // The same bytes a tick's message takes on the wire.
+    let period_s = period.as_secs_f64();
+    let payload = if batch {
+        pb::BatchRequest {
+            msg: Some(pb::batch_request::Msg::Samples(pb::SampleBatch {
+                samples: batch_samples(sessions, 1, period_s),
+            })),
+        }
+        .encode_to_vec()
+    } else {
+        let (t, q, qd) = sample(1, period_s);
+        pb::ControlRequest {
+            msg: Some(pb::control_request::Msg::State(pb::StateSample {
+                seq: 1,
+                t_s: t,
+                q_rad: q.to_vec(),
+                qd_rad_s: qd.to_vec(),
+                restart: false,
+            })),
+        }
+        .encode_to_vec()
+    };
     let (tx, rx) = mpsc::channel::<pb::EchoRequest>(256);
     let opened = within_open_limit(async {
         client
@@ -284,25 +461,53 @@ pub(super) async fn echo_stream(mut client: Client, ctx: StreamCtx) -> Result<St
         notify.notify_one();
         tx
     });
-    let result = read_replies(&mut EchoReplies(inbound), n, &sent_at, epoch, period, &done).await;
+    let samples = sessions as u64;
+    let result = read_replies(
+        &mut EchoReplies { inbound, samples },
+        n,
+        samples,
+        &sent_at,
+        epoch,
+        period,
+        &done,
+    )
+    .await;
     drop(sending.await.context("the sender task")?);
     result
 }
 
-/// Runs one phase on `sessions` streams at once.
+/// What a phase's streams carry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Load {
+    /// EchoStream, payloads the size of the control phase's messages.
+    Echo { batch: bool },
+    /// A Control stream per session.
+    Control,
+    /// A ControlBatch stream per connection, carrying its sessions.
+    Batch,
+}
+
+/// One stream of a phase: its connection and how many sessions it carries (1 unless batched).
+#[derive(Clone)]
+pub(super) struct StreamPlan {
+    pub(super) client: Client,
+    pub(super) sessions: usize,
+}
+
+/// Runs one phase on every stream at once.
 pub(super) async fn phase(
-    clients: &[Client],
-    echo: bool,
+    streams: &[StreamPlan],
+    load: Load,
     n: u64,
     period: Duration,
     server: Option<&ServerChild>,
 ) -> Result<Phase> {
     let epoch = Instant::now();
-    let ready = Arc::new(tokio::sync::Barrier::new(clients.len() + 1));
-    let mut ticks = Vec::with_capacity(clients.len());
-    let tasks: Vec<_> = clients
+    let ready = Arc::new(tokio::sync::Barrier::new(streams.len() + 1));
+    let mut ticks = Vec::with_capacity(streams.len());
+    let tasks: Vec<_> = streams
         .iter()
-        .map(|c| {
+        .map(|plan| {
             let (tx, rx) = mpsc::unbounded_channel();
             ticks.push(tx);
             let ctx = StreamCtx {
@@ -312,14 +517,15 @@ pub(super) async fn phase(
                 ticks: rx,
                 ready: ready.clone(),
             };
-            let c = c.clone();
-            tokio::spawn(async move {
-                if echo {
-                    echo_stream(c, ctx).await
-                } else {
-                    control_stream(c, ctx).await
+            let (c, sessions) = (plan.client.clone(), plan.sessions);
+            let task = tokio::spawn(async move {
+                match load {
+                    Load::Echo { batch } => echo_stream(c, sessions, batch, ctx).await,
+                    Load::Control => control_stream(c, ctx).await,
+                    Load::Batch => batch_stream(c, sessions, ctx).await,
                 }
-            })
+            });
+            (task, sessions as u64)
         })
         .collect();
     // Sessions are created and attached before the clock starts.
@@ -329,9 +535,9 @@ pub(super) async fn phase(
     let own0 = cpu_s_of("self");
     let pacer = std::thread::spawn(move || pace(start, period, n, ticks));
     let mut total = Phase::empty();
-    for t in tasks {
+    for (t, sessions) in tasks {
         let r = t.await.context("a stream task")??;
-        total.add(&r, n)?;
+        total.add(&r, n * sessions)?;
     }
     total.elapsed = start.elapsed();
     if pacer.join().is_err() {

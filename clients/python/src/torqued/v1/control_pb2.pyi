@@ -386,6 +386,74 @@ class Event(_message.Message):
     seq: int
     def __init__(self, kind: _Optional[_Union[EventKind, str]] = ..., message: _Optional[str] = ..., field: _Optional[str] = ..., seq: _Optional[int] = ...) -> None: ...
 
+class BatchRequest(_message.Message):
+    __slots__ = ("attach", "samples", "trajectory")
+    ATTACH_FIELD_NUMBER: _ClassVar[int]
+    SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
+    attach: BatchAttach
+    samples: SampleBatch
+    trajectory: BatchTrajectoryUpdate
+    def __init__(self, attach: _Optional[_Union[BatchAttach, _Mapping]] = ..., samples: _Optional[_Union[SampleBatch, _Mapping]] = ..., trajectory: _Optional[_Union[BatchTrajectoryUpdate, _Mapping]] = ...) -> None: ...
+
+class BatchAttach(_message.Message):
+    __slots__ = ("session_ids",)
+    SESSION_IDS_FIELD_NUMBER: _ClassVar[int]
+    session_ids: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, session_ids: _Optional[_Iterable[str]] = ...) -> None: ...
+
+class SampleBatch(_message.Message):
+    __slots__ = ("samples",)
+    SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    samples: _containers.RepeatedCompositeFieldContainer[BatchSample]
+    def __init__(self, samples: _Optional[_Iterable[_Union[BatchSample, _Mapping]]] = ...) -> None: ...
+
+class BatchSample(_message.Message):
+    __slots__ = ("session", "state")
+    SESSION_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    session: int
+    state: StateSample
+    def __init__(self, session: _Optional[int] = ..., state: _Optional[_Union[StateSample, _Mapping]] = ...) -> None: ...
+
+class BatchTrajectoryUpdate(_message.Message):
+    __slots__ = ("session", "update")
+    SESSION_FIELD_NUMBER: _ClassVar[int]
+    UPDATE_FIELD_NUMBER: _ClassVar[int]
+    session: int
+    update: TrajectoryUpdate
+    def __init__(self, session: _Optional[int] = ..., update: _Optional[_Union[TrajectoryUpdate, _Mapping]] = ...) -> None: ...
+
+class BatchResponse(_message.Message):
+    __slots__ = ("attached", "replies")
+    ATTACHED_FIELD_NUMBER: _ClassVar[int]
+    REPLIES_FIELD_NUMBER: _ClassVar[int]
+    attached: BatchAttached
+    replies: ReplyBatch
+    def __init__(self, attached: _Optional[_Union[BatchAttached, _Mapping]] = ..., replies: _Optional[_Union[ReplyBatch, _Mapping]] = ...) -> None: ...
+
+class BatchAttached(_message.Message):
+    __slots__ = ("sessions",)
+    SESSIONS_FIELD_NUMBER: _ClassVar[int]
+    sessions: _containers.RepeatedCompositeFieldContainer[Session]
+    def __init__(self, sessions: _Optional[_Iterable[_Union[Session, _Mapping]]] = ...) -> None: ...
+
+class ReplyBatch(_message.Message):
+    __slots__ = ("replies",)
+    REPLIES_FIELD_NUMBER: _ClassVar[int]
+    replies: _containers.RepeatedCompositeFieldContainer[BatchReply]
+    def __init__(self, replies: _Optional[_Iterable[_Union[BatchReply, _Mapping]]] = ...) -> None: ...
+
+class BatchReply(_message.Message):
+    __slots__ = ("session", "torque", "event")
+    SESSION_FIELD_NUMBER: _ClassVar[int]
+    TORQUE_FIELD_NUMBER: _ClassVar[int]
+    EVENT_FIELD_NUMBER: _ClassVar[int]
+    session: int
+    torque: TorqueCommand
+    event: Event
+    def __init__(self, session: _Optional[int] = ..., torque: _Optional[_Union[TorqueCommand, _Mapping]] = ..., event: _Optional[_Union[Event, _Mapping]] = ...) -> None: ...
+
 class EchoRequest(_message.Message):
     __slots__ = ("payload",)
     PAYLOAD_FIELD_NUMBER: _ClassVar[int]

@@ -59,6 +59,11 @@ class ControlServiceStub:
                 request_serializer=torqued_dot_v1_dot_control__pb2.ControlRequest.SerializeToString,
                 response_deserializer=torqued_dot_v1_dot_control__pb2.ControlResponse.FromString,
                 _registered_method=True)
+        self.ControlBatch = channel.stream_stream(
+                '/torqued.v1.ControlService/ControlBatch',
+                request_serializer=torqued_dot_v1_dot_control__pb2.BatchRequest.SerializeToString,
+                response_deserializer=torqued_dot_v1_dot_control__pb2.BatchResponse.FromString,
+                _registered_method=True)
         self.Echo = channel.unary_unary(
                 '/torqued.v1.ControlService/Echo',
                 request_serializer=torqued_dot_v1_dot_control__pb2.EchoRequest.SerializeToString,
@@ -107,6 +112,16 @@ class ControlServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ControlBatch(self, request_iterator, context):
+        """Several sessions on one stream, their samples batched: the first client message must be a
+        BatchAttach; then every SampleBatch is answered by one ReplyBatch. For a client that runs
+        several arms on one clock (the two arms of a humanoid, a bank of simulated arms): one
+        message per tick instead of one per arm, which is where a Control stream's server time goes.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def Echo(self, request, context):
         """Returns its payload: the transport's latency floor, for comparison with Control.
         """
@@ -149,6 +164,11 @@ def add_ControlServiceServicer_to_server(servicer, server):
                     servicer.Control,
                     request_deserializer=torqued_dot_v1_dot_control__pb2.ControlRequest.FromString,
                     response_serializer=torqued_dot_v1_dot_control__pb2.ControlResponse.SerializeToString,
+            ),
+            'ControlBatch': grpc.stream_stream_rpc_method_handler(
+                    servicer.ControlBatch,
+                    request_deserializer=torqued_dot_v1_dot_control__pb2.BatchRequest.FromString,
+                    response_serializer=torqued_dot_v1_dot_control__pb2.BatchResponse.SerializeToString,
             ),
             'Echo': grpc.unary_unary_rpc_method_handler(
                     servicer.Echo,
@@ -296,6 +316,33 @@ class ControlService:
             '/torqued.v1.ControlService/Control',
             torqued_dot_v1_dot_control__pb2.ControlRequest.SerializeToString,
             torqued_dot_v1_dot_control__pb2.ControlResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ControlBatch(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/torqued.v1.ControlService/ControlBatch',
+            torqued_dot_v1_dot_control__pb2.BatchRequest.SerializeToString,
+            torqued_dot_v1_dot_control__pb2.BatchResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -1,0 +1,226 @@
+//! One attached ControlBatch stream: several sessions, one message of samples in and one message
+//! of replies out per tick.
+//!
+//! Built like [`super::stream`]'s Control stream (the reply stream is the loop: no task or
+//! channel between a batch in and its replies out) around the same per-sample work
+//! ([`Held::state`]), so a session answers a sample here exactly as it would on its own stream.
+//! What a batch saves is the transport's per-message cost (HTTP/2 framing, the codec, the task
+//! polls, the socket calls), paid once for every session in it instead of once per session.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use tokio_stream::Stream;
+use tonic::{Status, Streaming};
+
+use super::session_message;
+use super::stream::{event_message, trajectory_end_event, Held, Stepped};
+use crate::telemetry::Metrics;
+use crate::wire::proto::v1 as pb;
+
+/// The most sessions one ControlBatch stream may carry.
+pub const MAX_BATCH_SESSIONS: usize = 64;
+
+/// A ControlBatch stream's sessions, in the order of its BatchAttach.
+pub(super) struct BatchAttached {
+    held: Vec<Held>,
+    metrics: Arc<Metrics>,
+    stopping: tokio::sync::watch::Receiver<bool>,
+    inbound: Streaming<pb::BatchRequest>,
+    greeted: bool,
+    ended: bool,
+}
+
+/// What the stream yields.
+pub(super) type Item = Result<pb::BatchResponse, Status>;
+
+impl BatchAttached {
+    pub(super) fn new(
+        held: Vec<Held>,
+        metrics: Arc<Metrics>,
+        stopping: tokio::sync::watch::Receiver<bool>,
+        inbound: Streaming<pb::BatchRequest>,
+    ) -> Self {
+        Self {
+            held,
+            metrics,
+            stopping,
+            inbound,
+            greeted: false,
+            ended: false,
+        }
+    }
+
+    /// The reply stream.
+    pub(super) fn into_stream(self) -> impl Stream<Item = Item> + Send {
+        futures_util::stream::unfold(self, |mut s| async move {
+            let item = s.next_reply().await?;
+            Some((item, s))
+        })
+    }
+
+    fn end_with(&mut self, status: Status) -> Option<Item> {
+        self.ended = true;
+        Some(Err(status))
+    }
+
+    /// The next message to send; `None` ends the stream (the sessions are kept for a re-attach).
+    async fn next_reply(&mut self) -> Option<Item> {
+        if self.ended {
+            return None;
+        }
+        if !self.greeted {
+            self.greeted = true;
+            let sessions = self.held.iter().map(|h| session_message(&h.info)).collect();
+            return Some(Ok(pb::BatchResponse {
+                msg: Some(pb::batch_response::Msg::Attached(pb::BatchAttached {
+                    sessions,
+                })),
+            }));
+        }
+        loop {
+            let next = tokio::select! {
+                m = self.inbound.message() => Some(m),
+                _ = self.stopping.wait_for(|stop| *stop) => None,
+            };
+            let Some(next) = next else {
+                return self.end_with(Status::unavailable("the server is shutting down"));
+            };
+            let msg = match next {
+                Ok(Some(m)) => m,
+                Ok(None) | Err(_) => {
+                    self.ended = true;
+                    return None;
+                }
+            };
+            if let Some(h) = self.held.iter().find(|h| h.is_closed()) {
+                let status = Status::not_found(format!("session {} was closed", h.info.id));
+                return self.end_with(status);
+            }
+            let received = Instant::now();
+            let replies = match msg.msg {
+                Some(pb::batch_request::Msg::Samples(batch)) => self.samples(&batch, received),
+                Some(pb::batch_request::Msg::Trajectory(u)) => match self.update(&u) {
+                    None => continue,
+                    Some(rejection) => vec![rejection],
+                },
+                Some(pb::batch_request::Msg::Attach(_)) => vec![reply_event(
+                    0,
+                    event_message(
+                        pb::EventKind::UpdateRejected,
+                        "already attached; a stream attaches once".into(),
+                        "attach".into(),
+                        0,
+                    ),
+                )],
+                None => vec![reply_event(
+                    0,
+                    event_message(
+                        pb::EventKind::UpdateRejected,
+                        "empty message".into(),
+                        "msg".into(),
+                        0,
+                    ),
+                )],
+            };
+            self.metrics.reply.observe(received.elapsed());
+            return Some(Ok(pb::BatchResponse {
+                msg: Some(pb::batch_response::Msg::Replies(pb::ReplyBatch { replies })),
+            }));
+        }
+    }
+
+    /// One reply per sample, in order (plus a trajectory-end event after a torque that ended
+    /// its trajectory).
+    fn samples(&mut self, batch: &pb::SampleBatch, received: Instant) -> Vec<pb::BatchReply> {
+        let mut replies = Vec::with_capacity(batch.samples.len());
+        for (i, b) in batch.samples.iter().enumerate() {
+            let seq = b.state.as_ref().map_or(0, |s| s.seq);
+            let Some(held) = self.held.get_mut(b.session as usize) else {
+                self.metrics
+                    .samples_rejected
+                    .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                replies.push(reply_event(
+                    b.session,
+                    event_message(
+                        pb::EventKind::SampleRejected,
+                        format!(
+                            "no session {} on this stream (it carries {})",
+                            b.session,
+                            self.held.len()
+                        ),
+                        format!("samples[{i}].session"),
+                        seq,
+                    ),
+                ));
+                continue;
+            };
+            let Some(state) = b.state.as_ref() else {
+                self.metrics
+                    .samples_rejected
+                    .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                replies.push(reply_event(
+                    b.session,
+                    event_message(
+                        pb::EventKind::SampleRejected,
+                        "missing".into(),
+                        format!("samples[{i}].state"),
+                        0,
+                    ),
+                ));
+                continue;
+            };
+            match held.state(state, received) {
+                Stepped::Torque { torque, ended } => {
+                    replies.push(pb::BatchReply {
+                        session: b.session,
+                        reply: Some(pb::batch_reply::Reply::Torque(torque)),
+                    });
+                    if ended {
+                        replies.push(reply_event(b.session, trajectory_end_event(state.seq)));
+                    }
+                }
+                Stepped::Rejected(e) => replies.push(reply_event(b.session, e)),
+            }
+        }
+        replies
+    }
+
+    /// A trajectory update for one of the sessions: `None` when accepted.
+    fn update(&mut self, u: &pb::BatchTrajectoryUpdate) -> Option<pb::BatchReply> {
+        let Some(held) = self.held.get_mut(u.session as usize) else {
+            return Some(reply_event(
+                u.session,
+                event_message(
+                    pb::EventKind::UpdateRejected,
+                    format!(
+                        "no session {} on this stream (it carries {})",
+                        u.session,
+                        self.held.len()
+                    ),
+                    "trajectory.session".into(),
+                    0,
+                ),
+            ));
+        };
+        let Some(update) = u.update.as_ref() else {
+            return Some(reply_event(
+                u.session,
+                event_message(
+                    pb::EventKind::UpdateRejected,
+                    "missing".into(),
+                    "trajectory.update".into(),
+                    0,
+                ),
+            ));
+        };
+        held.update(update).map(|e| reply_event(u.session, e))
+    }
+}
+
+fn reply_event(session: u32, e: pb::Event) -> pb::BatchReply {
+    pb::BatchReply {
+        session,
+        reply: Some(pb::batch_reply::Reply::Event(e)),
+    }
+}
