@@ -99,7 +99,7 @@ impl BatchAttached {
             }
             let received = Instant::now();
             let replies = match msg.msg {
-                Some(pb::batch_request::Msg::Samples(batch)) => self.samples(&batch, received),
+                Some(pb::batch_request::Msg::Samples(batch)) => self.samples(&batch),
                 Some(pb::batch_request::Msg::Trajectory(u)) => match self.update(&u) {
                     None => continue,
                     Some(rejection) => vec![rejection],
@@ -123,6 +123,7 @@ impl BatchAttached {
                     ),
                 )],
             };
+            // Per message: a batch's whole, decoded → its replies handed to the transport.
             self.metrics.reply.observe(received.elapsed());
             return Some(Ok(pb::BatchResponse {
                 msg: Some(pb::batch_response::Msg::Replies(pb::ReplyBatch { replies })),
@@ -132,7 +133,7 @@ impl BatchAttached {
 
     /// One reply per sample, in order (plus a trajectory-end event after a torque that ended
     /// its trajectory).
-    fn samples(&mut self, batch: &pb::SampleBatch, received: Instant) -> Vec<pb::BatchReply> {
+    fn samples(&mut self, batch: &pb::SampleBatch) -> Vec<pb::BatchReply> {
         let mut replies = Vec::with_capacity(batch.samples.len());
         for (i, b) in batch.samples.iter().enumerate() {
             let seq = b.state.as_ref().map_or(0, |s| s.seq);
@@ -170,7 +171,8 @@ impl BatchAttached {
                 ));
                 continue;
             };
-            match held.state(state, received) {
+            // The step histogram times each sample's own step, not the batch so far.
+            match held.state(state, Instant::now()) {
                 Stepped::Torque { torque, ended } => {
                     replies.push(pb::BatchReply {
                         session: b.session,

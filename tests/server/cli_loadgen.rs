@@ -99,7 +99,10 @@ fn batch_puts_each_connections_sessions_on_one_stream_and_answers_every_sample()
     );
     let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
     assert_eq!(v["batch"], true);
-    assert_eq!(v["streams"], 2, "a ControlBatch stream per connection (3 + 2 sessions)");
+    assert_eq!(
+        v["streams"], 2,
+        "a ControlBatch stream per connection (3 + 2 sessions)"
+    );
     assert_eq!(v["sent"], 500, "5 sessions × 200 Hz × 0.5 s");
     assert_eq!(v["received"], 500);
     assert_eq!(v["lost"], 0);
@@ -212,7 +215,14 @@ fn bad_arguments_name_the_flag() {
             "--unix",
         ),
         (
-            &["loadgen", "--sessions", "130", "--connections", "2", "--batch"][..],
+            &[
+                "loadgen",
+                "--sessions",
+                "130",
+                "--connections",
+                "2",
+                "--batch",
+            ][..],
             "--batch",
         ),
     ] {

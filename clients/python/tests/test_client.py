@@ -135,3 +135,25 @@ def test_tokens_are_required_and_sessions_belong_to_their_principal(token_server
         assert err.value.code == grpc.StatusCode.PERMISSION_DENIED, err.value
         with a.control(session.id) as stream:
             assert len(stream.step(0, 0.0, [0.0] * 4, [0.0] * 4).tau_nm) == 4
+
+
+def test_a_batch_stream_answers_each_session_as_its_own_stream_would(server):
+    with torqued.Client(server) as client:
+        traj = torqued.sinusoid([0.5, 0.4, 0.6, 0.8], 0.25)
+        batched = [client.create_session(trajectory=traj).id for _ in range(2)]
+        alone = [client.create_session(trajectory=traj).id for _ in range(2)]
+        with client.control_batch(batched) as batch, client.control(alone[0]) as a, client.control(alone[1]) as b:
+            assert [s.id for s in batch.sessions] == batched
+            for k in range(50):
+                t = k * 1e-3
+                states = [(t, [0.1 * i + 0.2 * t] * 4, [0.2] * 4) for i in range(2)]
+                got = batch.step(k, states)
+                want = [s.step(k, *states[i]) for i, s in enumerate((a, b))]
+                assert [[bits(x) for x in g.tau_nm] for g in got] == [[bits(x) for x in w.tau_nm] for w in want]
+            # A refused sample comes back in its place; the other session's torque is not lost.
+            got = batch.step(50, [(0.05, [0.0] * 3, [0.0] * 4), (0.05, [0.0] * 4, [0.0] * 4)])
+            assert isinstance(got[0], torqued.Rejected) and got[0].field == "state.q_rad"
+            assert isinstance(got[1], torqued.Torque) and got[1].seq == 50
+        with pytest.raises(torqued.TorquedError) as err:
+            client.control_batch([batched[0], batched[0]])
+        assert "attach.session_ids[1]" in str(err.value)

@@ -7,6 +7,9 @@
             torque = stream.step(seq=0, t_s=0.0, q_rad=[0.0] * 4, qd_rad_s=[0.0] * 4)
             print(torque.tau_nm)
 
+Several arms on one clock, one message per tick (``client.control_batch([id_a, id_b])``,
+``stream.step(seq, [(t_s, q_a, qd_a), (t_s, q_b, qd_b)])``: a list of torques back).
+
 Experiments (a server started with ``--data-dir``)::
 
     e = client.submit_experiment(torqued.experiment_spec("compare", duration_s=2.0))
@@ -19,6 +22,7 @@ The generated messages and stubs are in ``torqued.v1.control_pb2`` and
 """
 
 from .client import (
+    BatchStream,
     Client,
     ControlStream,
     Rejected,
@@ -32,6 +36,7 @@ from .client import (
 )
 
 __all__ = [
+    "BatchStream",
     "Client",
     "ControlStream",
     "Rejected",

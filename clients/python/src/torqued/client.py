@@ -202,10 +202,7 @@ class ControlStream:
         while True:
             r = self._next()
             if r.HasField("torque"):
-                t = r.torque
-                d = t.diagnostics
-                return Torque(t.seq, t.t_s, tuple(t.tau_nm), t.deadline_s, tuple(d.e_rad), tuple(d.s),
-                              tuple(d.k_star), tuple(d.clipped), t.missed_periods)
+                return _torque(r.torque)
             if r.HasField("event"):
                 e = r.event
                 if e.kind in (pb.EVENT_KIND_SAMPLE_REJECTED, pb.EVENT_KIND_UPDATE_REJECTED):
@@ -230,6 +227,84 @@ class ControlStream:
             pass
 
     def __enter__(self) -> "ControlStream":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _torque(t: pb.TorqueCommand) -> Torque:
+    d = t.diagnostics
+    return Torque(t.seq, t.t_s, tuple(t.tau_nm), t.deadline_s, tuple(d.e_rad), tuple(d.s),
+                  tuple(d.k_star), tuple(d.clipped), t.missed_periods)
+
+
+class BatchStream:
+    """Several sessions on one ControlBatch stream, driven in lockstep: each ``step`` sends one
+    sample per session in one message and returns their answers in one go. For several arms on
+    one clock (a humanoid's two arms, a bank of simulated arms): the server's cost per message is
+    paid once per tick instead of once per arm. Trajectory-end events are collected in
+    ``events`` as ``(session index, event)``."""
+
+    def __init__(self, stub: pb_grpc.ControlServiceStub, session_ids: Sequence[str], timeout_s: float,
+                 metadata: tuple = ()):
+        self._requests: "queue.Queue[Optional[pb.BatchRequest]]" = queue.Queue()
+        self._requests.put(pb.BatchRequest(attach=pb.BatchAttach(session_ids=list(session_ids))))
+        self._responses = stub.ControlBatch(self._request_iter(), metadata=metadata)
+        self.events: list = []
+        first = self._next()
+        if not first.HasField("attached"):
+            raise TorquedError(f"expected an attach confirmation, got {first}")
+        self.sessions = list(first.attached.sessions)
+
+    def _request_iter(self) -> Iterator[pb.BatchRequest]:
+        while True:
+            item = self._requests.get()
+            if item is None:
+                return
+            yield item
+
+    def _next(self) -> pb.BatchResponse:
+        try:
+            return next(self._responses)
+        except grpc.RpcError as e:  # the stream ended with a status
+            raise _error(e) from e
+        except StopIteration as e:
+            raise TorquedError("the server ended the stream") from e
+
+    def step(self, seq: int, states: Sequence[tuple]) -> list:
+        """Sends one sample per session, ``states[i] = (t_s, q_rad, qd_rad_s)`` for the i-th
+        attached session (``qd_rad_s`` may be None when the session estimates velocities), all
+        with this ``seq``. Returns one answer per session, in order: a ``Torque``, or a
+        ``Rejected`` (returned, not raised, so the other sessions' torques are not lost)."""
+        if len(states) != len(self.sessions):
+            raise ValueError(f"states: one per attached session ({len(self.sessions)}), got {len(states)}")
+        samples = [pb.BatchSample(session=i, state=pb.StateSample(
+            seq=seq, t_s=t_s, q_rad=list(q_rad), qd_rad_s=list(qd_rad_s or [])))
+            for i, (t_s, q_rad, qd_rad_s) in enumerate(states)]
+        self._requests.put(pb.BatchRequest(samples=pb.SampleBatch(samples=samples)))
+        answers: list = []
+        for r in self._next().replies.replies:
+            if r.HasField("torque"):
+                answers.append(_torque(r.torque))
+            elif r.event.kind in (pb.EVENT_KIND_SAMPLE_REJECTED, pb.EVENT_KIND_UPDATE_REJECTED):
+                answers.append(Rejected(r.event.field, r.event.message, r.event.seq))
+            else:
+                self.events.append((r.session, r.event))
+        return answers
+
+    def update_trajectory(self, session: int, trajectory: pb.Trajectory) -> None:
+        """Replaces the reference of the ``session``-th attached session from its next sample."""
+        update = pb.TrajectoryUpdate(trajectory=trajectory, mode=pb.UPDATE_MODE_REPLACE)
+        self._requests.put(pb.BatchRequest(trajectory=pb.BatchTrajectoryUpdate(session=session, update=update)))
+
+    def close(self) -> None:
+        """Ends the stream; the sessions stay and can be attached again."""
+        self._requests.put(None)
+        for _ in self._responses:  # drain until the server closes its side
+            pass
+
+    def __enter__(self) -> "BatchStream":
         return self
 
     def __exit__(self, *exc) -> None:
@@ -311,6 +386,10 @@ class Client:
     def control(self, session_id: str) -> ControlStream:
         """Attaches a Control stream to a session."""
         return ControlStream(self._stub, session_id, self._timeout_s, self._metadata)
+
+    def control_batch(self, session_ids: Sequence[str]) -> BatchStream:
+        """Attaches one ControlBatch stream to several sessions (1 to 64; all or none)."""
+        return BatchStream(self._stub, session_ids, self._timeout_s, self._metadata)
 
     # -- Experiments (torqued serve --data-dir DIR) -----------------------------------------
     def submit_experiment(self, spec: xpb.ExperimentSpec) -> xpb.Experiment:
