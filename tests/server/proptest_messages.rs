@@ -1,6 +1,6 @@
 //! Property tests: arbitrary well-typed client messages (random counts, NaN, infinities, huge
 //! values, times out of order, random trajectory updates, random session ids) never panic, and a
-//! rejected message changes nothing.
+//! rejected message changes nothing, on a Control stream and on a ControlBatch stream.
 //!
 //! "Changes nothing" is checked against a twin: a second session fed only the messages the first
 //! accepted must give bit-identical answers, message for message, and at the end.
@@ -317,6 +317,108 @@ proptest! {
                 }
             }
             client.close_session(&id).await.unwrap();
+            Ok(())
+        })?;
+    }
+}
+
+/// Sessions on each ControlBatch stream of the batch property; indexes up to two past them are
+/// drawn too (samples and updates naming no session of the stream).
+const BATCH_SESSIONS: u32 = 3;
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 32, ..ProptestConfig::default() })]
+
+    /// Random ticks of random messages for random sessions of a ControlBatch stream (some naming
+    /// none of them) give, sample for sample, what a local twin of each session answers; a
+    /// refusal in a batch changes nothing for the others.
+    #[test]
+    fn a_live_batch_answers_like_a_local_session_per_arm(
+        ticks in proptest::collection::vec(
+            proptest::collection::vec((0..BATCH_SESSIONS + 2, msg()), 0..6),
+            1..15,
+        ),
+    ) {
+        let (rt, url) = server();
+        rt.block_on(async {
+            let mut client = Client::connect(&ClientConfig::plaintext(url.clone())).await.unwrap();
+            let mut ids = Vec::new();
+            for _ in 0..BATCH_SESSIONS {
+                ids.push(client.create_session(preset_request("paper-sim")).await.unwrap().session.unwrap().id);
+            }
+            let mut stream = client.open_batch(&ids).await.unwrap();
+            let mut local: Vec<Session> = (0..BATCH_SESSIONS).map(|_| local_session()).collect();
+            let mut last_t = vec![0.0f64; BATCH_SESSIONS as usize];
+            let mut started = vec![false; BATCH_SESSIONS as usize];
+            let mut seq = 0u64;
+            for tick in &ticks {
+                let mut samples = Vec::new();
+                let mut want = Vec::new();
+                for (i, m) in tick {
+                    let known = *i < BATCH_SESSIONS;
+                    let s = *i as usize;
+                    match m {
+                        Msg::Update(u) => {
+                            // Sent at once, ahead of this tick's samples; a refusal is answered
+                            // with a batch of its own.
+                            let accepted = known && apply(&mut local[s], m, last_t[s], 0) == Answer::Accepted;
+                            stream.update_trajectory(*i, u.clone()).await.unwrap();
+                            if !accepted {
+                                let replies = stream.next().await.unwrap().expect("open");
+                                prop_assert_eq!(replies.len(), 1);
+                                let Some(pb::batch_reply::Reply::Event(e)) = &replies[0].reply else {
+                                    return Err(TestCaseError::fail(format!("expected a rejection, got {replies:?}")));
+                                };
+                                prop_assert_eq!(e.kind, pb::EventKind::UpdateRejected as i32);
+                            }
+                        }
+                        Msg::State { dt, q, qd } => {
+                            let t = if known && started[s] { last_t[s] + dt } else { dt.abs().min(1.0) };
+                            let answer = if known {
+                                match apply(&mut local[s], m, t, seq) {
+                                    Answer::Faulted => Answer::Refused,
+                                    a => a,
+                                }
+                            } else {
+                                Answer::Refused
+                            };
+                            if let Answer::Torque(_) = answer {
+                                last_t[s] = t;
+                                started[s] = true;
+                            }
+                            samples.push(pb::BatchSample {
+                                session: *i,
+                                state: Some(pb::StateSample {
+                                    seq,
+                                    t_s: t,
+                                    q_rad: q.clone(),
+                                    qd_rad_s: qd.clone(),
+                                    restart: false,
+                                }),
+                            });
+                            want.push((*i, seq, answer));
+                            seq += 1;
+                        }
+                    }
+                }
+                let replies = stream.step(samples).await.unwrap();
+                let got: Vec<_> = replies
+                    .iter()
+                    .filter_map(|r| match &r.reply {
+                        Some(pb::batch_reply::Reply::Torque(t)) => Some((r.session, t.seq, Answer::Torque(t.clone()))),
+                        Some(pb::batch_reply::Reply::Event(e)) if e.kind == pb::EventKind::SampleRejected as i32 => {
+                            Some((r.session, e.seq, Answer::Refused))
+                        }
+                        // Trajectory ends: the local twin does not report those as messages.
+                        _ => None,
+                    })
+                    .collect();
+                prop_assert_eq!(&got, &want, "tick {:?}", tick);
+            }
+            drop(stream);
+            for id in &ids {
+                client.close_session(id).await.unwrap();
+            }
             Ok(())
         })?;
     }
