@@ -2,7 +2,8 @@
 //!
 //! CreateSession / GetSession / ListSessions / CloseSession, the bidirectional Control stream
 //! (attach, trajectory updates, one TorqueCommand or one rejection event per state sample, in
-//! order), Echo and EchoStream (the transport's floor), limits on sessions in all and per
+//! order), ControlBatch (the same for several sessions on one stream, a message per tick:
+//! [`batch_stream`]), Echo and EchoStream (the transport's floor), limits on sessions in all and per
 //! principal, message size limits, bearer tokens ([`auth`]), optional TLS / mTLS, Prometheus
 //! metrics ([`metrics`]), gRPC health and reflection (v1 and v1alpha), expiry of sessions left
 //! without a stream, and a shutdown that turns health NOT_SERVING, ends attached streams and waits

@@ -363,3 +363,51 @@ async fn a_batch_attach_is_all_or_nothing_and_names_the_session_that_failed() {
         assert_eq!(info.samples, 0);
     }
 }
+
+#[tokio::test]
+async fn closing_one_session_ends_its_batch_stream_and_keeps_the_others() {
+    let (mut client, _stop) = start().await;
+    let ids = vec![create(&mut client).await, create(&mut client).await];
+    let mut batch = client.open_batch(&ids).await.unwrap();
+    batch
+        .step(vec![sample(0, state(0, 0)), sample(1, state(1, 0))])
+        .await
+        .unwrap();
+    client.close_session(&ids[1]).await.unwrap();
+    let err = batch
+        .step(vec![sample(0, state(0, 1))])
+        .await
+        .map(|_| ())
+        .unwrap_err();
+    let torqued::client::ClientError::Status(status) = err else {
+        panic!("expected a status, got {err}");
+    };
+    assert_eq!(status.code(), Code::NotFound, "{status}");
+    assert!(status.message().contains(&ids[1]), "{status}");
+    // The closed one is gone; the other carries on from where it was, on a stream of its own.
+    assert_eq!(
+        client.get_session(&ids[1]).await.unwrap_err().code(),
+        Code::NotFound
+    );
+    // The server lets go of the stream's state a moment after the client has its status.
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(20);
+    let info = loop {
+        let info = client.get_session(&ids[0]).await.unwrap();
+        if info.state != pb::SessionState::Attached as i32 {
+            break info;
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "still attached after 20 s"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    };
+    assert_eq!(info.samples, 1);
+    let mut alone = client.open(&ids[0]).await.unwrap();
+    let s = state(0, 1);
+    let reply = alone
+        .step(s.seq, s.t_s, &s.q_rad, &s.qd_rad_s)
+        .await
+        .unwrap();
+    assert!(matches!(reply, Reply::Torque(_)), "{reply:?}");
+}
