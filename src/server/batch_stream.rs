@@ -14,7 +14,9 @@ use tokio_stream::Stream;
 use tonic::{Status, Streaming};
 
 use super::session_message;
-use super::stream::{event_message, trajectory_end_event, Held, Stepped};
+use super::stream::{
+    event_message, read, stopping_status, trajectory_end_event, Held, Read, Stepped,
+};
 use crate::telemetry::Metrics;
 use crate::wire::proto::v1 as pb;
 
@@ -79,16 +81,10 @@ impl BatchAttached {
             }));
         }
         loop {
-            let next = tokio::select! {
-                m = self.inbound.message() => Some(m),
-                _ = self.stopping.wait_for(|stop| *stop) => None,
-            };
-            let Some(next) = next else {
-                return self.end_with(Status::unavailable("the server is shutting down"));
-            };
-            let msg = match next {
-                Ok(Some(m)) => m,
-                Ok(None) | Err(_) => {
+            let msg = match read(&mut self.inbound, &mut self.stopping).await {
+                Read::Message(m) => m,
+                Read::Stopping => return self.end_with(stopping_status()),
+                Read::Ended => {
                     self.ended = true;
                     return None;
                 }
@@ -136,39 +132,26 @@ impl BatchAttached {
     fn samples(&mut self, batch: &pb::SampleBatch) -> Vec<pb::BatchReply> {
         let mut replies = Vec::with_capacity(batch.samples.len());
         for (i, b) in batch.samples.iter().enumerate() {
-            let seq = b.state.as_ref().map_or(0, |s| s.seq);
-            let Some(held) = self.held.get_mut(b.session as usize) else {
-                self.metrics
-                    .samples_rejected
-                    .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                replies.push(reply_event(
-                    b.session,
-                    event_message(
-                        pb::EventKind::SampleRejected,
+            let carried = self.held.len();
+            let (Some(held), Some(state)) = (self.held.get_mut(b.session as usize), &b.state)
+            else {
+                let (reason, field) = if (b.session as usize) < carried {
+                    ("missing".to_string(), format!("samples[{i}].state"))
+                } else {
+                    (
                         format!(
-                            "no session {} on this stream (it carries {})",
-                            b.session,
-                            self.held.len()
+                            "no session {} on this stream (it carries {carried})",
+                            b.session
                         ),
                         format!("samples[{i}].session"),
-                        seq,
-                    ),
-                ));
-                continue;
-            };
-            let Some(state) = b.state.as_ref() else {
+                    )
+                };
                 self.metrics
                     .samples_rejected
                     .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                replies.push(reply_event(
-                    b.session,
-                    event_message(
-                        pb::EventKind::SampleRejected,
-                        "missing".into(),
-                        format!("samples[{i}].state"),
-                        0,
-                    ),
-                ));
+                let seq = b.state.as_ref().map_or(0, |s| s.seq);
+                let e = event_message(pb::EventKind::SampleRejected, reason, field, seq);
+                replies.push(reply_event(b.session, e));
                 continue;
             };
             // The step histogram times each sample's own step, not the batch so far.

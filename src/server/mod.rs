@@ -280,11 +280,10 @@ impl ControlService for Service {
         let state = (request.into_inner(), self.stopping.clone());
         let replies =
             futures_util::stream::unfold(state, |(mut inbound, mut stopping)| async move {
-                let next = tokio::select! {
-                    m = inbound.message() => m,
-                    _ = stopping.wait_for(|stop| *stop) => return None,
+                let stream::Read::Message(m) = stream::read(&mut inbound, &mut stopping).await
+                else {
+                    return None;
                 };
-                let m = next.ok().flatten()?;
                 Some((
                     Ok(pb::EchoResponse { payload: m.payload }),
                     (inbound, stopping),

@@ -192,6 +192,34 @@ pub(super) fn event_message(
     }
 }
 
+/// What a stream's next read gave.
+pub(super) enum Read<T> {
+    Message(T),
+    /// The client finished or the connection broke.
+    Ended,
+    /// The server is stopping.
+    Stopping,
+}
+
+/// The next client message, unless the stream ends or the server stops first.
+pub(super) async fn read<T: prost::Message + Default>(
+    inbound: &mut Streaming<T>,
+    stopping: &mut tokio::sync::watch::Receiver<bool>,
+) -> Read<T> {
+    tokio::select! {
+        m = inbound.message() => match m {
+            Ok(Some(m)) => Read::Message(m),
+            Ok(None) | Err(_) => Read::Ended,
+        },
+        _ = stopping.wait_for(|stop| *stop) => Read::Stopping,
+    }
+}
+
+/// How a stream ends when the server stops.
+pub(super) fn stopping_status() -> Status {
+    Status::unavailable("the server is shutting down")
+}
+
 /// A Control stream's session.
 pub(super) struct Attached {
     held: Held,
@@ -258,16 +286,10 @@ impl Attached {
             }));
         }
         loop {
-            let next = tokio::select! {
-                m = self.inbound.message() => Some(m),
-                _ = self.stopping.wait_for(|stop| *stop) => None,
-            };
-            let Some(next) = next else {
-                return self.end_with(Status::unavailable("the server is shutting down"));
-            };
-            let msg = match next {
-                Ok(Some(m)) => m,
-                Ok(None) | Err(_) => {
+            let msg = match read(&mut self.inbound, &mut self.stopping).await {
+                Read::Message(m) => m,
+                Read::Stopping => return self.end_with(stopping_status()),
+                Read::Ended => {
                     self.ended = true;
                     return None;
                 }

@@ -161,13 +161,50 @@ def minimum_jerk(from_rad: Sequence[float], to_rad: Sequence[float], start_s: fl
         from_rad=list(from_rad), to_rad=list(to_rad), start_s=start_s, duration_s=duration_s))
 
 
-class ControlStream:
+class _Stream:
+    """A bidirectional stream driven in lockstep: requests queued for gRPC's sending thread,
+    answers read one at a time. Ending it (``close``, or leaving a ``with``) keeps the server's
+    sessions for a re-attach."""
+
+    def __init__(self):
+        self._requests: "queue.Queue" = queue.Queue()
+        self._responses: Iterator = iter(())
+
+    def _request_iter(self) -> Iterator:
+        while True:
+            item = self._requests.get()
+            if item is None:
+                return
+            yield item
+
+    def _next(self):
+        try:
+            return next(self._responses)
+        except grpc.RpcError as e:  # the stream ended with a status
+            raise _error(e) from e
+        except StopIteration as e:
+            raise TorquedError("the server ended the stream") from e
+
+    def close(self) -> None:
+        """Ends the stream; the sessions stay and can be attached again."""
+        self._requests.put(None)
+        for _ in self._responses:  # drain until the server closes its side
+            pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class ControlStream(_Stream):
     """One attached Control stream, driven in lockstep: each ``step`` sends a sample and waits
     for its answer. Trajectory-end and warning events are collected in ``events``."""
 
     def __init__(self, stub: pb_grpc.ControlServiceStub, session_id: str, timeout_s: float,
                  metadata: tuple = ()):
-        self._requests: "queue.Queue[Optional[pb.ControlRequest]]" = queue.Queue()
+        super().__init__()
         self._requests.put(pb.ControlRequest(attach=pb.Attach(session_id=session_id)))
         self._timeout_s = timeout_s
         self._responses = stub.Control(self._request_iter(), metadata=metadata)
@@ -177,20 +214,6 @@ class ControlStream:
             raise TorquedError(f"expected an attach confirmation, got {first}")
         self.session = first.attached.session
 
-    def _request_iter(self) -> Iterator[pb.ControlRequest]:
-        while True:
-            item = self._requests.get()
-            if item is None:
-                return
-            yield item
-
-    def _next(self) -> pb.ControlResponse:
-        try:
-            return next(self._responses)
-        except grpc.RpcError as e:  # the stream ended with a status
-            raise _error(e) from e
-        except StopIteration as e:
-            raise TorquedError("the server ended the stream") from e
 
     def step(self, seq: int, t_s: float, q_rad: Sequence[float], qd_rad_s: Optional[Sequence[float]] = None,
              restart: bool = False) -> Torque:
@@ -220,17 +243,6 @@ class ControlStream:
                                          splice_at_s=splice_at_s, blend_s=blend_s)
         self._requests.put(pb.ControlRequest(trajectory=update))
 
-    def close(self) -> None:
-        """Ends the stream; the session stays and can be attached again."""
-        self._requests.put(None)
-        for _ in self._responses:  # drain until the server closes its side
-            pass
-
-    def __enter__(self) -> "ControlStream":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def _torque(t: pb.TorqueCommand) -> Torque:
@@ -239,7 +251,7 @@ def _torque(t: pb.TorqueCommand) -> Torque:
                   tuple(d.k_star), tuple(d.clipped), t.missed_periods)
 
 
-class BatchStream:
+class BatchStream(_Stream):
     """Several sessions on one ControlBatch stream, driven in lockstep: each ``step`` sends one
     sample per session in one message and returns their answers in one go. For several arms on
     one clock (a humanoid's two arms, a bank of simulated arms): the server's cost per message is
@@ -248,7 +260,7 @@ class BatchStream:
 
     def __init__(self, stub: pb_grpc.ControlServiceStub, session_ids: Sequence[str], timeout_s: float,
                  metadata: tuple = ()):
-        self._requests: "queue.Queue[Optional[pb.BatchRequest]]" = queue.Queue()
+        super().__init__()
         self._requests.put(pb.BatchRequest(attach=pb.BatchAttach(session_ids=list(session_ids))))
         self._responses = stub.ControlBatch(self._request_iter(), metadata=metadata)
         self.events: list = []
@@ -257,20 +269,6 @@ class BatchStream:
             raise TorquedError(f"expected an attach confirmation, got {first}")
         self.sessions = list(first.attached.sessions)
 
-    def _request_iter(self) -> Iterator[pb.BatchRequest]:
-        while True:
-            item = self._requests.get()
-            if item is None:
-                return
-            yield item
-
-    def _next(self) -> pb.BatchResponse:
-        try:
-            return next(self._responses)
-        except grpc.RpcError as e:  # the stream ended with a status
-            raise _error(e) from e
-        except StopIteration as e:
-            raise TorquedError("the server ended the stream") from e
 
     def step(self, seq: int, states: Sequence[tuple]) -> list:
         """Sends one sample per session, ``states[i] = (t_s, q_rad, qd_rad_s)`` for the i-th
@@ -298,17 +296,6 @@ class BatchStream:
         update = pb.TrajectoryUpdate(trajectory=trajectory, mode=pb.UPDATE_MODE_REPLACE)
         self._requests.put(pb.BatchRequest(trajectory=pb.BatchTrajectoryUpdate(session=session, update=update)))
 
-    def close(self) -> None:
-        """Ends the stream; the sessions stay and can be attached again."""
-        self._requests.put(None)
-        for _ in self._responses:  # drain until the server closes its side
-            pass
-
-    def __enter__(self) -> "BatchStream":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 class Client:
