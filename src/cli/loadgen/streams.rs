@@ -262,7 +262,7 @@ pub(super) async fn control_stream(mut client: Client, ctx: StreamCtx) -> Result
         n,
         epoch,
         period,
-        mut ticks,
+        ticks,
         ready,
     } = ctx;
     let opened = async {
@@ -275,34 +275,48 @@ pub(super) async fn control_stream(mut client: Client, ctx: StreamCtx) -> Result
     ready.wait().await;
     let (id, stream) = opened?;
     let (sender, inbound) = stream.split();
+    let period_s = period.as_secs_f64();
+    let send = move |k| {
+        let (sender, (t, q, qd)) = (sender.clone(), sample(k, period_s));
+        async move { sender.send_state(k, t, &q, &qd).await.is_ok() }
+    };
+    let clock = (n, epoch, period);
+    let result = drive(ticks, clock, 1, &mut ControlReplies(inbound), send).await;
+    let _ = client.close_session(&id).await;
+    result
+}
+
+/// Sends a message per tick (`send(k)` builds it, its future sends it: false once the stream
+/// is gone), logging each send time just before it goes, and reads the answers of
+/// `per_tick` samples each. `send`, holding the stream's sender, is kept until every answer is
+/// in, so the stream stays open while they arrive.
+async fn drive<F, Fut>(
+    mut ticks: mpsc::UnboundedReceiver<u64>,
+    (n, epoch, period): (u64, Instant, Duration),
+    per_tick: u64,
+    replies: &mut impl Replies,
+    mut send: F,
+) -> Result<StreamResult>
+where
+    F: FnMut(u64) -> Fut + Send + 'static,
+    Fut: std::future::Future<Output = bool> + Send,
+{
     let sent_at = send_log(n);
     let done = Arc::new(tokio::sync::Notify::new());
     let (log, notify) = (sent_at.clone(), done.clone());
-    let period_s = period.as_secs_f64();
     let sending = tokio::spawn(async move {
         while let Some(k) = ticks.recv().await {
-            let (t, q, qd) = sample(k, period_s);
+            let sent = send(k);
             log_send(&log, k, epoch);
-            if sender.send_state(k, t, &q, &qd).await.is_err() {
+            if !sent.await {
                 break;
             }
         }
         notify.notify_one();
-        sender
+        send
     });
-    let result = read_replies(
-        &mut ControlReplies(inbound),
-        n,
-        1,
-        &sent_at,
-        epoch,
-        period,
-        &done,
-    )
-    .await;
-    let sender = sending.await.context("the sender task")?;
-    drop(sender);
-    let _ = client.close_session(&id).await;
+    let result = read_replies(replies, n, per_tick, &sent_at, epoch, period, &done).await;
+    drop(sending.await.context("the sender task")?);
     result
 }
 
@@ -347,7 +361,7 @@ pub(super) async fn batch_stream(
         n,
         epoch,
         period,
-        mut ticks,
+        ticks,
         ready,
     } = ctx;
     let opened = async {
@@ -365,32 +379,14 @@ pub(super) async fn batch_stream(
     ready.wait().await;
     let (ids, stream) = opened?;
     let (sender, inbound) = stream.split();
-    let sent_at = send_log(n);
-    let done = Arc::new(tokio::sync::Notify::new());
-    let (log, notify) = (sent_at.clone(), done.clone());
     let period_s = period.as_secs_f64();
-    let sending = tokio::spawn(async move {
-        while let Some(k) = ticks.recv().await {
-            let samples = batch_samples(sessions, k, period_s);
-            log_send(&log, k, epoch);
-            if sender.send_samples(samples).await.is_err() {
-                break;
-            }
-        }
-        notify.notify_one();
-        sender
-    });
-    let result = read_replies(
-        &mut BatchReplies(inbound),
-        n,
-        sessions as u64,
-        &sent_at,
-        epoch,
-        period,
-        &done,
-    )
-    .await;
-    drop(sending.await.context("the sender task")?);
+    let send = move |k| {
+        let (sender, samples) = (sender.clone(), batch_samples(sessions, k, period_s));
+        async move { sender.send_samples(samples).await.is_ok() }
+    };
+    let clock = (n, epoch, period);
+    let per_tick = sessions as u64;
+    let result = drive(ticks, clock, per_tick, &mut BatchReplies(inbound), send).await;
     for id in &ids {
         let _ = client.close_session(id).await;
     }
@@ -409,7 +405,7 @@ pub(super) async fn echo_stream(
         n,
         epoch,
         period,
-        mut ticks,
+        ticks,
         ready,
     } = ctx;
     // The same bytes a tick's message takes on the wire.
@@ -445,35 +441,23 @@ pub(super) async fn echo_stream(
     .await;
     ready.wait().await;
     let inbound = opened?.into_inner();
-    let sent_at = send_log(n);
-    let done = Arc::new(tokio::sync::Notify::new());
-    let (log, notify) = (sent_at.clone(), done.clone());
-    let sending = tokio::spawn(async move {
-        while let Some(k) = ticks.recv().await {
-            log_send(&log, k, epoch);
-            // The seq rides in the first 8 bytes (an encoded sample is longer than that).
-            let mut p = payload.clone();
-            p[..8].copy_from_slice(&k.to_le_bytes());
-            if tx.send(pb::EchoRequest { payload: p }).await.is_err() {
-                break;
-            }
-        }
-        notify.notify_one();
-        tx
-    });
+    let send = move |k: u64| {
+        // The seq rides in the first 8 bytes (an encoded sample is longer than that).
+        let mut p = payload.clone();
+        p[..8].copy_from_slice(&k.to_le_bytes());
+        let tx = tx.clone();
+        async move { tx.send(pb::EchoRequest { payload: p }).await.is_ok() }
+    };
     let samples = sessions as u64;
-    let result = read_replies(
-        &mut EchoReplies { inbound, samples },
-        n,
+    let clock = (n, epoch, period);
+    drive(
+        ticks,
+        clock,
         samples,
-        &sent_at,
-        epoch,
-        period,
-        &done,
+        &mut EchoReplies { inbound, samples },
+        send,
     )
-    .await;
-    drop(sending.await.context("the sender task")?);
-    result
+    .await
 }
 
 /// What a phase's streams carry.
