@@ -80,6 +80,25 @@ async fn tokens_are_required_and_sessions_belong_to_their_principal() {
         Err(e) => panic!("expected PERMISSION_DENIED, got {e}"),
         Ok(_) => panic!("another principal attached"),
     }
+    // Nor by naming it in a ControlBatch attach beside a session of its own: refused, the
+    // index named, and its own session not taken either.
+    let own = b
+        .create_session(preset_request("paper-sim"))
+        .await
+        .unwrap()
+        .session
+        .unwrap()
+        .id;
+    match b.open_batch(&[own.clone(), id.clone()]).await {
+        Err(torqued::client::ClientError::Status(s)) => {
+            assert_eq!(s.code(), Code::PermissionDenied, "{s}");
+            assert!(s.message().starts_with("attach.session_ids[1]"), "{s}");
+        }
+        Err(e) => panic!("expected PERMISSION_DENIED, got {e}"),
+        Ok(_) => panic!("another principal attached in a batch"),
+    }
+    drop(b.open(&own).await.unwrap());
+    b.close_session(&own).await.unwrap();
     assert!(b.list_sessions().await.unwrap().is_empty());
     // ...and its attempts changed nothing for the owner.
     assert_eq!(a.list_sessions().await.unwrap().len(), 1);
