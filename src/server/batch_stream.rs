@@ -15,7 +15,8 @@ use tonic::{Status, Streaming};
 
 use super::session_message;
 use super::stream::{
-    event_message, read, stopping_status, trajectory_end_event, Held, Read, Stepped,
+    empty_message_event, event_message, read, second_attach_event, stopping_status,
+    trajectory_end_event, Held, Read, Stepped,
 };
 use crate::telemetry::Metrics;
 use crate::wire::proto::v1 as pb;
@@ -100,24 +101,10 @@ impl BatchAttached {
                     None => continue,
                     Some(rejection) => vec![rejection],
                 },
-                Some(pb::batch_request::Msg::Attach(_)) => vec![reply_event(
-                    0,
-                    event_message(
-                        pb::EventKind::UpdateRejected,
-                        "already attached; a stream attaches once".into(),
-                        "attach".into(),
-                        0,
-                    ),
-                )],
-                None => vec![reply_event(
-                    0,
-                    event_message(
-                        pb::EventKind::UpdateRejected,
-                        "empty message".into(),
-                        "msg".into(),
-                        0,
-                    ),
-                )],
+                Some(pb::batch_request::Msg::Attach(_)) => {
+                    vec![reply_event(0, second_attach_event())]
+                }
+                None => vec![reply_event(0, empty_message_event())],
             };
             // Per message: a batch's whole, decoded → its replies handed to the transport.
             self.metrics.reply.observe(received.elapsed());
@@ -131,8 +118,8 @@ impl BatchAttached {
     /// its trajectory).
     fn samples(&mut self, batch: &pb::SampleBatch) -> Vec<pb::BatchReply> {
         let mut replies = Vec::with_capacity(batch.samples.len());
+        let carried = self.held.len();
         for (i, b) in batch.samples.iter().enumerate() {
-            let carried = self.held.len();
             let (Some(held), Some(state)) = (self.held.get_mut(b.session as usize), &b.state)
             else {
                 let (reason, field) = if (b.session as usize) < carried {

@@ -167,17 +167,6 @@ fn session_message(info: &SessionInfo) -> pb::Session {
     }
 }
 
-fn event(kind: pb::EventKind, message: String, field: String, seq: u64) -> pb::ControlResponse {
-    pb::ControlResponse {
-        msg: Some(pb::control_response::Msg::Event(pb::Event {
-            kind: kind as i32,
-            message,
-            field,
-            seq,
-        })),
-    }
-}
-
 type ControlStream = Pin<Box<dyn Stream<Item = Result<pb::ControlResponse, Status>> + Send>>;
 type BatchStream = Pin<Box<dyn Stream<Item = Result<pb::BatchResponse, Status>> + Send>>;
 

@@ -15,7 +15,7 @@ use tokio_stream::Stream;
 use tonic::{Status, Streaming};
 
 use super::registry::{Registry, SessionInfo};
-use super::{event, session_message};
+use super::session_message;
 use crate::session::{Command, Session, StateSample};
 use crate::telemetry::Metrics;
 use crate::wire::convert;
@@ -178,6 +178,26 @@ pub(super) fn trajectory_end_event(seq: u64) -> pb::Event {
     )
 }
 
+/// The refusal of an attach on a stream that is already attached.
+pub(super) fn second_attach_event() -> pb::Event {
+    event_message(
+        pb::EventKind::UpdateRejected,
+        "already attached; a stream attaches once".into(),
+        "attach".into(),
+        0,
+    )
+}
+
+/// The refusal of a message with nothing in it.
+pub(super) fn empty_message_event() -> pb::Event {
+    event_message(
+        pb::EventKind::UpdateRejected,
+        "empty message".into(),
+        "msg".into(),
+        0,
+    )
+}
+
 pub(super) fn event_message(
     kind: pb::EventKind,
     message: String,
@@ -314,18 +334,8 @@ impl Attached {
                     None => continue,
                     Some(rejection) => event_response(rejection),
                 },
-                Some(pb::control_request::Msg::Attach(_)) => event(
-                    pb::EventKind::UpdateRejected,
-                    "already attached; a stream attaches once".into(),
-                    "attach".into(),
-                    0,
-                ),
-                None => event(
-                    pb::EventKind::UpdateRejected,
-                    "empty message".into(),
-                    "msg".into(),
-                    0,
-                ),
+                Some(pb::control_request::Msg::Attach(_)) => event_response(second_attach_event()),
+                None => event_response(empty_message_event()),
             };
             self.metrics.reply.observe(received.elapsed());
             return Some(Ok(reply));
