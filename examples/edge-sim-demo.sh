@@ -8,6 +8,8 @@
 #   RT_PRIORITY=80 bash examples/edge-sim-demo.sh     # the cycle thread under SCHED_FIFO 80, the
 #                                                     # link's at 79 (where the process may;
 #                                                     # refused: a warning, runs on)
+#   UNIX=1 bash examples/edge-sim-demo.sh             # server and agent over a Unix socket
+#                                                     # (the co-located transport), not TCP
 #   FLOOR=1 bash examples/edge-sim-demo.sh            # also cyclictest (rt-tests) over the armed
 #                                                     # seconds, at RT_PRIORITY + 1: the host's own
 #                                                     # wake-up floor in the same window
@@ -18,12 +20,17 @@ bin="${1:-target/release/torqued}"
 dir="$(mktemp -d)"
 trap 'kill $(jobs -p) 2>/dev/null || true; rm -rf "$dir"' EXIT
 
-"$bin" serve --listen 127.0.0.1:0 --log warn >"$dir/serve.out" 2>"$dir/serve.err" &
+listen="127.0.0.1:0"
+[ -z "${UNIX:-}" ] || listen="unix:$dir/torqued.sock"
+"$bin" serve --listen "$listen" --log warn >"$dir/serve.out" 2>"$dir/serve.err" &
 for _ in $(seq 100); do grep -q "listening on" "$dir/serve.out" && break; sleep 0.1; done
 server="$(sed -n 's/^torqued serve: listening on //p' "$dir/serve.out")"
+# The agent's [server] url: http://HOST:PORT, or the socket's unix:PATH as it is.
+url="http://$server"
+case "$server" in unix:*) url="$server" ;; esac
 # MAX_MISSES: a shared CI machine without real-time scheduling may stall the loop for a few
 # periods; the misses are counted below either way (the stop itself is tested in edge::cycle).
-sed -e "s|url = \"http://127.0.0.1:50051\"|url = \"http://$server\"|" \
+sed -e "s|url = \"http://127.0.0.1:50051\"|url = \"$url\"|" \
     -e 's|control_listen = "127.0.0.1:9310"|control_listen = "127.0.0.1:0"|' \
     -e "s|^max_misses = 5 |max_misses = ${MAX_MISSES:-5} |" \
     -e "s|^rt_priority = 0 |rt_priority = ${RT_PRIORITY:-0} |" \

@@ -161,6 +161,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
             %addr,
             tls = tls.is_some(),
             mtls = settings.tls.as_ref().is_some_and(|t| t.client_ca.is_some()),
+            connection_threads = settings.connection_threads,
             "serving"
         );
         // One line on stdout per address (in the order given), so scripts and tests can find an
@@ -177,6 +178,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
             metrics: Arc::default(),
             experiments: settings.experiments.clone(),
             experiment_store: None,
+            connection_threads: settings.connection_threads,
         };
         server::serve_on(listeners, options, shutdown_signal())
             .await

@@ -467,6 +467,8 @@ async fn unix_channel(
         let path = path.clone();
         async move {
             let stream = tokio::net::UnixStream::connect(path).await?;
+            // Woken for reading only: no wake-up each time the server reads a sample.
+            let stream = crate::unix_stream::UnixStream::from_std(stream.into_std()?)?;
             Ok::<_, std::io::Error>(hyper_util::rt::TokioIo::new(stream))
         }
     });

@@ -37,9 +37,13 @@ pub struct Agents {
     run_margin: Duration,
     /// Which principal may register which arm.
     arms: Arc<ArmAccess>,
+    /// The server's main runtime: an arm's task runs there, not on the connection thread that
+    /// took the agent's call ([`super::connection_threads`]), so it stops with the server.
+    runtime: tokio::runtime::Handle,
 }
 
 impl Agents {
+    /// Made on the server's main runtime (it keeps a handle to it).
     pub fn new(
         queue: Option<Arc<Queue>>,
         shutdown: tokio::sync::watch::Receiver<bool>,
@@ -52,6 +56,7 @@ impl Agents {
             shutdown,
             run_margin,
             arms,
+            runtime: tokio::runtime::Handle::current(),
         }
     }
 
@@ -179,7 +184,7 @@ impl AgentService for Agents {
         tracing::info!(arm = %arm.name, principal = %who.as_str(), dof = arm.dof, period_s = arm.period_s, "edge agent connected");
         let (tx, rx) = mpsc::channel(16);
         let link = AgentLink::new(inbound, tx, arm.dof);
-        tokio::spawn(serve_arm(
+        self.runtime.spawn(serve_arm(
             queue,
             arm,
             link,

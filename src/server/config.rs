@@ -48,6 +48,8 @@ struct FileServer {
     attach_timeout_s: Option<Spanned<f64>>,
     /// Concurrent HTTP/2 streams per connection, 1..=1000.
     max_streams_per_connection: Option<Spanned<i64>>,
+    /// Threads serving connections, 1..=256 (default: one per core).
+    connection_threads: Option<Spanned<i64>>,
     shutdown_grace_s: Option<Spanned<f64>>,
 }
 
@@ -274,6 +276,8 @@ pub struct Settings {
     pub limits: Limits,
     /// How long a shutdown waits for streams and calls to finish.
     pub shutdown_grace: Duration,
+    /// Threads serving connections, each a current-thread runtime ([`super::connection_threads`]).
+    pub connection_threads: usize,
     pub tokens: Option<Tokens>,
     pub tls: Option<TlsFiles>,
     pub log_format: LogFormat,
@@ -409,6 +413,14 @@ impl Settings {
             super::DEFAULT_MAX_STREAMS_PER_CONNECTION as usize,
             1000,
         )? as u32;
+        let connection_threads = count(
+            None,
+            "",
+            file.zip(fs.and_then(|s| s.connection_threads.as_ref())),
+            "server.connection_threads",
+            crate::runtime_threads::default_count(),
+            256,
+        )?;
         let attach_timeout = seconds(
             None,
             "",
@@ -581,6 +593,7 @@ impl Settings {
                 max_streams_per_connection,
             },
             shutdown_grace,
+            connection_threads,
             tokens,
             tls,
             log_format: over
@@ -718,6 +731,24 @@ mod tests {
         };
         let s = Settings::resolve(Some(&f), &over).unwrap();
         assert_eq!(s.limits.detach_grace, Duration::from_secs(1));
+    }
+
+    #[test]
+    fn connection_threads_default_to_one_per_core_and_are_checked() {
+        let s = Settings::resolve(None, &Overrides::default()).unwrap();
+        assert_eq!(
+            s.connection_threads,
+            std::thread::available_parallelism().unwrap().get()
+        );
+        let f = parse("[server]\nconnection_threads = 3\n");
+        let s = Settings::resolve(Some(&f), &Overrides::default()).unwrap();
+        assert_eq!(s.connection_threads, 3);
+        let f = parse("[server]\nmax_sessions = 8\nconnection_threads = 0\n");
+        let e = Settings::resolve(Some(&f), &Overrides::default()).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "/etc/torqued/torqued.toml:3: server.connection_threads: must be in 1..=256, got 0"
+        );
     }
 
     #[test]

@@ -12,7 +12,7 @@ use std::pin::Pin;
 use std::task::{Context, Poll};
 
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
-use tokio::net::{TcpListener, TcpStream, UnixListener, UnixStream};
+use tokio::net::{TcpListener, TcpStream, UnixListener};
 
 /// A bound listener.
 pub enum Listener {
@@ -67,8 +67,8 @@ pub use crate::wire::unix_path;
 
 impl Listener {
     /// The accepted connections (TCP ones with `TCP_NODELAY`: without it, small replies can wait
-    /// ~40 ms for Nagle's algorithm).
-    pub fn incoming(self) -> impl futures_util::Stream<Item = io::Result<Conn>> + Send {
+    /// ~40 ms for Nagle's algorithm), not yet on any runtime.
+    pub fn incoming(self) -> impl futures_util::Stream<Item = io::Result<Accepted>> + Send {
         let mut leaves = Vec::new();
         self.flatten_into(&mut leaves);
         futures_util::stream::select_all(leaves.into_iter().map(|l| Box::pin(l.accepting())))
@@ -82,14 +82,17 @@ impl Listener {
     }
 
     /// One TCP or Unix listener's connections (a `Many` has been flattened: it yields none).
-    fn accepting(self) -> impl futures_util::Stream<Item = io::Result<Conn>> + Send {
+    fn accepting(self) -> impl futures_util::Stream<Item = io::Result<Accepted>> + Send {
         futures_util::stream::unfold(self, |l| async move {
             let conn = match &l {
-                Listener::Tcp(t) => t.accept().await.map(|(s, _)| {
+                Listener::Tcp(t) => t.accept().await.and_then(|(s, _)| {
                     let _ = s.set_nodelay(true);
-                    Conn::Tcp(s)
+                    Ok(Accepted::Tcp(s.into_std()?))
                 }),
-                Listener::Unix(u) => u.accept().await.map(|(s, _)| Conn::Unix(s)),
+                Listener::Unix(u) => u
+                    .accept()
+                    .await
+                    .and_then(|(s, _)| Ok(Accepted::Unix(s.into_std()?))),
                 Listener::Many(_) => return None,
             };
             Some((conn, l))
@@ -97,10 +100,28 @@ impl Listener {
     }
 }
 
-/// One accepted connection.
+/// An accepted connection on its way to the thread that will serve it: a std socket
+/// (non-blocking), since a tokio one belongs to the runtime that made it.
+pub enum Accepted {
+    Tcp(std::net::TcpStream),
+    Unix(std::os::unix::net::UnixStream),
+}
+
+impl Accepted {
+    /// On the current runtime (the serving thread's: called while it polls).
+    pub fn into_conn(self) -> io::Result<Conn> {
+        Ok(match self {
+            Accepted::Tcp(s) => Conn::Tcp(TcpStream::from_std(s)?),
+            Accepted::Unix(s) => Conn::Unix(crate::unix_stream::UnixStream::from_std(s)?),
+        })
+    }
+}
+
+/// One connection as the server serves it. A Unix one is woken for reading only
+/// ([`crate::unix_stream`]): no wake-up each time the client reads a reply.
 pub enum Conn {
     Tcp(TcpStream),
-    Unix(UnixStream),
+    Unix(crate::unix_stream::UnixStream),
 }
 
 impl tonic::transport::server::Connected for Conn {

@@ -18,6 +18,7 @@ pub mod arms;
 pub mod auth;
 mod batch_stream;
 pub mod config;
+pub mod connection_threads;
 pub mod errors;
 pub mod experiments;
 pub mod listener;
@@ -103,6 +104,9 @@ pub struct ServeOptions {
     /// must still be set: it says how experiments run). For a program that embeds the server
     /// with a store of its own, and for tests that make a store fail.
     pub experiment_store: Option<Arc<dyn crate::experiment::store::Store>>,
+    /// Threads serving connections, each on a current-thread runtime of its own
+    /// ([`connection_threads`]); at least one.
+    pub connection_threads: usize,
 }
 
 impl Default for ServeOptions {
@@ -116,6 +120,7 @@ impl Default for ServeOptions {
             metrics: Arc::new(Metrics::default()),
             experiments: None,
             experiment_store: None,
+            connection_threads: crate::runtime_threads::default_count(),
         }
     }
 }
@@ -410,7 +415,9 @@ pub const EXPERIMENT_SERVICE: &str = "torqued.v1.ExperimentService";
 /// done or `shutdown_grace` has passed. It returns once the experiment store is closed (so the
 /// same data directory can be opened again at once), or after another `shutdown_grace` if
 /// something still holds it. The listener is TCP or a Unix socket ([`listener`]); TCP_NODELAY is
-/// set on every accepted TCP connection (tonic does not when given a listener).
+/// set on every accepted TCP connection (tonic does not when given a listener). Connections are
+/// served on `options.connection_threads` threads of their own ([`connection_threads`]); the
+/// server's own tasks run on the caller's runtime.
 pub async fn serve_on(
     listener: impl Into<listener::Listener>,
     options: ServeOptions,
@@ -426,6 +433,7 @@ pub async fn serve_on(
         metrics,
         experiments,
         experiment_store,
+        connection_threads,
     } = options;
     if tokens.as_ref().is_some_and(|t| t.is_empty()) {
         return Err(ServeError::NoTokens);
@@ -560,26 +568,51 @@ pub async fn serve_on(
     if let Some(tls) = tls {
         builder = builder.tls_config(tls)?;
     }
-    let served = builder
+    let router = builder
         .layer(errors::CountErrorsLayer::new(metrics.clone()))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(authenticated)
         .add_service(experiments_authenticated)
-        .add_service(agents_authenticated)
-        .serve_with_incoming_shutdown(incoming, stopping);
+        .add_service(agents_authenticated);
+    // Each connection thread serves its own copy of the services on the connections it is dealt.
+    let threads = crate::runtime_threads::RuntimeThreads::spawn(connection_threads, "torqued-conn")
+        .map_err(ServeError::Threads)?;
+    let (dispatcher, incomings) = connection_threads::dispatcher(connection_threads);
+    let servers: Vec<_> = threads
+        .handles()
+        .zip(incomings)
+        // The dispatcher ending a thread's incoming connections starts its graceful stop.
+        .map(|(h, incoming)| {
+            h.spawn(
+                router
+                    .clone()
+                    .serve_with_incoming_shutdown(incoming, std::future::pending()),
+            )
+        })
+        .collect();
+    drop(router);
+    let served = async {
+        dispatcher.run(incoming, stopping).await;
+        for s in servers {
+            s.await.map_err(|e| ServeError::Thread(e.to_string()))??;
+        }
+        Ok(())
+    };
     let gave_up = async {
         let _ = stopped.wait_for(|s| *s).await;
         tokio::time::sleep(shutdown_grace).await;
     };
     let result = tokio::select! {
-        r = served => r.map_err(ServeError::from),
+        r = served => r,
         _ = gave_up => {
             tracing::warn!(?shutdown_grace, "shutdown: calls still open after the grace period; stopping anyway");
             Ok(())
         }
     };
+    // Whatever the grace period left on the connection threads is dropped with their runtimes.
+    threads.stop().await;
     reaper.abort();
     for w in worker_tasks {
         w.abort();
@@ -611,6 +644,10 @@ pub enum ServeError {
     Reflection(#[from] tonic_reflection::server::Error),
     #[error("transport: {0}")]
     Transport(#[from] tonic::transport::Error),
+    #[error("starting the connection threads: {0}")]
+    Threads(std::io::Error),
+    #[error("a connection thread's server failed: {0}")]
+    Thread(String),
     #[error("{0}")]
     Store(String),
 }

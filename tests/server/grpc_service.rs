@@ -29,22 +29,56 @@ async fn start_full() -> (
     tokio::task::JoinHandle<Result<(), server::ServeError>>,
     std::net::SocketAddr,
 ) {
-    let (listener, addr) = server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let options = server::ServeOptions {
+    let (addr, stop, server) = serve(server::ServeOptions {
         limits: server::Limits {
             max_sessions: 4,
             ..Default::default()
         },
         ..Default::default()
-    };
-    let server = tokio::spawn(server::serve_on(listener, options, async {
-        let _ = stopped.await;
-    }));
+    })
+    .await;
     let client = ControlServiceClient::connect(format!("http://{addr}"))
         .await
         .unwrap();
     (client, stop, server, addr)
+}
+
+/// A server with `options` on an ephemeral 127.0.0.1 port: its address, its stop switch and its
+/// task.
+async fn serve(
+    options: server::ServeOptions,
+) -> (
+    std::net::SocketAddr,
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<Result<(), server::ServeError>>,
+) {
+    let (listener, addr) = server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(server::serve_on(listener, options, async {
+        let _ = stopped.await;
+    }));
+    (addr, stop, server)
+}
+
+/// A new paper-sim session's id.
+async fn new_session(client: &mut Client) -> String {
+    client
+        .create_session(create_request())
+        .await
+        .unwrap()
+        .into_inner()
+        .session
+        .unwrap()
+        .id
+}
+
+/// The server task ends, without an error, within 20 s.
+async fn expect_stopped(server: tokio::task::JoinHandle<Result<(), server::ServeError>>) {
+    tokio::time::timeout(Duration::from_secs(20), server)
+        .await
+        .expect("server stopped")
+        .unwrap()
+        .unwrap();
 }
 
 async fn channel(addr: std::net::SocketAddr) -> tonic::transport::Channel {
@@ -293,14 +327,7 @@ async fn a_from_state_session_and_its_restarts_match_a_local_session_bit_for_bit
 #[tokio::test]
 async fn bad_samples_are_rejected_by_field_and_change_nothing() {
     let (mut client, _stop) = start().await;
-    let id = client
-        .create_session(create_request())
-        .await
-        .unwrap()
-        .into_inner()
-        .session
-        .unwrap()
-        .id;
+    let id = new_session(&mut client).await;
     let mut local = local_session();
     let (tx, mut inbound) = open(&mut client, &id).await;
     tx.send(state_msg(0, 0.0)).await.unwrap();
@@ -386,14 +413,7 @@ async fn attach_errors_have_the_right_codes() {
     tx.send(state_msg(0, 0.0)).await.unwrap();
     let err = client.control(ReceiverStream::new(rx)).await.unwrap_err();
     assert_eq!(err.code(), Code::InvalidArgument);
-    let id = client
-        .create_session(create_request())
-        .await
-        .unwrap()
-        .into_inner()
-        .session
-        .unwrap()
-        .id;
+    let id = new_session(&mut client).await;
     let (_keep, _inbound) = open(&mut client, &id).await;
     let (tx, rx) = mpsc::channel(4);
     tx.send(attach_msg(&id)).await.unwrap();
@@ -556,14 +576,7 @@ async fn health_and_reflection_describe_the_server() {
 #[tokio::test]
 async fn shutdown_ends_attached_streams_and_stops_the_server() {
     let (mut client, stop, server, _) = start_full().await;
-    let id = client
-        .create_session(create_request())
-        .await
-        .unwrap()
-        .into_inner()
-        .session
-        .unwrap()
-        .id;
+    let id = new_session(&mut client).await;
     let (_tx, mut inbound) = open(&mut client, &id).await;
     stop.send(()).unwrap();
     // The attached stream is told, and the server finishes despite the idle client.
@@ -571,11 +584,114 @@ async fn shutdown_ends_attached_streams_and_stops_the_server() {
         .await
         .expect("stream ended");
     assert_eq!(end.unwrap_err().code(), Code::Unavailable);
-    tokio::time::timeout(Duration::from_secs(20), server)
-        .await
-        .expect("server stopped")
+    expect_stopped(server).await;
+}
+
+/// Connections are dealt round robin to the server's connection threads, each serving its own
+/// copy of the services: five connections on three threads are each served (the same torques
+/// as a local session, bit for bit), and a shutdown ends the streams on every thread, stops
+/// the server and closes its listener.
+#[tokio::test]
+async fn connections_on_several_threads_are_served_alike_and_all_stop_with_the_server() {
+    let (addr, stop, server) = serve(server::ServeOptions {
+        connection_threads: 3,
+        ..Default::default()
+    })
+    .await;
+    let mut streams = Vec::new();
+    for _ in 0..5 {
+        // A channel each: its own connection, so the five land on all three threads.
+        let mut client = ControlServiceClient::new(channel(addr).await);
+        let id = new_session(&mut client).await;
+        streams.push((open(&mut client, &id).await, local_session()));
+    }
+    for ((tx, inbound), local) in &mut streams {
+        for k in 0..3u64 {
+            let t = k as f64 * 1e-3;
+            tx.send(state_msg(k, t)).await.unwrap();
+            let torque = expect_torque(next(inbound).await);
+            let want = local_step(local, k, t);
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&torque.tau_nm), bits(&want.control.tau_nm[..4]));
+        }
+    }
+    stop.send(()).unwrap();
+    for ((_tx, inbound), _) in &mut streams {
+        let end = tokio::time::timeout(Duration::from_secs(20), inbound.message())
+            .await
+            .expect("stream ended");
+        assert_eq!(end.unwrap_err().code(), Code::Unavailable);
+    }
+    expect_stopped(server).await;
+    assert!(
+        tokio::net::TcpStream::connect(addr).await.is_err(),
+        "the listener is closed once the server has stopped"
+    );
+}
+
+/// A client that stops reading its torques keeps its stream from ending (the server cannot
+/// write the rest: HTTP/2 flow control), so a graceful stop would wait for ever: the server
+/// gives up after `shutdown_grace`, drops what its connection threads still hold (the
+/// connection is closed) and returns.
+#[tokio::test]
+async fn a_stream_nobody_reads_holds_the_shutdown_no_longer_than_its_grace() {
+    let grace = Duration::from_millis(500);
+    let (addr, stop, server) = serve(server::ServeOptions {
+        shutdown_grace: grace,
+        connection_threads: 2,
+        ..Default::default()
+    })
+    .await;
+    // Small windows: the server is stuck after ~64 KiB of replies.
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
         .unwrap()
+        .initial_stream_window_size(65_535)
+        .initial_connection_window_size(65_535)
+        .connect()
+        .await
         .unwrap();
+    let mut client = ControlServiceClient::new(channel);
+    let id = new_session(&mut client).await;
+    let (tx, mut inbound) = open(&mut client, &id).await;
+    let sender = tokio::spawn(async move {
+        for k in 0..100_000u64 {
+            if tx.send(state_msg(k, k as f64 * 1e-3)).await.is_err() {
+                break;
+            }
+        }
+    });
+    // Until the server has stopped reading (its replies have nowhere to go).
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    assert!(
+        !sender.is_finished(),
+        "the server should be stuck well before 100,000 samples"
+    );
+    let t0 = std::time::Instant::now();
+    stop.send(()).unwrap();
+    // The server gives up on the stream and stops.
+    expect_stopped(server).await;
+    assert!(
+        t0.elapsed() >= grace,
+        "it stopped before its grace period, so the stream was not holding it: {:?}",
+        t0.elapsed()
+    );
+    // The connection was dropped: the replies already buffered, then a broken connection, not
+    // the graceful UNAVAILABLE a stream gets when the server can still finish it (as it could if
+    // the connection were left open and the client now read on).
+    let end = tokio::time::timeout(Duration::from_secs(20), async {
+        loop {
+            match inbound.message().await {
+                Ok(Some(_)) => continue,
+                Ok(None) => panic!("the stream ended cleanly: the connection was left open"),
+                Err(e) => break e,
+            }
+        }
+    })
+    .await
+    .expect("the stream ended once the server was gone");
+    assert_ne!(end.code(), Code::Unavailable, "{end:?}");
+    assert!(end.message().contains("connection"), "{end:?}");
+    sender.abort();
 }
 
 #[tokio::test]
@@ -594,14 +710,7 @@ async fn a_session_left_without_a_stream_expires_after_the_grace_period() {
     let mut client = ControlServiceClient::connect(format!("http://{addr}"))
         .await
         .unwrap();
-    let id = client
-        .create_session(create_request())
-        .await
-        .unwrap()
-        .into_inner()
-        .session
-        .unwrap()
-        .id;
+    let id = new_session(&mut client).await;
     // An attached session is kept however long it is attached...
     let (tx, mut inbound) = open(&mut client, &id).await;
     tokio::time::sleep(Duration::from_millis(500)).await;

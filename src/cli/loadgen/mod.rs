@@ -29,10 +29,11 @@ use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use torqued::client::{Client, ClientConfig, ClientTls};
+use torqued::runtime_threads::{self, RuntimeThreads};
 
 use report::{print_report, Percentiles, Phase, Ratios, RatiosOut, Report, UnixRatios, UnixReport};
 use server_child::ServerChild;
-use streams::{phase, Load, StreamPlan};
+use streams::{phase, Connection, Load, StreamPlan};
 
 #[derive(clap::Args, Debug)]
 pub struct LoadgenArgs {
@@ -110,12 +111,12 @@ impl Drop for RunDir {
 
 /// The streams of a phase: a Control stream per session, spread round-robin over the connections;
 /// or, with `batch`, one ControlBatch stream per connection carrying the sessions that fall to it.
-fn plan_streams(connections: &[Client], sessions: usize, batch: bool) -> Vec<StreamPlan> {
+fn plan_streams(connections: &[Connection], sessions: usize, batch: bool) -> Vec<StreamPlan> {
     let c = connections.len();
     if batch {
         (0..c)
             .map(|j| StreamPlan {
-                client: connections[j].clone(),
+                conn: connections[j].clone(),
                 // Sessions j, j + c, j + 2c, … fall to connection j.
                 sessions: (sessions - j).div_ceil(c),
             })
@@ -123,11 +124,32 @@ fn plan_streams(connections: &[Client], sessions: usize, batch: bool) -> Vec<Str
     } else {
         (0..sessions)
             .map(|i| StreamPlan {
-                client: connections[i % c].clone(),
+                conn: connections[i % c].clone(),
                 sessions: 1,
             })
             .collect()
     }
+}
+
+/// Opens `n` connections, connection i on client thread i mod their number: its HTTP/2 task
+/// runs there, and so will its streams' tasks ([`StreamPlan`]), as the edge agent's link keeps
+/// its connection on a thread of its own.
+async fn connect_all(
+    cfg: &ClientConfig,
+    n: usize,
+    threads: &RuntimeThreads,
+) -> Result<Vec<Connection>> {
+    let mut connections = Vec::with_capacity(n);
+    for i in 0..n {
+        let (runtime, own) = (threads.handle(i).clone(), cfg.clone());
+        let client = runtime
+            .spawn(async move { Client::connect(&own).await })
+            .await
+            .context("the connecting task")?
+            .with_context(|| format!("connecting to {}", cfg.url))?;
+        connections.push(Connection { client, runtime });
+    }
+    Ok(connections)
 }
 
 pub fn run(args: &LoadgenArgs) -> Result<()> {
@@ -216,24 +238,16 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
         .enable_all()
         .build()
         .context("starting the async runtime")?;
+    let client_threads = RuntimeThreads::spawn(runtime_threads::default_count(), "loadgen-client")
+        .context("starting the client threads")?;
     let report = rt.block_on(async {
-        let mut connections = Vec::with_capacity(n_connections);
-        for _ in 0..n_connections {
-            connections.push(Client::connect(&cfg).await?);
-        }
+        let connections = connect_all(&cfg, n_connections, &client_threads).await?;
         let clients = plan_streams(&connections, args.sessions, args.batch);
         // The same sessions and connections again over the Unix socket (`--unix`).
         let mut unix_clients = Vec::new();
         if let Some(u) = &unix_url {
             let ucfg = ClientConfig::plaintext(u.clone());
-            let mut conns = Vec::with_capacity(n_connections);
-            for _ in 0..n_connections {
-                conns.push(
-                    Client::connect(&ucfg)
-                        .await
-                        .with_context(|| format!("connecting to {u}"))?,
-                );
-            }
+            let conns = connect_all(&ucfg, n_connections, &client_threads).await?;
             unix_clients = plan_streams(&conns, args.sessions, args.batch);
         }
         let say = |m: String| {
@@ -391,6 +405,8 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
             unix,
         })
     })?;
+    // The connections close before the server child is stopped.
+    rt.block_on(client_threads.stop());
     drop(server);
     drop(floor);
     drop(run_dir);

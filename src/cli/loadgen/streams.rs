@@ -471,10 +471,17 @@ pub(super) enum Load {
     Batch,
 }
 
+/// A connection and the client thread it was opened on, where its streams run too.
+#[derive(Clone)]
+pub(super) struct Connection {
+    pub(super) client: Client,
+    pub(super) runtime: tokio::runtime::Handle,
+}
+
 /// One stream of a phase: its connection and how many sessions it carries (1 unless batched).
 #[derive(Clone)]
 pub(super) struct StreamPlan {
-    pub(super) client: Client,
+    pub(super) conn: Connection,
     pub(super) sessions: usize,
 }
 
@@ -501,8 +508,9 @@ pub(super) async fn phase(
                 ticks: rx,
                 ready: ready.clone(),
             };
-            let (c, sessions) = (plan.client.clone(), plan.sessions);
-            let task = tokio::spawn(async move {
+            let (c, sessions) = (plan.conn.client.clone(), plan.sessions);
+            // On the connection's thread: the stream's tasks and its HTTP/2 task share it.
+            let task = plan.conn.runtime.spawn(async move {
                 match load {
                     Load::Echo { batch } => echo_stream(c, sessions, batch, ctx).await,
                     Load::Control => control_stream(c, ctx).await,
