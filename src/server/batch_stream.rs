@@ -20,6 +20,9 @@ use super::stream::{
 };
 use crate::telemetry::Metrics;
 use crate::wire::proto::v1 as pb;
+use crate::wire::stream_messages::{
+    BatchReplyOut, BatchRequestIn, BatchResponseOut, Replies, ReplyOut,
+};
 
 /// The most sessions one ControlBatch stream may carry.
 pub const MAX_BATCH_SESSIONS: usize = 64;
@@ -29,20 +32,20 @@ pub(super) struct BatchAttached {
     held: Vec<Held>,
     metrics: Arc<Metrics>,
     stopping: tokio::sync::watch::Receiver<bool>,
-    inbound: Streaming<pb::BatchRequest>,
+    inbound: Streaming<BatchRequestIn>,
     greeted: bool,
     ended: bool,
 }
 
 /// What the stream yields.
-pub(super) type Item = Result<pb::BatchResponse, Status>;
+pub(super) type Item = Result<BatchResponseOut, Status>;
 
 impl BatchAttached {
     pub(super) fn new(
         held: Vec<Held>,
         metrics: Arc<Metrics>,
         stopping: tokio::sync::watch::Receiver<bool>,
-        inbound: Streaming<pb::BatchRequest>,
+        inbound: Streaming<BatchRequestIn>,
     ) -> Self {
         Self {
             held,
@@ -75,11 +78,11 @@ impl BatchAttached {
         if !self.greeted {
             self.greeted = true;
             let sessions = self.held.iter().map(|h| session_message(&h.info)).collect();
-            return Some(Ok(pb::BatchResponse {
+            return Some(Ok(BatchResponseOut::Message(pb::BatchResponse {
                 msg: Some(pb::batch_response::Msg::Attached(pb::BatchAttached {
                     sessions,
                 })),
-            }));
+            })));
         }
         loop {
             let msg = match read(&mut self.inbound, &mut self.stopping).await {
@@ -95,29 +98,28 @@ impl BatchAttached {
                 return self.end_with(status);
             }
             let received = Instant::now();
-            let replies = match msg.msg {
-                Some(pb::batch_request::Msg::Samples(batch)) => self.samples(&batch),
-                Some(pb::batch_request::Msg::Trajectory(u)) => match self.update(&u) {
+            // Read in place: the message gives its buffers back to the pool when dropped.
+            let replies = match &msg.0.msg {
+                Some(pb::batch_request::Msg::Samples(batch)) => self.samples(batch),
+                Some(pb::batch_request::Msg::Trajectory(u)) => match self.update(u) {
                     None => continue,
-                    Some(rejection) => vec![rejection],
+                    Some(rejection) => Replies::one(rejection),
                 },
                 Some(pb::batch_request::Msg::Attach(_)) => {
-                    vec![reply_event(0, second_attach_event())]
+                    Replies::one(reply_event(0, second_attach_event()))
                 }
-                None => vec![reply_event(0, empty_message_event())],
+                None => Replies::one(reply_event(0, empty_message_event())),
             };
             // Per message: a batch's whole, decoded → its replies handed to the transport.
             self.metrics.reply.observe(received.elapsed());
-            return Some(Ok(pb::BatchResponse {
-                msg: Some(pb::batch_response::Msg::Replies(pb::ReplyBatch { replies })),
-            }));
+            return Some(Ok(BatchResponseOut::Replies(replies)));
         }
     }
 
     /// One reply per sample, in order (plus a trajectory-end event after a torque that ended
     /// its trajectory).
-    fn samples(&mut self, batch: &pb::SampleBatch) -> Vec<pb::BatchReply> {
-        let mut replies = Vec::with_capacity(batch.samples.len());
+    fn samples(&mut self, batch: &pb::SampleBatch) -> Replies {
+        let mut replies = Replies::new();
         let carried = self.held.len();
         for (i, b) in batch.samples.iter().enumerate() {
             let (Some(held), Some(state)) = (self.held.get_mut(b.session as usize), &b.state)
@@ -144,9 +146,9 @@ impl BatchAttached {
             // The step histogram times each sample's own step, not the batch so far.
             match held.state(state, Instant::now()) {
                 Stepped::Torque { torque, ended } => {
-                    replies.push(pb::BatchReply {
+                    replies.push(BatchReplyOut {
                         session: b.session,
-                        reply: Some(pb::batch_reply::Reply::Torque(torque)),
+                        reply: ReplyOut::Torque(torque),
                     });
                     if ended {
                         replies.push(reply_event(b.session, trajectory_end_event(state.seq)));
@@ -159,7 +161,7 @@ impl BatchAttached {
     }
 
     /// A trajectory update for one of the sessions: `None` when accepted.
-    fn update(&mut self, u: &pb::BatchTrajectoryUpdate) -> Option<pb::BatchReply> {
+    fn update(&mut self, u: &pb::BatchTrajectoryUpdate) -> Option<BatchReplyOut> {
         let Some(held) = self.held.get_mut(u.session as usize) else {
             return Some(reply_event(
                 u.session,
@@ -190,9 +192,9 @@ impl BatchAttached {
     }
 }
 
-fn reply_event(session: u32, e: pb::Event) -> pb::BatchReply {
-    pb::BatchReply {
+fn reply_event(session: u32, e: pb::Event) -> BatchReplyOut {
+    BatchReplyOut {
         session,
-        reply: Some(pb::batch_reply::Reply::Event(e)),
+        reply: ReplyOut::Event(e),
     }
 }

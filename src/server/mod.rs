@@ -39,8 +39,11 @@ use tonic::{Request, Response, Status, Streaming};
 use crate::session::Session;
 use crate::telemetry::{self as metrics, Metrics};
 use crate::wire::convert;
+use crate::wire::proto::server_v1::control_service_server::{ControlService, ControlServiceServer};
 use crate::wire::proto::v1 as pb;
-use crate::wire::proto::v1::control_service_server::{ControlService, ControlServiceServer};
+use crate::wire::stream_messages::{
+    BatchRequestIn, BatchResponseOut, ControlRequestIn, ControlResponseOut,
+};
 use crate::wire::MAX_MESSAGE_BYTES;
 use auth::{principal_of, Authenticator, Tokens};
 use registry::{Registry, SessionInfo};
@@ -172,8 +175,8 @@ fn session_message(info: &SessionInfo) -> pb::Session {
     }
 }
 
-type ControlStream = Pin<Box<dyn Stream<Item = Result<pb::ControlResponse, Status>> + Send>>;
-type BatchStream = Pin<Box<dyn Stream<Item = Result<pb::BatchResponse, Status>> + Send>>;
+type ControlStream = Pin<Box<dyn Stream<Item = Result<ControlResponseOut, Status>> + Send>>;
+type BatchStream = Pin<Box<dyn Stream<Item = Result<BatchResponseOut, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl ControlService for Service {
@@ -248,7 +251,7 @@ impl ControlService for Service {
 
     async fn control(
         &self,
-        request: Request<Streaming<pb::ControlRequest>>,
+        request: Request<Streaming<ControlRequestIn>>,
     ) -> Result<Response<Self::ControlStream>, Status> {
         let result = self.attach(request).await;
         result
@@ -258,7 +261,7 @@ impl ControlService for Service {
 
     async fn control_batch(
         &self,
-        request: Request<Streaming<pb::BatchRequest>>,
+        request: Request<Streaming<BatchRequestIn>>,
     ) -> Result<Response<Self::ControlBatchStream>, Status> {
         let result = self.attach_batch(request).await;
         result
@@ -300,12 +303,12 @@ impl Service {
     /// Reads the attach, takes the session's core, and returns the reply stream that serves it.
     async fn attach(
         &self,
-        request: Request<Streaming<pb::ControlRequest>>,
+        request: Request<Streaming<ControlRequestIn>>,
     ) -> Result<Response<ControlStream>, Status> {
         let caller = principal_of(&request)?;
         let mut inbound = request.into_inner();
         let first = self.first_message(&mut inbound, "Control").await?;
-        let Some(pb::control_request::Msg::Attach(attach)) = first.msg else {
+        let Some(pb::control_request::Msg::Attach(attach)) = &first.0.msg else {
             return Err(Status::invalid_argument(
                 "attach: the first message of a Control stream must be an attach",
             ));
@@ -323,12 +326,12 @@ impl Service {
     /// stream that serves them.
     async fn attach_batch(
         &self,
-        request: Request<Streaming<pb::BatchRequest>>,
+        request: Request<Streaming<BatchRequestIn>>,
     ) -> Result<Response<BatchStream>, Status> {
         let caller = principal_of(&request)?;
         let mut inbound = request.into_inner();
         let first = self.first_message(&mut inbound, "ControlBatch").await?;
-        let Some(pb::batch_request::Msg::Attach(attach)) = first.msg else {
+        let Some(pb::batch_request::Msg::Attach(attach)) = &first.0.msg else {
             return Err(Status::invalid_argument(
                 "attach: the first message of a ControlBatch stream must be an attach",
             ));

@@ -20,6 +20,7 @@ use crate::session::{Command, Session, StateSample};
 use crate::telemetry::Metrics;
 use crate::wire::convert;
 use crate::wire::proto::v1 as pb;
+use crate::wire::stream_messages::{ControlRequestIn, ControlResponseOut, TorqueOut};
 
 /// A session's core while a stream holds it, given back to the registry when dropped; and the
 /// per-sample work every stream kind shares (validate, step, count).
@@ -50,12 +51,11 @@ impl Drop for Held {
 }
 
 /// What one state sample gave.
+// The torque is held inline on purpose: boxing it would allocate once per sample.
+#[allow(clippy::large_enum_variant)]
 pub(super) enum Stepped {
     /// The torque; `ended` when the trajectory ended at this sample (an event follows).
-    Torque {
-        torque: pb::TorqueCommand,
-        ended: bool,
-    },
+    Torque { torque: TorqueOut, ended: bool },
     /// The sample was refused (a SAMPLE_REJECTED event); the session is unchanged.
     Rejected(pb::Event),
 }
@@ -109,7 +109,7 @@ impl Held {
             Ok(()) => {
                 self.metrics.samples.fetch_add(1, Ordering::Relaxed);
                 Stepped::Torque {
-                    torque: convert::torque(cmd, core.dof()),
+                    torque: TorqueOut::new(cmd, core.dof()),
                     ended: cmd.trajectory_ended,
                 }
             }
@@ -245,22 +245,22 @@ pub(super) struct Attached {
     held: Held,
     metrics: Arc<Metrics>,
     stopping: tokio::sync::watch::Receiver<bool>,
-    inbound: Streaming<pb::ControlRequest>,
+    inbound: Streaming<ControlRequestIn>,
     /// A reply owed before the next message is read (the trajectory-end event after its torque).
-    pending: Option<pb::ControlResponse>,
+    pending: Option<ControlResponseOut>,
     greeted: bool,
     ended: bool,
 }
 
 /// What the stream yields.
-pub(super) type Item = Result<pb::ControlResponse, Status>;
+pub(super) type Item = Result<ControlResponseOut, Status>;
 
 impl Attached {
     pub(super) fn new(
         held: Held,
         metrics: Arc<Metrics>,
         stopping: tokio::sync::watch::Receiver<bool>,
-        inbound: Streaming<pb::ControlRequest>,
+        inbound: Streaming<ControlRequestIn>,
     ) -> Self {
         Self {
             held,
@@ -299,11 +299,11 @@ impl Attached {
         if !self.greeted {
             self.greeted = true;
             // `Registry::attach` has already marked the info attached.
-            return Some(Ok(pb::ControlResponse {
+            return Some(Ok(ControlResponseOut::Message(pb::ControlResponse {
                 msg: Some(pb::control_response::Msg::Attached(pb::Attached {
                     session: Some(session_message(&self.held.info)),
                 })),
-            }));
+            })));
         }
         loop {
             let msg = match read(&mut self.inbound, &mut self.stopping).await {
@@ -318,19 +318,18 @@ impl Attached {
                 return self.end_with(Status::not_found("the session was closed"));
             }
             let received = Instant::now();
-            let reply = match msg.msg {
-                Some(pb::control_request::Msg::State(s)) => match self.held.state(&s, received) {
+            // Read in place: the message gives its buffers back to the pool when dropped.
+            let reply = match &msg.0.msg {
+                Some(pb::control_request::Msg::State(s)) => match self.held.state(s, received) {
                     Stepped::Torque { torque, ended } => {
                         if ended {
                             self.pending = Some(event_response(trajectory_end_event(s.seq)));
                         }
-                        pb::ControlResponse {
-                            msg: Some(pb::control_response::Msg::Torque(torque)),
-                        }
+                        ControlResponseOut::Torque(torque)
                     }
                     Stepped::Rejected(e) => event_response(e),
                 },
-                Some(pb::control_request::Msg::Trajectory(u)) => match self.held.update(&u) {
+                Some(pb::control_request::Msg::Trajectory(u)) => match self.held.update(u) {
                     None => continue,
                     Some(rejection) => event_response(rejection),
                 },
@@ -343,8 +342,8 @@ impl Attached {
     }
 }
 
-fn event_response(e: pb::Event) -> pb::ControlResponse {
-    pb::ControlResponse {
+fn event_response(e: pb::Event) -> ControlResponseOut {
+    ControlResponseOut::Message(pb::ControlResponse {
         msg: Some(pb::control_response::Msg::Event(e)),
-    }
+    })
 }

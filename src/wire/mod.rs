@@ -11,6 +11,7 @@ pub mod arm_name;
 pub mod convert;
 pub mod proto;
 pub mod run_timing;
+pub mod stream_messages;
 
 /// Largest message a client or server may send or accept (a TOML model or a long waypoint list
 /// fits easily).

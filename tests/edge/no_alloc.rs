@@ -310,3 +310,81 @@ fn an_edge_agent_cycle_on_simulated_drives_does_not_allocate() {
     assert_eq!(cycle.phase(), Phase::Running, "the run never stopped");
     assert_eq!(n, 0, "2000 agent cycles allocated {n} times");
 }
+
+/// The server's side of a Control and a ControlBatch stream, decode → reply → encode, reuses its
+/// buffers from the second message on (`wire::stream_messages`); tonic and h2 around it are not
+/// counted here.
+#[test]
+fn the_servers_stream_messages_do_not_allocate_once_warm() {
+    use prost::Message;
+    use torqued::session::Command;
+    use torqued::wire::proto::v1 as pb;
+    use torqued::wire::stream_messages::{
+        BatchReplyOut, BatchRequestIn, BatchResponseOut, ControlRequestIn, ControlResponseOut,
+        Replies, ReplyOut, TorqueOut,
+    };
+
+    let state = |seq: u64| pb::StateSample {
+        seq,
+        t_s: seq as f64 * 1e-3,
+        q_rad: vec![0.1, 0.2, 0.3, 0.4],
+        qd_rad_s: vec![0.0, 0.1, 0.0, -0.1],
+        restart: false,
+    };
+    let control = pb::ControlRequest {
+        msg: Some(pb::control_request::Msg::State(state(7))),
+    }
+    .encode_to_vec();
+    let batch = pb::BatchRequest {
+        msg: Some(pb::batch_request::Msg::Samples(pb::SampleBatch {
+            samples: (0..50)
+                .map(|i| pb::BatchSample {
+                    session: i,
+                    state: Some(state(u64::from(i))),
+                })
+                .collect(),
+        })),
+    }
+    .encode_to_vec();
+    let mut out = Vec::with_capacity(1 << 16);
+    let mut cmd = Command::default();
+    let mut one_of_each = |out: &mut Vec<u8>| {
+        out.clear();
+        let request = ControlRequestIn::decode(control.as_slice()).unwrap();
+        if let Some(pb::control_request::Msg::State(s)) = &request.0.msg {
+            cmd.seq = s.seq;
+        }
+        ControlResponseOut::Torque(TorqueOut::new(&cmd, 4))
+            .encode(out)
+            .unwrap();
+        drop(request);
+        let request = BatchRequestIn::decode(batch.as_slice()).unwrap();
+        let mut replies = Replies::new();
+        if let Some(pb::batch_request::Msg::Samples(b)) = &request.0.msg {
+            for s in &b.samples {
+                replies.push(BatchReplyOut {
+                    session: s.session,
+                    reply: ReplyOut::Torque(TorqueOut::new(&cmd, 4)),
+                });
+            }
+        }
+        BatchResponseOut::Replies(replies).encode(out).unwrap();
+    };
+    one_of_each(&mut out);
+    one_of_each(&mut out);
+    let n = allocations_in(|| {
+        for _ in 0..100 {
+            one_of_each(&mut out);
+        }
+    });
+    assert_eq!(n, 0, "100 messages of each kind allocated {n} times");
+    // The replies are what a client reads back.
+    let replies = pb::BatchResponse::decode(
+        &out[ControlResponseOut::Torque(TorqueOut::new(&cmd, 4)).encoded_len()..],
+    )
+    .unwrap();
+    let Some(pb::batch_response::Msg::Replies(r)) = replies.msg else {
+        panic!("not a reply batch: {replies:?}");
+    };
+    assert_eq!(r.replies.len(), 50);
+}

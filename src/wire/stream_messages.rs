@@ -1,0 +1,974 @@
+//! The Control and ControlBatch streams' messages as the server reads and writes them: the same
+//! bytes as prost's generated types, without an allocation per sample.
+//!
+//! prost gives every repeated field of every decoded message a `Vec` of its own and frees it with
+//! the message: a state sample costs two allocations in, a torque reply five out, and a batch of
+//! 50 samples ≈ 350 (a callgrind profile of the server put malloc and free at 17 % of its
+//! instructions at 100 sessions; README, *Load and latency*). The server's side of ControlService
+//! (`proto::server_v1`, generated a second time by `build.rs`) therefore uses these four types in
+//! place of the generated `ControlRequest`, `ControlResponse`, `BatchRequest` and
+//! `BatchResponse`:
+//!
+//! - [`ControlRequestIn`] and [`BatchRequestIn`] wrap the generated message and decode a state
+//!   sample into a `StateSample` (and a batch into a `Vec<BatchSample>`) taken from a small
+//!   per-thread pool, given back, cleared but with its capacity, when the message is dropped.
+//!   prost's own merge functions do the parsing, so the result is the generated message, field
+//!   for field, and the handlers read it as such.
+//! - [`ControlResponseOut`] and [`BatchResponseOut`] carry a torque inline ([`TorqueOut`]: the
+//!   core's fixed arrays, no `Vec`) and encode it straight from them; a batch's replies live in a
+//!   pooled `Vec` ([`Replies`]) given back once the transport has encoded them.
+//!
+//! The pools are per thread because a connection, its streams and their codecs run on one thread
+//! (`server::connection_threads`); a buffer dropped on another thread joins that thread's pool,
+//! and each pool keeps a bounded number, so memory stays bounded whatever the traffic. Clients
+//! keep the generated types: tests decode these types' bytes with prost and compare.
+
+use std::cell::RefCell;
+use std::thread::LocalKey;
+
+use prost::bytes::{Buf, BufMut};
+use prost::encoding::{
+    check_wire_type, encode_key, encode_varint, encoded_len_varint, key_len, skip_field,
+    DecodeContext, WireType,
+};
+use prost::{DecodeError, Message};
+
+use crate::control::ControlOutput;
+use crate::model::MAX_JOINTS;
+use crate::session::Command;
+use crate::wire::proto::v1 as pb;
+
+/// Field numbers, from `proto/torqued/v1/control.proto`.
+mod tag {
+    pub const CONTROL_REQUEST_STATE: u32 = 3;
+    pub const CONTROL_RESPONSE_TORQUE: u32 = 2;
+    pub const BATCH_REQUEST_SAMPLES: u32 = 2;
+    pub const BATCH_RESPONSE_REPLIES: u32 = 2;
+    pub const SAMPLE_BATCH_SAMPLES: u32 = 1;
+    pub const BATCH_SAMPLE_SESSION: u32 = 1;
+    pub const BATCH_SAMPLE_STATE: u32 = 2;
+    pub const REPLY_BATCH_REPLIES: u32 = 1;
+    pub const BATCH_REPLY_SESSION: u32 = 1;
+    pub const BATCH_REPLY_TORQUE: u32 = 2;
+    pub const BATCH_REPLY_EVENT: u32 = 3;
+    pub const TORQUE_SEQ: u32 = 1;
+    pub const TORQUE_T_S: u32 = 2;
+    pub const TORQUE_TAU_NM: u32 = 3;
+    pub const TORQUE_DEADLINE_S: u32 = 4;
+    pub const TORQUE_DIAGNOSTICS: u32 = 5;
+    pub const TORQUE_MISSED_PERIODS: u32 = 6;
+    pub const DIAGNOSTICS_E_RAD: u32 = 1;
+    pub const DIAGNOSTICS_S: u32 = 2;
+    pub const DIAGNOSTICS_K_STAR: u32 = 3;
+    pub const DIAGNOSTICS_CLIPPED: u32 = 4;
+}
+
+// ---------------------------------------------------------------------------------------------
+// The per-thread pools.
+
+/// State samples kept per thread: two batches of the most sessions one carries (64,
+/// `server::batch_stream::MAX_BATCH_SESSIONS`). A batch is dropped before the next is read, so a
+/// thread serving one stream has one in use and one in the pool.
+const KEEP_STATES: usize = 128;
+/// Batch sample lists and reply lists kept per thread.
+const KEEP_LISTS: usize = 4;
+
+thread_local! {
+    static STATES: RefCell<Vec<pb::StateSample>> = const { RefCell::new(Vec::new()) };
+    static SAMPLE_LISTS: RefCell<Vec<Vec<pb::BatchSample>>> = const { RefCell::new(Vec::new()) };
+    static REPLY_LISTS: RefCell<Vec<Vec<BatchReplyOut>>> = const { RefCell::new(Vec::new()) };
+}
+
+/// One buffer from `pool`, or a new one when it is empty. Every buffer in a pool is cleared.
+fn take<T: Default>(pool: &'static LocalKey<RefCell<Vec<T>>>) -> T {
+    pool.try_with(|p| p.try_borrow_mut().ok().and_then(|mut p| p.pop()))
+        .ok()
+        .flatten()
+        .unwrap_or_default()
+}
+
+/// Keeps a cleared buffer in `pool` unless it holds `keep` already (then it is freed).
+fn give<T>(pool: &'static LocalKey<RefCell<Vec<T>>>, keep: usize, cleared: T) {
+    // During thread exit the pool may be gone: the buffer is simply freed.
+    let _ = pool.try_with(|p| {
+        if let Ok(mut p) = p.try_borrow_mut() {
+            if p.len() < keep {
+                p.push(cleared);
+            }
+        }
+    });
+}
+
+fn give_state(mut s: pb::StateSample) {
+    s.clear();
+    give(&STATES, KEEP_STATES, s);
+}
+
+fn give_samples(mut samples: Vec<pb::BatchSample>) {
+    for mut b in samples.drain(..) {
+        if let Some(s) = b.state.take() {
+            give_state(s);
+        }
+    }
+    give(&SAMPLE_LISTS, KEEP_LISTS, samples);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Inbound.
+
+/// A `ControlRequest` whose state sample, if it has one, reuses a pooled `StateSample`.
+#[derive(Debug, Default)]
+pub struct ControlRequestIn(pub pb::ControlRequest);
+
+impl ControlRequestIn {
+    /// Gives a state sample back to the pool.
+    fn release(&mut self) {
+        if let Some(pb::control_request::Msg::State(s)) = self.0.msg.take() {
+            give_state(s);
+        }
+    }
+}
+
+impl Drop for ControlRequestIn {
+    fn drop(&mut self) {
+        self.release();
+    }
+}
+
+impl Message for ControlRequestIn {
+    fn encode_raw(&self, buf: &mut impl BufMut) {
+        self.0.encode_raw(buf);
+    }
+
+    fn merge_field(
+        &mut self,
+        tag: u32,
+        wire_type: WireType,
+        buf: &mut impl Buf,
+        ctx: DecodeContext,
+    ) -> Result<(), DecodeError> {
+        if tag != tag::CONTROL_REQUEST_STATE {
+            return self.0.merge_field(tag, wire_type, buf, ctx);
+        }
+        // As prost's oneof: a second `state` merges into the first; it replaces any other member.
+        let result = match &mut self.0.msg {
+            Some(pb::control_request::Msg::State(s)) => {
+                prost::encoding::message::merge(wire_type, s, buf, ctx)
+            }
+            _ => {
+                let mut s = take(&STATES);
+                let result = prost::encoding::message::merge(wire_type, &mut s, buf, ctx);
+                self.0.msg = Some(pb::control_request::Msg::State(s));
+                result
+            }
+        };
+        result.map_err(|mut e| {
+            e.push("ControlRequest", "msg");
+            e
+        })
+    }
+
+    fn encoded_len(&self) -> usize {
+        self.0.encoded_len()
+    }
+
+    fn clear(&mut self) {
+        self.release();
+        self.0.clear();
+    }
+}
+
+/// A `BatchRequest` whose samples reuse a pooled list and pooled `StateSample`s.
+#[derive(Debug, Default)]
+pub struct BatchRequestIn(pub pb::BatchRequest);
+
+impl BatchRequestIn {
+    fn release(&mut self) {
+        if let Some(pb::batch_request::Msg::Samples(batch)) = self.0.msg.take() {
+            give_samples(batch.samples);
+        }
+    }
+}
+
+impl Drop for BatchRequestIn {
+    fn drop(&mut self) {
+        self.release();
+    }
+}
+
+impl Message for BatchRequestIn {
+    fn encode_raw(&self, buf: &mut impl BufMut) {
+        self.0.encode_raw(buf);
+    }
+
+    fn merge_field(
+        &mut self,
+        tag: u32,
+        wire_type: WireType,
+        buf: &mut impl Buf,
+        ctx: DecodeContext,
+    ) -> Result<(), DecodeError> {
+        if tag != tag::BATCH_REQUEST_SAMPLES {
+            return self.0.merge_field(tag, wire_type, buf, ctx);
+        }
+        let result = match &mut self.0.msg {
+            Some(pb::batch_request::Msg::Samples(batch)) => {
+                prost::encoding::message::merge(wire_type, &mut PooledBatch(batch), buf, ctx)
+            }
+            _ => {
+                let mut batch = pb::SampleBatch {
+                    samples: take(&SAMPLE_LISTS),
+                };
+                let result = prost::encoding::message::merge(
+                    wire_type,
+                    &mut PooledBatch(&mut batch),
+                    buf,
+                    ctx,
+                );
+                self.0.msg = Some(pb::batch_request::Msg::Samples(batch));
+                result
+            }
+        };
+        result.map_err(|mut e| {
+            e.push("BatchRequest", "msg");
+            e
+        })
+    }
+
+    fn encoded_len(&self) -> usize {
+        self.0.encoded_len()
+    }
+
+    fn clear(&mut self) {
+        self.release();
+        self.0.clear();
+    }
+}
+
+/// Decodes a `SampleBatch`'s samples with pooled states (prost's own would start each afresh).
+struct PooledBatch<'a>(&'a mut pb::SampleBatch);
+
+impl Message for PooledBatch<'_> {
+    fn encode_raw(&self, buf: &mut impl BufMut) {
+        self.0.encode_raw(buf);
+    }
+
+    fn merge_field(
+        &mut self,
+        tag: u32,
+        wire_type: WireType,
+        buf: &mut impl Buf,
+        ctx: DecodeContext,
+    ) -> Result<(), DecodeError> {
+        if tag != tag::SAMPLE_BATCH_SAMPLES {
+            return skip_field(wire_type, tag, buf, ctx);
+        }
+        check_wire_type(WireType::LengthDelimited, wire_type)?;
+        let mut sample = pb::BatchSample::default();
+        let merged =
+            prost::encoding::message::merge(wire_type, &mut PooledSample(&mut sample), buf, ctx);
+        match merged {
+            Ok(()) => {
+                self.0.samples.push(sample);
+                Ok(())
+            }
+            Err(mut e) => {
+                if let Some(s) = sample.state.take() {
+                    give_state(s);
+                }
+                e.push("SampleBatch", "samples");
+                Err(e)
+            }
+        }
+    }
+
+    fn encoded_len(&self) -> usize {
+        self.0.encoded_len()
+    }
+
+    fn clear(&mut self) {
+        let samples = std::mem::take(&mut self.0.samples);
+        give_samples(samples);
+    }
+}
+
+/// Decodes a `BatchSample` into a pooled state.
+struct PooledSample<'a>(&'a mut pb::BatchSample);
+
+impl Message for PooledSample<'_> {
+    fn encode_raw(&self, buf: &mut impl BufMut) {
+        self.0.encode_raw(buf);
+    }
+
+    fn merge_field(
+        &mut self,
+        tag: u32,
+        wire_type: WireType,
+        buf: &mut impl Buf,
+        ctx: DecodeContext,
+    ) -> Result<(), DecodeError> {
+        match tag {
+            tag::BATCH_SAMPLE_SESSION => {
+                prost::encoding::uint32::merge(wire_type, &mut self.0.session, buf, ctx).map_err(
+                    |mut e| {
+                        e.push("BatchSample", "session");
+                        e
+                    },
+                )
+            }
+            tag::BATCH_SAMPLE_STATE => {
+                let state = self.0.state.get_or_insert_with(|| take(&STATES));
+                prost::encoding::message::merge(wire_type, state, buf, ctx).map_err(|mut e| {
+                    e.push("BatchSample", "state");
+                    e
+                })
+            }
+            _ => skip_field(wire_type, tag, buf, ctx),
+        }
+    }
+
+    fn encoded_len(&self) -> usize {
+        self.0.encoded_len()
+    }
+
+    fn clear(&mut self) {
+        self.0.session = 0;
+        if let Some(s) = self.0.state.take() {
+            give_state(s);
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Outbound.
+
+/// A `TorqueCommand` held inline: the step's output as the core left it, encoded for the first
+/// `dof` joints (what `convert::torque` would copy into five `Vec`s).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TorqueOut {
+    pub seq: u64,
+    pub t_s: f64,
+    pub deadline_s: f64,
+    pub missed_periods: u32,
+    dof: usize,
+    control: ControlOutput,
+}
+
+impl TorqueOut {
+    /// The reply to the sample that gave `cmd`, for an arm of `dof` joints.
+    pub fn new(cmd: &Command, dof: usize) -> Self {
+        Self {
+            seq: cmd.seq,
+            t_s: cmd.t_s,
+            deadline_s: cmd.deadline_s,
+            missed_periods: cmd.missed_periods,
+            dof: dof.min(MAX_JOINTS),
+            control: cmd.control,
+        }
+    }
+
+    /// The generated message with the same content (for tests and for anything that wants one).
+    pub fn to_message(&self) -> pb::TorqueCommand {
+        let n = self.dof;
+        let c = &self.control;
+        pb::TorqueCommand {
+            seq: self.seq,
+            t_s: self.t_s,
+            tau_nm: c.tau_nm[..n].to_vec(),
+            deadline_s: self.deadline_s,
+            diagnostics: Some(pb::Diagnostics {
+                e_rad: c.e_rad[..n].to_vec(),
+                s: c.s[..n].to_vec(),
+                k_star: c.k_star[..n].to_vec(),
+                clipped: c.clipped[..n].to_vec(),
+            }),
+            missed_periods: self.missed_periods,
+        }
+    }
+
+    fn diagnostics_len(&self) -> usize {
+        use prost::encoding::{bool as pbool, double};
+        let n = self.dof;
+        let c = &self.control;
+        double::encoded_len_packed(tag::DIAGNOSTICS_E_RAD, &c.e_rad[..n])
+            + double::encoded_len_packed(tag::DIAGNOSTICS_S, &c.s[..n])
+            + double::encoded_len_packed(tag::DIAGNOSTICS_K_STAR, &c.k_star[..n])
+            + pbool::encoded_len_packed(tag::DIAGNOSTICS_CLIPPED, &c.clipped[..n])
+    }
+
+    /// The encoded length of the `TorqueCommand`, without its own key and length.
+    fn len(&self) -> usize {
+        use prost::encoding::{double, uint32, uint64};
+        let mut len = 0;
+        // As prost's generated code: proto3 scalars equal to their default are not written.
+        if self.seq != 0 {
+            len += uint64::encoded_len(tag::TORQUE_SEQ, &self.seq);
+        }
+        if self.t_s != 0.0 {
+            len += double::encoded_len(tag::TORQUE_T_S, &self.t_s);
+        }
+        len += double::encoded_len_packed(tag::TORQUE_TAU_NM, &self.control.tau_nm[..self.dof]);
+        if self.deadline_s != 0.0 {
+            len += double::encoded_len(tag::TORQUE_DEADLINE_S, &self.deadline_s);
+        }
+        len += message_len(tag::TORQUE_DIAGNOSTICS, self.diagnostics_len());
+        if self.missed_periods != 0 {
+            len += uint32::encoded_len(tag::TORQUE_MISSED_PERIODS, &self.missed_periods);
+        }
+        len
+    }
+
+    /// Writes the `TorqueCommand` as field `tag` of the enclosing message.
+    fn encode(&self, tag: u32, buf: &mut impl BufMut) {
+        use prost::encoding::{bool as pbool, double, uint32, uint64};
+        encode_key(tag, WireType::LengthDelimited, buf);
+        encode_varint(self.len() as u64, buf);
+        let n = self.dof;
+        let c = &self.control;
+        if self.seq != 0 {
+            uint64::encode(tag::TORQUE_SEQ, &self.seq, buf);
+        }
+        if self.t_s != 0.0 {
+            double::encode(tag::TORQUE_T_S, &self.t_s, buf);
+        }
+        double::encode_packed(tag::TORQUE_TAU_NM, &c.tau_nm[..n], buf);
+        if self.deadline_s != 0.0 {
+            double::encode(tag::TORQUE_DEADLINE_S, &self.deadline_s, buf);
+        }
+        encode_key(tag::TORQUE_DIAGNOSTICS, WireType::LengthDelimited, buf);
+        encode_varint(self.diagnostics_len() as u64, buf);
+        double::encode_packed(tag::DIAGNOSTICS_E_RAD, &c.e_rad[..n], buf);
+        double::encode_packed(tag::DIAGNOSTICS_S, &c.s[..n], buf);
+        double::encode_packed(tag::DIAGNOSTICS_K_STAR, &c.k_star[..n], buf);
+        pbool::encode_packed(tag::DIAGNOSTICS_CLIPPED, &c.clipped[..n], buf);
+        if self.missed_periods != 0 {
+            uint32::encode(tag::TORQUE_MISSED_PERIODS, &self.missed_periods, buf);
+        }
+    }
+}
+
+/// Key, length and body of a message field whose body is `len` bytes.
+fn message_len(tag: u32, len: usize) -> usize {
+    key_len(tag) + encoded_len_varint(len as u64) + len
+}
+
+/// A `ControlResponse`: a torque written from [`TorqueOut`], anything else as generated.
+#[derive(Debug)]
+pub enum ControlResponseOut {
+    Torque(TorqueOut),
+    Message(pb::ControlResponse),
+}
+
+impl Message for ControlResponseOut {
+    fn encode_raw(&self, buf: &mut impl BufMut) {
+        match self {
+            Self::Torque(t) => t.encode(tag::CONTROL_RESPONSE_TORQUE, buf),
+            Self::Message(m) => m.encode_raw(buf),
+        }
+    }
+
+    /// Only clients read replies (with the generated type); were one read here, it would be
+    /// read as the generated message.
+    fn merge_field(
+        &mut self,
+        tag: u32,
+        wire_type: WireType,
+        buf: &mut impl Buf,
+        ctx: DecodeContext,
+    ) -> Result<(), DecodeError> {
+        if let Self::Torque(t) = self {
+            *self = Self::Message(pb::ControlResponse {
+                msg: Some(pb::control_response::Msg::Torque(t.to_message())),
+            });
+        }
+        match self {
+            Self::Message(m) => m.merge_field(tag, wire_type, buf, ctx),
+            Self::Torque(_) => Ok(()),
+        }
+    }
+
+    fn encoded_len(&self) -> usize {
+        match self {
+            Self::Torque(t) => message_len(tag::CONTROL_RESPONSE_TORQUE, t.len()),
+            Self::Message(m) => m.encoded_len(),
+        }
+    }
+
+    fn clear(&mut self) {
+        *self = Self::Message(pb::ControlResponse::default());
+    }
+}
+
+/// One entry of a `ReplyBatch`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BatchReplyOut {
+    pub session: u32,
+    pub reply: ReplyOut,
+}
+
+/// A `BatchReply`'s answer.
+// The torque is held inline on purpose: boxing it would allocate once per sample.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone, PartialEq)]
+pub enum ReplyOut {
+    Torque(TorqueOut),
+    Event(pb::Event),
+}
+
+impl BatchReplyOut {
+    fn len(&self) -> usize {
+        let session = if self.session != 0 {
+            prost::encoding::uint32::encoded_len(tag::BATCH_REPLY_SESSION, &self.session)
+        } else {
+            0
+        };
+        session
+            + match &self.reply {
+                ReplyOut::Torque(t) => message_len(tag::BATCH_REPLY_TORQUE, t.len()),
+                ReplyOut::Event(e) => {
+                    prost::encoding::message::encoded_len(tag::BATCH_REPLY_EVENT, e)
+                }
+            }
+    }
+
+    fn encode(&self, buf: &mut impl BufMut) {
+        encode_key(tag::REPLY_BATCH_REPLIES, WireType::LengthDelimited, buf);
+        encode_varint(self.len() as u64, buf);
+        if self.session != 0 {
+            prost::encoding::uint32::encode(tag::BATCH_REPLY_SESSION, &self.session, buf);
+        }
+        match &self.reply {
+            ReplyOut::Torque(t) => t.encode(tag::BATCH_REPLY_TORQUE, buf),
+            ReplyOut::Event(e) => prost::encoding::message::encode(tag::BATCH_REPLY_EVENT, e, buf),
+        }
+    }
+}
+
+/// A `ReplyBatch`'s replies, in a list taken from the per-thread pool and given back when
+/// dropped (after the transport has encoded it).
+#[derive(Debug)]
+pub struct Replies(Vec<BatchReplyOut>);
+
+impl Replies {
+    /// An empty list with the capacity of an earlier one.
+    pub fn new() -> Self {
+        Self(take(&REPLY_LISTS))
+    }
+
+    /// A list of one.
+    pub fn one(reply: BatchReplyOut) -> Self {
+        let mut r = Self::new();
+        r.push(reply);
+        r
+    }
+
+    pub fn push(&mut self, reply: BatchReplyOut) {
+        self.0.push(reply);
+    }
+
+    pub fn as_slice(&self) -> &[BatchReplyOut] {
+        &self.0
+    }
+
+    /// The generated message with the same content.
+    pub fn to_message(&self) -> pb::BatchResponse {
+        let replies = self
+            .0
+            .iter()
+            .map(|r| pb::BatchReply {
+                session: r.session,
+                reply: Some(match &r.reply {
+                    ReplyOut::Torque(t) => pb::batch_reply::Reply::Torque(t.to_message()),
+                    ReplyOut::Event(e) => pb::batch_reply::Reply::Event(e.clone()),
+                }),
+            })
+            .collect();
+        pb::BatchResponse {
+            msg: Some(pb::batch_response::Msg::Replies(pb::ReplyBatch { replies })),
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.0
+            .iter()
+            .map(|r| message_len(tag::REPLY_BATCH_REPLIES, r.len()))
+            .sum()
+    }
+}
+
+impl Default for Replies {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Drop for Replies {
+    fn drop(&mut self) {
+        let mut list = std::mem::take(&mut self.0);
+        list.clear();
+        give(&REPLY_LISTS, KEEP_LISTS, list);
+    }
+}
+
+/// A `BatchResponse`: replies written from [`Replies`], anything else as generated.
+#[derive(Debug)]
+pub enum BatchResponseOut {
+    Replies(Replies),
+    Message(pb::BatchResponse),
+}
+
+impl Message for BatchResponseOut {
+    fn encode_raw(&self, buf: &mut impl BufMut) {
+        match self {
+            Self::Replies(r) => {
+                encode_key(tag::BATCH_RESPONSE_REPLIES, WireType::LengthDelimited, buf);
+                encode_varint(r.len() as u64, buf);
+                for reply in r.as_slice() {
+                    reply.encode(buf);
+                }
+            }
+            Self::Message(m) => m.encode_raw(buf),
+        }
+    }
+
+    /// Only clients read replies (with the generated type); were one read here, it would be
+    /// read as the generated message.
+    fn merge_field(
+        &mut self,
+        tag: u32,
+        wire_type: WireType,
+        buf: &mut impl Buf,
+        ctx: DecodeContext,
+    ) -> Result<(), DecodeError> {
+        if let Self::Replies(r) = self {
+            *self = Self::Message(r.to_message());
+        }
+        match self {
+            Self::Message(m) => m.merge_field(tag, wire_type, buf, ctx),
+            Self::Replies(_) => Ok(()),
+        }
+    }
+
+    fn encoded_len(&self) -> usize {
+        match self {
+            Self::Replies(r) => message_len(tag::BATCH_RESPONSE_REPLIES, r.len()),
+            Self::Message(m) => m.encoded_len(),
+        }
+    }
+
+    fn clear(&mut self) {
+        *self = Self::Message(pb::BatchResponse::default());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn state(seq: u64, t_s: f64, q: Vec<f64>, qd: Vec<f64>, restart: bool) -> pb::StateSample {
+        pb::StateSample {
+            seq,
+            t_s,
+            q_rad: q,
+            qd_rad_s: qd,
+            restart,
+        }
+    }
+
+    fn any_state() -> impl Strategy<Value = pb::StateSample> {
+        (
+            prop_oneof![Just(0u64), any::<u64>()],
+            prop_oneof![Just(0.0), Just(-0.0), any::<f64>()],
+            proptest::collection::vec(any::<f64>(), 0..8),
+            proptest::collection::vec(any::<f64>(), 0..8),
+            any::<bool>(),
+        )
+            .prop_map(|(seq, t, q, qd, r)| state(seq, t, q, qd, r))
+    }
+
+    fn any_control_request() -> impl Strategy<Value = pb::ControlRequest> {
+        use pb::control_request::Msg;
+        prop_oneof![
+            Just(None),
+            "[a-z0-9]{0,8}".prop_map(|id| Some(Msg::Attach(pb::Attach { session_id: id }))),
+            Just(Some(Msg::Trajectory(pb::TrajectoryUpdate::default()))),
+            any_state().prop_map(|s| Some(Msg::State(s))),
+            any_state().prop_map(|s| Some(Msg::State(s))),
+        ]
+        .prop_map(|msg| pb::ControlRequest { msg })
+    }
+
+    fn any_batch_request() -> impl Strategy<Value = pb::BatchRequest> {
+        use pb::batch_request::Msg;
+        let sample = || {
+            (0u32..70, proptest::option::weighted(0.9, any_state()))
+                .prop_map(|(session, state)| pb::BatchSample { session, state })
+        };
+        prop_oneof![
+            Just(None),
+            proptest::collection::vec("[a-z]{1,4}", 0..3)
+                .prop_map(|ids| Some(Msg::Attach(pb::BatchAttach { session_ids: ids }))),
+            proptest::collection::vec(sample(), 0..70)
+                .prop_map(|samples| Some(Msg::Samples(pb::SampleBatch { samples }))),
+            proptest::collection::vec(sample(), 0..5)
+                .prop_map(|samples| Some(Msg::Samples(pb::SampleBatch { samples }))),
+        ]
+        .prop_map(|msg| pb::BatchRequest { msg })
+    }
+
+    fn any_output() -> impl Strategy<Value = (Command, usize)> {
+        let f = || prop_oneof![Just(0.0), Just(-0.0), any::<f64>()];
+        (
+            (prop_oneof![Just(0u64), any::<u64>()], f(), f()),
+            prop_oneof![Just(0u32), any::<u32>()],
+            proptest::array::uniform7(f()),
+            proptest::array::uniform7(f()),
+            proptest::array::uniform7(f()),
+            proptest::array::uniform7(f()),
+            proptest::array::uniform7(any::<bool>()),
+            0usize..=MAX_JOINTS,
+        )
+            .prop_map(
+                |((seq, t_s, deadline_s), missed, tau, e, s, k, clipped, dof)| {
+                    let cmd = Command {
+                        seq,
+                        t_s,
+                        deadline_s,
+                        missed_periods: missed,
+                        control: ControlOutput {
+                            tau_nm: tau,
+                            e_rad: e,
+                            s,
+                            k_star: k,
+                            clipped,
+                        },
+                        ..Command::default()
+                    };
+                    (cmd, dof)
+                },
+            )
+    }
+
+    /// The bytes prost gives the same request, decoded as the generated type and encoded again
+    /// (so NaNs compare by their bits), or the fact that prost refuses it.
+    fn via_prost<M: Message + Default>(bytes: &[u8]) -> Option<Vec<u8>> {
+        M::decode(bytes).ok().map(|m| m.encode_to_vec())
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(300))]
+
+        /// Any run of requests, concatenated (protobuf's merge: a second state merges into the
+        /// first, another member replaces it) and read through the pool one after another,
+        /// reads exactly as prost reads it.
+        #[test]
+        fn control_requests_read_as_prost_reads_them(
+            messages in proptest::collection::vec(
+                proptest::collection::vec(any_control_request(), 1..4), 1..6),
+        ) {
+            for parts in messages {
+                let bytes: Vec<u8> = parts.iter().flat_map(|m| m.encode_to_vec()).collect();
+                let ours = ControlRequestIn::decode(bytes.as_slice()).map(|m| m.0.encode_to_vec());
+                prop_assert_eq!(ours.ok(), via_prost::<pb::ControlRequest>(&bytes));
+            }
+        }
+
+        #[test]
+        fn batch_requests_read_as_prost_reads_them(
+            messages in proptest::collection::vec(
+                proptest::collection::vec(any_batch_request(), 1..3), 1..5),
+        ) {
+            for parts in messages {
+                let bytes: Vec<u8> = parts.iter().flat_map(|m| m.encode_to_vec()).collect();
+                let ours = BatchRequestIn::decode(bytes.as_slice()).map(|m| m.0.encode_to_vec());
+                prop_assert_eq!(ours.ok(), via_prost::<pb::BatchRequest>(&bytes));
+            }
+        }
+
+        /// Damaged input: refused where prost refuses it, read alike where prost reads it.
+        #[test]
+        fn damaged_requests_are_refused_where_prost_refuses_them(
+            m in any_batch_request(),
+            c in any_control_request(),
+            cut in any::<prop::sample::Index>(),
+            flip in any::<(prop::sample::Index, u8)>(),
+        ) {
+            for bytes in [m.encode_to_vec(), c.encode_to_vec()] {
+                if bytes.is_empty() {
+                    continue;
+                }
+                let mut damaged = vec![bytes[..cut.index(bytes.len())].to_vec(), bytes.clone()];
+                damaged[1][flip.0.index(bytes.len())] ^= flip.1 | 1;
+                for d in damaged {
+                    let ours = BatchRequestIn::decode(d.as_slice()).map(|m| m.0.encode_to_vec());
+                    prop_assert_eq!(ours.ok(), via_prost::<pb::BatchRequest>(&d));
+                    let ours = ControlRequestIn::decode(d.as_slice()).map(|m| m.0.encode_to_vec());
+                    prop_assert_eq!(ours.ok(), via_prost::<pb::ControlRequest>(&d));
+                }
+            }
+        }
+
+        /// A torque written from the core's arrays is byte for byte what prost writes for the
+        /// message `convert::torque` builds.
+        #[test]
+        fn torques_are_written_as_prost_writes_them((cmd, dof) in any_output()) {
+            let out = TorqueOut::new(&cmd, dof);
+            let generated = crate::wire::convert::torque(&cmd, dof);
+            prop_assert_eq!(out.to_message().encode_to_vec(), generated.encode_to_vec());
+            let ours = ControlResponseOut::Torque(out);
+            let theirs = pb::ControlResponse {
+                msg: Some(pb::control_response::Msg::Torque(generated)),
+            };
+            prop_assert_eq!(ours.encoded_len(), theirs.encoded_len());
+            prop_assert_eq!(ours.encode_to_vec(), theirs.encode_to_vec());
+        }
+
+        #[test]
+        fn reply_batches_are_written_as_prost_writes_them(
+            replies in proptest::collection::vec(
+                (0u32..3, any_output(), any::<bool>(), "[a-z]{0,6}"), 0..70),
+        ) {
+            let mut r = Replies::new();
+            for (session, (cmd, dof), is_event, text) in replies {
+                let reply = if is_event {
+                    ReplyOut::Event(pb::Event { kind: 2, message: text.clone(), field: text, seq: cmd.seq })
+                } else {
+                    ReplyOut::Torque(TorqueOut::new(&cmd, dof))
+                };
+                r.push(BatchReplyOut { session, reply });
+            }
+            let theirs = r.to_message();
+            let ours = BatchResponseOut::Replies(r);
+            prop_assert_eq!(ours.encoded_len(), theirs.encoded_len());
+            prop_assert_eq!(ours.encode_to_vec(), theirs.encode_to_vec());
+        }
+    }
+
+    fn control_state_bytes(q: &[f64]) -> Vec<u8> {
+        pb::ControlRequest {
+            msg: Some(pb::control_request::Msg::State(state(
+                1,
+                0.5,
+                q.to_vec(),
+                q.to_vec(),
+                false,
+            ))),
+        }
+        .encode_to_vec()
+    }
+
+    fn q_buffer(m: &ControlRequestIn) -> *const f64 {
+        match &m.0.msg {
+            Some(pb::control_request::Msg::State(s)) => s.q_rad.as_ptr(),
+            _ => std::ptr::null(),
+        }
+    }
+
+    #[test]
+    fn a_dropped_state_lends_its_buffers_to_the_next() {
+        // On a thread of its own, so no other test's buffers are in its pool.
+        std::thread::spawn(|| {
+            let bytes = control_state_bytes(&[0.1, 0.2, 0.3, 0.4]);
+            let first = ControlRequestIn::decode(bytes.as_slice()).expect("valid");
+            let buffer = q_buffer(&first);
+            drop(first);
+            let second = ControlRequestIn::decode(bytes.as_slice()).expect("valid");
+            assert_eq!(
+                q_buffer(&second),
+                buffer,
+                "the second state reuses the first's q_rad"
+            );
+            // While the second is held, a third gets a buffer of its own.
+            let third = ControlRequestIn::decode(bytes.as_slice()).expect("valid");
+            assert_ne!(q_buffer(&third), buffer);
+            assert_eq!(third.0, second.0);
+        })
+        .join()
+        .expect("test thread");
+    }
+
+    #[test]
+    fn a_dropped_batch_lends_its_list_and_states_to_the_next() {
+        std::thread::spawn(|| {
+            let samples = (0..50)
+                .map(|i| pb::BatchSample {
+                    session: i,
+                    state: Some(state(u64::from(i), 1.0, vec![0.1; 4], vec![], false)),
+                })
+                .collect();
+            let bytes = pb::BatchRequest {
+                msg: Some(pb::batch_request::Msg::Samples(pb::SampleBatch { samples })),
+            }
+            .encode_to_vec();
+            let buffers = |m: &BatchRequestIn| -> Vec<*const f64> {
+                let Some(pb::batch_request::Msg::Samples(b)) = &m.0.msg else {
+                    return Vec::new();
+                };
+                b.samples
+                    .iter()
+                    .map(|s| {
+                        s.state
+                            .as_ref()
+                            .map_or(std::ptr::null(), |s| s.q_rad.as_ptr())
+                    })
+                    .collect()
+            };
+            let first = BatchRequestIn::decode(bytes.as_slice()).expect("valid");
+            let mut before = buffers(&first);
+            drop(first);
+            let second = BatchRequestIn::decode(bytes.as_slice()).expect("valid");
+            let mut after = buffers(&second);
+            assert_eq!(after.len(), 50);
+            before.sort();
+            after.sort();
+            assert_eq!(
+                after, before,
+                "the second batch's states are the first's buffers"
+            );
+        })
+        .join()
+        .expect("test thread");
+    }
+
+    #[test]
+    fn a_reply_list_goes_back_to_the_pool_when_written() {
+        std::thread::spawn(|| {
+            let cmd = Command::default();
+            let mut r = Replies::new();
+            for session in 0..50 {
+                r.push(BatchReplyOut {
+                    session,
+                    reply: ReplyOut::Torque(TorqueOut::new(&cmd, 4)),
+                });
+            }
+            let list = r.as_slice().as_ptr();
+            let out = BatchResponseOut::Replies(r);
+            let _bytes = out.encode_to_vec();
+            drop(out);
+            let next = Replies::new();
+            assert_eq!(next.as_slice().as_ptr(), list);
+            assert!(next.as_slice().is_empty());
+        })
+        .join()
+        .expect("test thread");
+    }
+
+    #[test]
+    fn the_pools_keep_a_bounded_number() {
+        std::thread::spawn(|| {
+            let held: Vec<_> = (0..KEEP_STATES + 10)
+                .map(|_| {
+                    ControlRequestIn::decode(control_state_bytes(&[1.0]).as_slice()).expect("valid")
+                })
+                .collect();
+            drop(held);
+            assert_eq!(STATES.with(|p| p.borrow().len()), KEEP_STATES);
+            let lists: Vec<_> = (0..KEEP_LISTS + 3).map(|_| Replies::new()).collect();
+            drop(lists);
+            assert_eq!(REPLY_LISTS.with(|p| p.borrow().len()), KEEP_LISTS);
+        })
+        .join()
+        .expect("test thread");
+    }
+}
