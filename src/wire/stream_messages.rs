@@ -367,23 +367,17 @@ impl TorqueOut {
         }
     }
 
-    /// The generated message with the same content (for tests and for anything that wants one).
+    /// The generated message with the same content (`convert::torque`'s).
     pub fn to_message(&self) -> pb::TorqueCommand {
-        let n = self.dof;
-        let c = &self.control;
-        pb::TorqueCommand {
+        let cmd = Command {
             seq: self.seq,
             t_s: self.t_s,
-            tau_nm: c.tau_nm[..n].to_vec(),
             deadline_s: self.deadline_s,
-            diagnostics: Some(pb::Diagnostics {
-                e_rad: c.e_rad[..n].to_vec(),
-                s: c.s[..n].to_vec(),
-                k_star: c.k_star[..n].to_vec(),
-                clipped: c.clipped[..n].to_vec(),
-            }),
             missed_periods: self.missed_periods,
-        }
+            control: self.control,
+            ..Command::default()
+        };
+        crate::wire::convert::torque(&cmd, self.dof)
     }
 
     fn diagnostics_len(&self) -> usize {
