@@ -20,8 +20,9 @@
 //!
 //! The pools are per thread because a connection, its streams and their codecs run on one thread
 //! (`server::connection_threads`); a buffer dropped on another thread joins that thread's pool,
-//! and each pool keeps a bounded number, so memory stays bounded whatever the traffic. Clients
-//! keep the generated types: tests decode these types' bytes with prost and compare.
+//! and each pool keeps a bounded number of buffers of bounded size, so memory stays bounded
+//! whatever the traffic. Clients keep the generated types: tests decode these types' bytes with
+//! prost and compare.
 
 use std::cell::RefCell;
 use std::thread::LocalKey;
@@ -72,6 +73,11 @@ mod tag {
 const KEEP_STATES: usize = 128;
 /// Batch sample lists and reply lists kept per thread.
 const KEEP_LISTS: usize = 4;
+/// The most joints' worth of capacity a pooled state keeps, and the most entries a pooled list
+/// keeps: a buffer grown past them by an outsized message (a refused 10⁵-joint sample, a 1 MiB
+/// batch) is freed, not kept, so what the pools hold stays under 0.5 MB per thread.
+const KEEP_JOINTS: usize = 4 * MAX_JOINTS;
+const KEEP_ENTRIES: usize = 2 * KEEP_STATES;
 
 thread_local! {
     static STATES: RefCell<Vec<pb::StateSample>> = const { RefCell::new(Vec::new()) };
@@ -100,6 +106,9 @@ fn give<T>(pool: &'static LocalKey<RefCell<Vec<T>>>, keep: usize, cleared: T) {
 }
 
 fn give_state(mut s: pb::StateSample) {
+    if s.q_rad.capacity() > KEEP_JOINTS || s.qd_rad_s.capacity() > KEEP_JOINTS {
+        return;
+    }
     s.clear();
     give(&STATES, KEEP_STATES, s);
 }
@@ -110,7 +119,9 @@ fn give_samples(mut samples: Vec<pb::BatchSample>) {
             give_state(s);
         }
     }
-    give(&SAMPLE_LISTS, KEEP_LISTS, samples);
+    if samples.capacity() <= KEEP_ENTRIES {
+        give(&SAMPLE_LISTS, KEEP_LISTS, samples);
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -599,8 +610,10 @@ impl Default for Replies {
 impl Drop for Replies {
     fn drop(&mut self) {
         let mut list = std::mem::take(&mut self.0);
-        list.clear();
-        give(&REPLY_LISTS, KEEP_LISTS, list);
+        if list.capacity() <= KEEP_ENTRIES {
+            list.clear();
+            give(&REPLY_LISTS, KEEP_LISTS, list);
+        }
     }
 }
 
@@ -961,6 +974,25 @@ mod tests {
             let lists: Vec<_> = (0..KEEP_LISTS + 3).map(|_| Replies::new()).collect();
             drop(lists);
             assert_eq!(REPLY_LISTS.with(|p| p.borrow().len()), KEEP_LISTS);
+            // Outsized buffers are freed, not kept.
+            STATES.with(|p| p.borrow_mut().clear());
+            let big = vec![0.5; KEEP_JOINTS + 1];
+            drop(ControlRequestIn::decode(control_state_bytes(&big).as_slice()).expect("valid"));
+            assert_eq!(STATES.with(|p| p.borrow().len()), 0);
+            drop(
+                ControlRequestIn::decode(control_state_bytes(&[0.5; 4]).as_slice()).expect("valid"),
+            );
+            assert_eq!(STATES.with(|p| p.borrow().len()), 1);
+            REPLY_LISTS.with(|p| p.borrow_mut().clear());
+            let mut r = Replies::new();
+            for session in 0..=KEEP_ENTRIES as u32 {
+                r.push(BatchReplyOut {
+                    session,
+                    reply: ReplyOut::Event(pb::Event::default()),
+                });
+            }
+            drop(r);
+            assert_eq!(REPLY_LISTS.with(|p| p.borrow().len()), 0);
         })
         .join()
         .expect("test thread");
