@@ -9,9 +9,10 @@
 //! place of the generated `ControlRequest`, `ControlResponse`, `BatchRequest` and
 //! `BatchResponse`:
 //!
-//! - [`ControlRequestIn`] and [`BatchRequestIn`] wrap the generated message and decode a state
-//!   sample into a `StateSample` (and a batch into a `Vec<BatchSample>`) taken from a small
-//!   per-thread pool, given back, cleared but with its capacity, when the message is dropped.
+//! - [`ControlRequestIn`] and [`BatchRequestIn`] ([`Pooled`] around the generated message; the
+//!   two differ only in their [`HotRequest`] impl) decode a state sample into a `StateSample`
+//!   (and a batch into a `Vec<BatchSample>`) taken from a small per-thread pool, given back,
+//!   cleared but with its capacity, when the message is dropped.
 //!   prost's own merge functions do the parsing, so the result is the generated message, field
 //!   for field, and the handlers read it as such.
 //! - [`ControlResponseOut`] and [`BatchResponseOut`] carry a torque inline ([`TorqueOut`]: the
@@ -127,132 +128,126 @@ fn give_samples(mut samples: Vec<pb::BatchSample>) {
 // ---------------------------------------------------------------------------------------------
 // Inbound.
 
-/// A `ControlRequest` whose state sample, if it has one, reuses a pooled `StateSample`.
-#[derive(Debug, Default)]
-pub struct ControlRequestIn(pub pb::ControlRequest);
+/// A request whose hot member reads into pooled buffers: `ControlRequest`'s state sample,
+/// `BatchRequest`'s samples. Everything else is prost's generated code for the same message.
+pub trait HotRequest: Message + Default {
+    /// The name prost gives the message in a decode error.
+    const NAME: &'static str;
+    /// The oneof member's field number.
+    const HOT_TAG: u32;
+    /// Merges one occurrence of the hot member, as prost's oneof would: into the member already
+    /// there, or into a pooled buffer that replaces any other member.
+    fn merge_hot(
+        &mut self,
+        wire_type: WireType,
+        buf: &mut impl Buf,
+        ctx: DecodeContext,
+    ) -> Result<(), DecodeError>;
+    /// Takes the hot member's buffers back to the pool, leaving no member.
+    fn release(&mut self);
+}
 
-impl ControlRequestIn {
-    /// Gives a state sample back to the pool.
+/// A request read through the pool ([`HotRequest`]); the message is `.0`, read in place, and gives
+/// its buffers back when dropped.
+#[derive(Debug, Default)]
+pub struct Pooled<M: HotRequest>(pub M);
+
+/// `ControlRequest`, its state sample in a pooled `StateSample`.
+pub type ControlRequestIn = Pooled<pb::ControlRequest>;
+/// `BatchRequest`, its samples in a pooled list of pooled `StateSample`s.
+pub type BatchRequestIn = Pooled<pb::BatchRequest>;
+
+impl<M: HotRequest> Drop for Pooled<M> {
+    fn drop(&mut self) {
+        self.0.release();
+    }
+}
+
+impl<M: HotRequest> Message for Pooled<M> {
+    fn encode_raw(&self, buf: &mut impl BufMut) {
+        self.0.encode_raw(buf);
+    }
+
+    fn merge_field(
+        &mut self,
+        tag: u32,
+        wire_type: WireType,
+        buf: &mut impl Buf,
+        ctx: DecodeContext,
+    ) -> Result<(), DecodeError> {
+        if tag != M::HOT_TAG {
+            return self.0.merge_field(tag, wire_type, buf, ctx);
+        }
+        self.0.merge_hot(wire_type, buf, ctx).map_err(|mut e| {
+            e.push(M::NAME, "msg");
+            e
+        })
+    }
+
+    fn encoded_len(&self) -> usize {
+        self.0.encoded_len()
+    }
+
+    fn clear(&mut self) {
+        self.0.release();
+        self.0.clear();
+    }
+}
+
+impl HotRequest for pb::ControlRequest {
+    const NAME: &'static str = "ControlRequest";
+    const HOT_TAG: u32 = tag::CONTROL_REQUEST_STATE;
+
+    fn merge_hot(
+        &mut self,
+        wire_type: WireType,
+        buf: &mut impl Buf,
+        ctx: DecodeContext,
+    ) -> Result<(), DecodeError> {
+        use pb::control_request::Msg;
+        if let Some(Msg::State(s)) = &mut self.msg {
+            return prost::encoding::message::merge(wire_type, s, buf, ctx);
+        }
+        let mut s = take(&STATES);
+        let result = prost::encoding::message::merge(wire_type, &mut s, buf, ctx);
+        self.msg = Some(Msg::State(s));
+        result
+    }
+
     fn release(&mut self) {
-        if let Some(pb::control_request::Msg::State(s)) = self.0.msg.take() {
+        if let Some(pb::control_request::Msg::State(s)) = self.msg.take() {
             give_state(s);
         }
     }
 }
 
-impl Drop for ControlRequestIn {
-    fn drop(&mut self) {
-        self.release();
-    }
-}
+impl HotRequest for pb::BatchRequest {
+    const NAME: &'static str = "BatchRequest";
+    const HOT_TAG: u32 = tag::BATCH_REQUEST_SAMPLES;
 
-impl Message for ControlRequestIn {
-    fn encode_raw(&self, buf: &mut impl BufMut) {
-        self.0.encode_raw(buf);
-    }
-
-    fn merge_field(
+    fn merge_hot(
         &mut self,
-        tag: u32,
         wire_type: WireType,
         buf: &mut impl Buf,
         ctx: DecodeContext,
     ) -> Result<(), DecodeError> {
-        if tag != tag::CONTROL_REQUEST_STATE {
-            return self.0.merge_field(tag, wire_type, buf, ctx);
+        use pb::batch_request::Msg;
+        if let Some(Msg::Samples(batch)) = &mut self.msg {
+            return prost::encoding::message::merge(wire_type, &mut PooledBatch(batch), buf, ctx);
         }
-        // As prost's oneof: a second `state` merges into the first; it replaces any other member.
-        let result = match &mut self.0.msg {
-            Some(pb::control_request::Msg::State(s)) => {
-                prost::encoding::message::merge(wire_type, s, buf, ctx)
-            }
-            _ => {
-                let mut s = take(&STATES);
-                let result = prost::encoding::message::merge(wire_type, &mut s, buf, ctx);
-                self.0.msg = Some(pb::control_request::Msg::State(s));
-                result
-            }
+        let mut batch = pb::SampleBatch {
+            samples: take(&SAMPLE_LISTS),
         };
-        result.map_err(|mut e| {
-            e.push("ControlRequest", "msg");
-            e
-        })
+        let result =
+            prost::encoding::message::merge(wire_type, &mut PooledBatch(&mut batch), buf, ctx);
+        self.msg = Some(Msg::Samples(batch));
+        result
     }
 
-    fn encoded_len(&self) -> usize {
-        self.0.encoded_len()
-    }
-
-    fn clear(&mut self) {
-        self.release();
-        self.0.clear();
-    }
-}
-
-/// A `BatchRequest` whose samples reuse a pooled list and pooled `StateSample`s.
-#[derive(Debug, Default)]
-pub struct BatchRequestIn(pub pb::BatchRequest);
-
-impl BatchRequestIn {
     fn release(&mut self) {
-        if let Some(pb::batch_request::Msg::Samples(batch)) = self.0.msg.take() {
+        if let Some(pb::batch_request::Msg::Samples(batch)) = self.msg.take() {
             give_samples(batch.samples);
         }
-    }
-}
-
-impl Drop for BatchRequestIn {
-    fn drop(&mut self) {
-        self.release();
-    }
-}
-
-impl Message for BatchRequestIn {
-    fn encode_raw(&self, buf: &mut impl BufMut) {
-        self.0.encode_raw(buf);
-    }
-
-    fn merge_field(
-        &mut self,
-        tag: u32,
-        wire_type: WireType,
-        buf: &mut impl Buf,
-        ctx: DecodeContext,
-    ) -> Result<(), DecodeError> {
-        if tag != tag::BATCH_REQUEST_SAMPLES {
-            return self.0.merge_field(tag, wire_type, buf, ctx);
-        }
-        let result = match &mut self.0.msg {
-            Some(pb::batch_request::Msg::Samples(batch)) => {
-                prost::encoding::message::merge(wire_type, &mut PooledBatch(batch), buf, ctx)
-            }
-            _ => {
-                let mut batch = pb::SampleBatch {
-                    samples: take(&SAMPLE_LISTS),
-                };
-                let result = prost::encoding::message::merge(
-                    wire_type,
-                    &mut PooledBatch(&mut batch),
-                    buf,
-                    ctx,
-                );
-                self.0.msg = Some(pb::batch_request::Msg::Samples(batch));
-                result
-            }
-        };
-        result.map_err(|mut e| {
-            e.push("BatchRequest", "msg");
-            e
-        })
-    }
-
-    fn encoded_len(&self) -> usize {
-        self.0.encoded_len()
-    }
-
-    fn clear(&mut self) {
-        self.release();
-        self.0.clear();
     }
 }
 
