@@ -354,7 +354,11 @@ proptest! {
             for tick in &ticks {
                 let mut samples = Vec::new();
                 let mut want = Vec::new();
-                for (i, m) in tick {
+                // Updates go to the server at once, ahead of the tick's samples (sent together at
+                // its end), so the local twin applies them first too, each kind in its order.
+                let updates = tick.iter().filter(|(_, m)| matches!(m, Msg::Update(_)));
+                let states = tick.iter().filter(|(_, m)| !matches!(m, Msg::Update(_)));
+                for (i, m) in updates.chain(states) {
                     let known = *i < BATCH_SESSIONS;
                     let s = *i as usize;
                     match m {
