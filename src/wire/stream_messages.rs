@@ -178,7 +178,17 @@ impl<M: HotRequest> Message for Pooled<M> {
         if tag != M::HOT_TAG {
             return self.0.merge_field(tag, wire_type, buf, ctx);
         }
-        self.0.merge_hot(wire_type, buf, ctx).map_err(|mut e| {
+        let merged = match contiguous(buf) {
+            Some(mut bytes) => {
+                let whole = bytes.len();
+                let merged = self.0.merge_hot(wire_type, &mut bytes, ctx);
+                let read = whole - bytes.len();
+                buf.advance(read);
+                merged
+            }
+            None => self.0.merge_hot(wire_type, buf, ctx),
+        };
+        merged.map_err(|mut e| {
             e.push(M::NAME, "msg");
             e
         })
@@ -192,6 +202,17 @@ impl<M: HotRequest> Message for Pooled<M> {
         self.0.release();
         self.0.clear();
     }
+}
+
+/// All of `buf`'s remaining bytes as one slice, when they are one (tonic's decode buffer is one
+/// `BytesMut`, so always in the server). Decoding from the slice runs the same prost code on the
+/// same bytes, so it reads the same message or fails alike; but prost reads a `Buf` a field, a
+/// varint byte, a packed double at a time, each a bounds-checked call on tonic's buffer and a
+/// pointer bump on a slice (≈ 1,500 of the ≈ 2,200 instructions a batch sample's decode cost
+/// under callgrind; README, *Load and latency*).
+fn contiguous(buf: &impl Buf) -> Option<&[u8]> {
+    let bytes = buf.chunk();
+    (bytes.len() == buf.remaining()).then_some(bytes)
 }
 
 impl HotRequest for pb::ControlRequest {
@@ -419,10 +440,23 @@ impl TorqueOut {
     }
 
     /// Writes the `TorqueCommand` as field `tag` of the enclosing message.
+    ///
+    /// The body is written into a stack buffer first and then copied with one call: written
+    /// straight into the transport's `BytesMut`, each of its ≈ 40 keys, doubles and flags was a
+    /// capacity-checked call (≈ 860 instructions per torque under callgrind, ≈ 250 this way).
     fn encode(&self, tag: u32, buf: &mut impl BufMut) {
-        use prost::encoding::{bool as pbool, double, uint32, uint64};
+        let mut body = [0u8; MAX_TORQUE_BODY];
+        let mut free: &mut [u8] = &mut body;
+        self.encode_body(&mut free);
+        let written = MAX_TORQUE_BODY - free.len();
         encode_key(tag, WireType::LengthDelimited, buf);
-        encode_varint(self.len() as u64, buf);
+        encode_varint(written as u64, buf);
+        buf.put_slice(&body[..written]);
+    }
+
+    /// The `TorqueCommand`'s fields, as prost's generated code writes them.
+    fn encode_body(&self, buf: &mut impl BufMut) {
+        use prost::encoding::{bool as pbool, double, uint32, uint64};
         let n = self.dof;
         let c = &self.control;
         if self.seq != 0 {
@@ -446,6 +480,12 @@ impl TorqueOut {
         }
     }
 }
+
+/// The longest `TorqueCommand` body: `MAX_JOINTS` joints and every field written with its longest
+/// varint — seq 11, t_s 9, tau_nm 58, deadline_s 9, diagnostics 186 (its key, a 2-byte length,
+/// three packed doubles of 58 and the flags' 9), missed_periods 6: 279 bytes.
+const MAX_TORQUE_BODY: usize =
+    11 + 9 + (2 + 8 * MAX_JOINTS) + 9 + (3 + 3 * (2 + 8 * MAX_JOINTS) + (2 + MAX_JOINTS)) + 6;
 
 /// Key, length and body of a message field whose body is `len` bytes.
 fn message_len(tag: u32, len: usize) -> usize {
@@ -758,6 +798,19 @@ mod tests {
         M::decode(bytes).ok().map(|m| m.encode_to_vec())
     }
 
+    /// Reads `bytes` through the pool twice — from one slice (the contiguous path, as in the
+    /// server) and from two slices chained at `split` (prost's reads through a `Buf` in pieces) —
+    /// and returns what was read, encoded as the generated message, or None where refused.
+    fn read_both_ways<M: HotRequest>(bytes: &[u8], split: prop::sample::Index) -> Option<Vec<u8>> {
+        let whole = Pooled::<M>::decode(bytes).map(|m| m.0.encode_to_vec()).ok();
+        let (a, b) = bytes.split_at(split.index(bytes.len() + 1));
+        let pieces = Pooled::<M>::decode(a.chain(b))
+            .map(|m| m.0.encode_to_vec())
+            .ok();
+        assert_eq!(whole, pieces, "read whole and in pieces at {}", a.len());
+        whole
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(300))]
 
@@ -768,11 +821,12 @@ mod tests {
         fn control_requests_read_as_prost_reads_them(
             messages in proptest::collection::vec(
                 proptest::collection::vec(any_control_request(), 1..4), 1..6),
+            split in any::<prop::sample::Index>(),
         ) {
             for parts in messages {
                 let bytes: Vec<u8> = parts.iter().flat_map(|m| m.encode_to_vec()).collect();
-                let ours = ControlRequestIn::decode(bytes.as_slice()).map(|m| m.0.encode_to_vec());
-                prop_assert_eq!(ours.ok(), via_prost::<pb::ControlRequest>(&bytes));
+                let ours = read_both_ways::<pb::ControlRequest>(&bytes, split);
+                prop_assert_eq!(ours, via_prost::<pb::ControlRequest>(&bytes));
             }
         }
 
@@ -780,11 +834,12 @@ mod tests {
         fn batch_requests_read_as_prost_reads_them(
             messages in proptest::collection::vec(
                 proptest::collection::vec(any_batch_request(), 1..3), 1..5),
+            split in any::<prop::sample::Index>(),
         ) {
             for parts in messages {
                 let bytes: Vec<u8> = parts.iter().flat_map(|m| m.encode_to_vec()).collect();
-                let ours = BatchRequestIn::decode(bytes.as_slice()).map(|m| m.0.encode_to_vec());
-                prop_assert_eq!(ours.ok(), via_prost::<pb::BatchRequest>(&bytes));
+                let ours = read_both_ways::<pb::BatchRequest>(&bytes, split);
+                prop_assert_eq!(ours, via_prost::<pb::BatchRequest>(&bytes));
             }
         }
 
@@ -795,6 +850,7 @@ mod tests {
             c in any_control_request(),
             cut in any::<prop::sample::Index>(),
             flip in any::<(prop::sample::Index, u8)>(),
+            split in any::<prop::sample::Index>(),
         ) {
             for bytes in [m.encode_to_vec(), c.encode_to_vec()] {
                 if bytes.is_empty() {
@@ -803,10 +859,10 @@ mod tests {
                 let mut damaged = vec![bytes[..cut.index(bytes.len())].to_vec(), bytes.clone()];
                 damaged[1][flip.0.index(bytes.len())] ^= flip.1 | 1;
                 for d in damaged {
-                    let ours = BatchRequestIn::decode(d.as_slice()).map(|m| m.0.encode_to_vec());
-                    prop_assert_eq!(ours.ok(), via_prost::<pb::BatchRequest>(&d));
-                    let ours = ControlRequestIn::decode(d.as_slice()).map(|m| m.0.encode_to_vec());
-                    prop_assert_eq!(ours.ok(), via_prost::<pb::ControlRequest>(&d));
+                    let ours = read_both_ways::<pb::BatchRequest>(&d, split);
+                    prop_assert_eq!(ours, via_prost::<pb::BatchRequest>(&d));
+                    let ours = read_both_ways::<pb::ControlRequest>(&d, split);
+                    prop_assert_eq!(ours, via_prost::<pb::ControlRequest>(&d));
                 }
             }
         }
@@ -845,6 +901,36 @@ mod tests {
             prop_assert_eq!(ours.encoded_len(), theirs.encoded_len());
             prop_assert_eq!(ours.encode_to_vec(), theirs.encode_to_vec());
         }
+    }
+
+    /// The longest torque fills the stack buffer it is written through exactly (so the bound is
+    /// the true one, and a field added to the message without it overflows here first).
+    #[test]
+    fn the_longest_torque_fills_its_buffer_exactly() {
+        let cmd = Command {
+            seq: u64::MAX,
+            t_s: 1.0,
+            deadline_s: 1.0,
+            missed_periods: u32::MAX,
+            control: ControlOutput {
+                tau_nm: [1.0; MAX_JOINTS],
+                e_rad: [1.0; MAX_JOINTS],
+                s: [1.0; MAX_JOINTS],
+                k_star: [1.0; MAX_JOINTS],
+                clipped: [true; MAX_JOINTS],
+            },
+            ..Command::default()
+        };
+        let out = TorqueOut::new(&cmd, MAX_JOINTS);
+        assert_eq!(out.len(), MAX_TORQUE_BODY);
+        let generated = crate::wire::convert::torque(&cmd, MAX_JOINTS);
+        assert_eq!(generated.encoded_len(), MAX_TORQUE_BODY);
+        let mut ours = Vec::new();
+        out.encode(tag::CONTROL_RESPONSE_TORQUE, &mut ours);
+        let theirs = pb::ControlResponse {
+            msg: Some(pb::control_response::Msg::Torque(generated)),
+        };
+        assert_eq!(ours, theirs.encode_to_vec());
     }
 
     fn control_state_bytes(q: &[f64]) -> Vec<u8> {

@@ -180,6 +180,27 @@ impl FractionalIntegral {
 
     /// Feeds f_n and returns I_n.
     pub fn push(&mut self, f: f64) -> f64 {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: `push_avx` needs AVX and nothing more, and this CPU has it (checked above).
+            return unsafe { self.push_avx(f) };
+        }
+        self.push_portable(f)
+    }
+
+    /// [`push`](Self::push) compiled for AVX: its 96-pole loop in 4-wide vectors instead of
+    /// SSE2's 2-wide, ≈ 340 → ≈ 170 instructions a push (four a control step). The same bits
+    /// as the portable build: every lane does the same IEEE multiplications and additions in the
+    /// same order (the `LANES` partial sums fix it, not the vector width), and AVX alone brings no
+    /// fused multiply-add (Rust never fuses one unasked).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx")]
+    fn push_avx(&mut self, f: f64) -> f64 {
+        self.push_portable(f)
+    }
+
+    #[inline(always)]
+    fn push_portable(&mut self, f: f64) -> f64 {
         let idx = (self.n % WINDOW as u64) as usize;
         let mut tail = 0.0;
         if self.n >= WINDOW as u64 {
@@ -342,6 +363,40 @@ pub fn gamma(x: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The AVX build of `push` gives the portable build's bits, step for step: long enough for
+    /// the pole tail to carry, with zero stretches (the flush), sign changes and large values.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx_build_gives_the_portable_bits() {
+        assert!(
+            std::arch::is_x86_feature_detected!("avx"),
+            "this test compares the AVX build and needs a CPU with AVX"
+        );
+        let mut seed = 0x2545_f491_4f6c_dd1d_u64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        for order in [0.1, 0.5, 0.9] {
+            let mut portable = FractionalIntegral::new(order, 1e-3).unwrap();
+            let mut avx = portable.clone();
+            for n in 0..5_000 {
+                let f = match n / 500 % 4 {
+                    0 => next(),
+                    1 => 0.0,
+                    2 => 1e6 * next(),
+                    _ => (n as f64 * 1e-2).sin(),
+                };
+                let want = portable.push_portable(f);
+                // SAFETY: the CPU has AVX (asserted above).
+                let got = unsafe { avx.push_avx(f) };
+                assert_eq!(got.to_bits(), want.to_bits(), "order {order} step {n}");
+            }
+        }
+    }
 
     #[test]
     fn gamma_matches_known_values() {
