@@ -208,8 +208,8 @@ impl<M: HotRequest> Message for Pooled<M> {
 /// `BytesMut`, so always in the server). Decoding from the slice runs the same prost code on the
 /// same bytes, so it reads the same message or fails alike; but prost reads a `Buf` a field, a
 /// varint byte, a packed double at a time, each a bounds-checked call on tonic's buffer and a
-/// pointer bump on a slice (≈ 1,500 of the ≈ 2,200 instructions a batch sample's decode cost
-/// under callgrind; README, *Load and latency*).
+/// pointer bump on a slice (a batch sample's decode, under callgrind: ≈ 2,200 instructions from
+/// tonic's buffer, ≈ 1,000 from the slice; README, *Load and latency*).
 fn contiguous(buf: &impl Buf) -> Option<&[u8]> {
     let bytes = buf.chunk();
     (bytes.len() == buf.remaining()).then_some(bytes)
@@ -441,42 +441,112 @@ impl TorqueOut {
 
     /// Writes the `TorqueCommand` as field `tag` of the enclosing message.
     ///
-    /// The body is written into a stack buffer first and then copied with one call: written
-    /// straight into the transport's `BytesMut`, each of its ≈ 40 keys, doubles and flags was a
-    /// capacity-checked call (≈ 860 instructions per torque under callgrind, ≈ 250 this way).
+    /// The body is written into a stack buffer first, each field with one bounds check, and then
+    /// copied with one call. Written straight into the transport's `BytesMut` with prost's
+    /// encoders, each of its ≈ 40 keys, doubles and flags was a capacity-checked call (README,
+    /// *Load and latency*, has the instruction counts).
     fn encode(&self, tag: u32, buf: &mut impl BufMut) {
-        let mut body = [0u8; MAX_TORQUE_BODY];
-        let mut free: &mut [u8] = &mut body;
-        self.encode_body(&mut free);
-        let written = MAX_TORQUE_BODY - free.len();
+        let mut body = BodyWriter::new();
+        self.write_body(&mut body);
         encode_key(tag, WireType::LengthDelimited, buf);
-        encode_varint(written as u64, buf);
-        buf.put_slice(&body[..written]);
+        encode_varint(body.len as u64, buf);
+        buf.put_slice(body.written());
     }
 
     /// The `TorqueCommand`'s fields, as prost's generated code writes them.
-    fn encode_body(&self, buf: &mut impl BufMut) {
-        use prost::encoding::{bool as pbool, double, uint32, uint64};
+    fn write_body(&self, w: &mut BodyWriter) {
         let n = self.dof;
         let c = &self.control;
         if self.seq != 0 {
-            uint64::encode(tag::TORQUE_SEQ, &self.seq, buf);
+            w.key(tag::TORQUE_SEQ, WireType::Varint);
+            w.varint(self.seq);
         }
         if self.t_s != 0.0 {
-            double::encode(tag::TORQUE_T_S, &self.t_s, buf);
+            w.double(tag::TORQUE_T_S, self.t_s);
         }
-        double::encode_packed(tag::TORQUE_TAU_NM, &c.tau_nm[..n], buf);
+        w.packed_doubles(tag::TORQUE_TAU_NM, &c.tau_nm[..n]);
         if self.deadline_s != 0.0 {
-            double::encode(tag::TORQUE_DEADLINE_S, &self.deadline_s, buf);
+            w.double(tag::TORQUE_DEADLINE_S, self.deadline_s);
         }
-        encode_key(tag::TORQUE_DIAGNOSTICS, WireType::LengthDelimited, buf);
-        encode_varint(self.diagnostics_len() as u64, buf);
-        double::encode_packed(tag::DIAGNOSTICS_E_RAD, &c.e_rad[..n], buf);
-        double::encode_packed(tag::DIAGNOSTICS_S, &c.s[..n], buf);
-        double::encode_packed(tag::DIAGNOSTICS_K_STAR, &c.k_star[..n], buf);
-        pbool::encode_packed(tag::DIAGNOSTICS_CLIPPED, &c.clipped[..n], buf);
+        w.key(tag::TORQUE_DIAGNOSTICS, WireType::LengthDelimited);
+        w.varint(self.diagnostics_len() as u64);
+        w.packed_doubles(tag::DIAGNOSTICS_E_RAD, &c.e_rad[..n]);
+        w.packed_doubles(tag::DIAGNOSTICS_S, &c.s[..n]);
+        w.packed_doubles(tag::DIAGNOSTICS_K_STAR, &c.k_star[..n]);
+        w.packed_bools(tag::DIAGNOSTICS_CLIPPED, &c.clipped[..n]);
         if self.missed_periods != 0 {
-            uint32::encode(tag::TORQUE_MISSED_PERIODS, &self.missed_periods, buf);
+            w.key(tag::TORQUE_MISSED_PERIODS, WireType::Varint);
+            w.varint(u64::from(self.missed_periods));
+        }
+    }
+}
+
+/// A `TorqueCommand` body written front to back into a stack buffer, in protobuf's encoding
+/// (the tests compare every byte with prost's). Overflow panics, and cannot happen: the body of a
+/// torque of at most `MAX_JOINTS` joints is at most `MAX_TORQUE_BODY` bytes.
+struct BodyWriter {
+    bytes: [u8; MAX_TORQUE_BODY],
+    len: usize,
+}
+
+impl BodyWriter {
+    fn new() -> Self {
+        Self {
+            bytes: [0; MAX_TORQUE_BODY],
+            len: 0,
+        }
+    }
+
+    fn written(&self) -> &[u8] {
+        &self.bytes[..self.len]
+    }
+
+    /// The next `n` bytes, counted as written.
+    fn next(&mut self, n: usize) -> &mut [u8] {
+        let start = self.len;
+        self.len += n;
+        &mut self.bytes[start..self.len]
+    }
+
+    fn varint(&mut self, mut v: u64) {
+        while v >= 0x80 {
+            self.next(1)[0] = (v as u8) | 0x80;
+            v >>= 7;
+        }
+        self.next(1)[0] = v as u8;
+    }
+
+    fn key(&mut self, tag: u32, wire_type: WireType) {
+        self.varint(u64::from(tag << 3 | wire_type as u32));
+    }
+
+    fn double(&mut self, tag: u32, v: f64) {
+        self.key(tag, WireType::SixtyFourBit);
+        self.next(8).copy_from_slice(&v.to_le_bytes());
+    }
+
+    /// A packed repeated double; nothing when empty (as prost).
+    fn packed_doubles(&mut self, tag: u32, values: &[f64]) {
+        if values.is_empty() {
+            return;
+        }
+        self.key(tag, WireType::LengthDelimited);
+        self.varint(8 * values.len() as u64);
+        let out = self.next(8 * values.len());
+        for (o, v) in out.chunks_exact_mut(8).zip(values) {
+            o.copy_from_slice(&v.to_le_bytes());
+        }
+    }
+
+    /// A packed repeated bool; nothing when empty (as prost).
+    fn packed_bools(&mut self, tag: u32, values: &[bool]) {
+        if values.is_empty() {
+            return;
+        }
+        self.key(tag, WireType::LengthDelimited);
+        self.varint(values.len() as u64);
+        for (o, v) in self.next(values.len()).iter_mut().zip(values) {
+            *o = u8::from(*v);
         }
     }
 }
@@ -925,6 +995,9 @@ mod tests {
         assert_eq!(out.len(), MAX_TORQUE_BODY);
         let generated = crate::wire::convert::torque(&cmd, MAX_JOINTS);
         assert_eq!(generated.encoded_len(), MAX_TORQUE_BODY);
+        let mut body = BodyWriter::new();
+        out.write_body(&mut body);
+        assert_eq!(body.len, MAX_TORQUE_BODY);
         let mut ours = Vec::new();
         out.encode(tag::CONTROL_RESPONSE_TORQUE, &mut ours);
         let theirs = pb::ControlResponse {
