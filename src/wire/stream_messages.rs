@@ -973,6 +973,108 @@ mod tests {
         }
     }
 
+    /// A varint of `v` written with `pad` extra bytes (a non-minimal form prost accepts), at
+    /// most ten in all.
+    fn padded_varint(v: u64, pad: usize) -> Vec<u8> {
+        let mut out = Vec::new();
+        encode_varint(v, &mut out);
+        let pad = pad.min(10 - out.len());
+        if pad > 0 {
+            *out.last_mut().unwrap() |= 0x80;
+            out.extend(std::iter::repeat_n(0x80, pad - 1));
+            out.push(0);
+        }
+        out
+    }
+
+    /// One `StateSample` field in any form prost reads: as prost writes it, with padded
+    /// varints, joints unpacked, or a field the message does not have.
+    fn any_state_field() -> impl Strategy<Value = Vec<u8>> {
+        let key = |tag: u32, wire_type: WireType| {
+            let mut k = Vec::new();
+            encode_key(tag, wire_type, &mut k);
+            k
+        };
+        let doubles = proptest::collection::vec(any::<f64>(), 0..5);
+        (0..10u8, any::<u64>(), 0usize..4, doubles, 6u32..40).prop_map(
+            move |(kind, v, pad, joints, unknown)| {
+                let f = f64::from_bits(v).to_le_bytes();
+                let packed = |tag| {
+                    let mut out = key(tag, WireType::LengthDelimited);
+                    out.extend(padded_varint(8 * joints.len() as u64, pad));
+                    joints.iter().for_each(|j| out.extend(j.to_le_bytes()));
+                    out
+                };
+                let mut out;
+                match kind {
+                    0 | 6 => {
+                        out = key(if kind == 0 { 1 } else { 5 }, WireType::Varint);
+                        out.extend(padded_varint(v, pad));
+                    }
+                    1 | 3 | 5 => {
+                        out = key(u32::from(kind / 2 + 2), WireType::SixtyFourBit);
+                        out.extend(f);
+                    }
+                    2 => out = packed(3),
+                    4 => out = packed(4),
+                    7 => {
+                        out = key(unknown, WireType::Varint);
+                        out.extend(padded_varint(v, pad));
+                    }
+                    8 => {
+                        out = key(unknown, WireType::LengthDelimited);
+                        out.extend(padded_varint(8, pad));
+                        out.extend(f);
+                    }
+                    _ => {
+                        out = key(unknown, WireType::ThirtyTwoBit);
+                        out.extend(&f[..4]);
+                    }
+                }
+                out
+            },
+        )
+    }
+
+    /// `body` as field `tag` (length-delimited).
+    fn field(tag: u32, body: &[u8]) -> Vec<u8> {
+        let mut out = Vec::new();
+        encode_key(tag, WireType::LengthDelimited, &mut out);
+        encode_varint(body.len() as u64, &mut out);
+        out.extend(body);
+        out
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(500))]
+
+        /// A state sample in any form prost reads — its own, padded varints, unpacked joints,
+        /// unknown fields, in any order, a scalar repeated — reads as prost reads it, in a
+        /// Control request and in a batch, whole and in pieces.
+        #[test]
+        fn a_state_in_any_form_reads_as_prost_reads_it(
+            fields in proptest::collection::vec(any_state_field(), 0..8),
+            session in 0u32..300,
+            split in any::<prop::sample::Index>(),
+        ) {
+            let body: Vec<u8> = fields.concat();
+            let control = field(tag::CONTROL_REQUEST_STATE, &body);
+            let ours = read_both_ways::<pb::ControlRequest>(&control, split);
+            prop_assert!(ours.is_some());
+            prop_assert_eq!(ours, via_prost::<pb::ControlRequest>(&control));
+            let mut sample = Vec::new();
+            prost::encoding::uint32::encode(tag::BATCH_SAMPLE_SESSION, &session, &mut sample);
+            sample.extend(field(tag::BATCH_SAMPLE_STATE, &body));
+            let batch = field(
+                tag::BATCH_REQUEST_SAMPLES,
+                &field(tag::SAMPLE_BATCH_SAMPLES, &sample),
+            );
+            let ours = read_both_ways::<pb::BatchRequest>(&batch, split);
+            prop_assert!(ours.is_some());
+            prop_assert_eq!(ours, via_prost::<pb::BatchRequest>(&batch));
+        }
+    }
+
     /// The longest torque fills the stack buffer it is written through exactly (so the bound is
     /// the true one, and a field added to the message without it overflows here first).
     #[test]

@@ -193,9 +193,13 @@ impl FractionalIntegral {
     /// as the portable build: every lane does the same IEEE multiplications and additions in the
     /// same order (the `LANES` partial sums fix it, not the vector width), and AVX alone brings no
     /// fused multiply-add (Rust never fuses one unasked).
+    ///
+    /// # Safety
+    /// The CPU must have AVX. (An `unsafe fn` rather than a safe `#[target_feature]` one, which
+    /// needs Rust 1.86, above this crate's `rust-version`.)
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx")]
-    fn push_avx(&mut self, f: f64) -> f64 {
+    unsafe fn push_avx(&mut self, f: f64) -> f64 {
         self.push_portable(f)
     }
 
