@@ -35,6 +35,7 @@
 //! ```
 
 use std::f64::consts::PI;
+use std::sync::Arc;
 
 use thiserror::Error;
 
@@ -105,18 +106,26 @@ pub fn gl_integral_weights(mu: f64, len: usize) -> Vec<f64> {
     w
 }
 
+/// An integral's tables, fixed by its order and step: shared by integrals of the same order and
+/// step ([`FractionalIntegral::empty_like`]), so a session whose joints share λ keeps one copy in
+/// the cache and each joint only its own history (1 KiB against 2.7 KiB with the tables).
+#[derive(Debug)]
+struct Kernel {
+    scale: f64,
+    /// w_{W−1}, …, w_0: reversed, so the window sum runs over a contiguous slice.
+    weights_rev: [f64; WINDOW],
+    coef: [f64; POLE_SLOTS],
+    decay: [f64; POLE_SLOTS],
+}
+
 /// The streaming GL integral of order μ with bounded cost per step.
 #[derive(Debug, Clone)]
 pub struct FractionalIntegral {
     order: f64,
     step_s: f64,
-    scale: f64,
-    /// w_{W−1}, …, w_0: reversed, so the window sum runs over a contiguous slice.
-    weights_rev: [f64; WINDOW],
+    kernel: Arc<Kernel>,
     /// Each sample is written twice (at i and i + W) so the newest W are always contiguous.
     buffer: [f64; 2 * WINDOW],
-    coef: [f64; POLE_SLOTS],
-    decay: [f64; POLE_SLOTS],
     state: [f64; POLE_SLOTS],
     n: u64,
 }
@@ -147,14 +156,28 @@ impl FractionalIntegral {
         Ok(Self {
             order,
             step_s,
-            scale: step_s.powf(order),
-            weights_rev,
+            kernel: Arc::new(Kernel {
+                scale: step_s.powf(order),
+                weights_rev,
+                coef,
+                decay,
+            }),
             buffer: [0.0; 2 * WINDOW],
-            coef,
-            decay,
             state: [0.0; POLE_SLOTS],
             n: 0,
         })
+    }
+
+    /// An integral of the same order and step with no history, sharing this one's tables.
+    pub fn empty_like(&self) -> Self {
+        Self {
+            order: self.order,
+            step_s: self.step_s,
+            kernel: Arc::clone(&self.kernel),
+            buffer: [0.0; 2 * WINDOW],
+            state: [0.0; POLE_SLOTS],
+            n: 0,
+        }
     }
 
     pub fn order(&self) -> f64 {
@@ -205,6 +228,7 @@ impl FractionalIntegral {
 
     #[inline(always)]
     fn push_portable(&mut self, f: f64) -> f64 {
+        let kernel = &*self.kernel;
         let idx = (self.n % WINDOW as u64) as usize;
         let mut tail = 0.0;
         if self.n >= WINDOW as u64 {
@@ -214,8 +238,8 @@ impl FractionalIntegral {
             let lanes = self
                 .state
                 .chunks_exact_mut(LANES)
-                .zip(self.decay.chunks_exact(LANES))
-                .zip(self.coef.chunks_exact(LANES));
+                .zip(kernel.decay.chunks_exact(LANES))
+                .zip(kernel.coef.chunks_exact(LANES));
             for ((state, decay), coef) in lanes {
                 for l in 0..LANES {
                     let y = decay[l] * state[l] + leaving;
@@ -243,7 +267,7 @@ impl FractionalIntegral {
         let mut acc = [0.0; LANES];
         for (x, w) in recent
             .chunks_exact(LANES)
-            .zip(self.weights_rev.chunks_exact(LANES))
+            .zip(kernel.weights_rev.chunks_exact(LANES))
         {
             for l in 0..LANES {
                 acc[l] += x[l] * w[l];
@@ -251,7 +275,7 @@ impl FractionalIntegral {
         }
         let head: f64 = acc.iter().sum();
         self.n += 1;
-        self.scale * (head + tail)
+        kernel.scale * (head + tail)
     }
 }
 
@@ -288,6 +312,16 @@ impl FractionalDerivative {
         self.lambda
     }
 
+    /// An operator of the same λ and step with no history, sharing this one's tables
+    /// ([`FractionalIntegral::empty_like`]).
+    pub fn empty_like(&self) -> Self {
+        Self {
+            lambda: self.lambda,
+            integral: self.integral.empty_like(),
+            previous: 0.0,
+        }
+    }
+
     pub fn reset(&mut self) {
         self.integral.reset();
         self.previous = 0.0;
@@ -312,13 +346,14 @@ pub fn error_bound(mu: f64, step_s: f64, horizon: usize) -> Result<(f64, f64), F
     let op = FractionalIntegral::new(mu, step_s)?;
     let exact = gl_integral_weights(mu, horizon.max(WINDOW + 1));
     let rates = pole_rates();
-    let mut power = op.coef; // C_k e^(−s_k (j − W)) at j = W
+    let kernel = &*op.kernel;
+    let mut power = kernel.coef; // C_k e^(−s_k (j − W)) at j = W
     let (mut sum_i, mut sum_d, mut prev) = (0.0, 0.0, 0.0);
     for (j, w) in exact.iter().enumerate().skip(WINDOW) {
         if (j - WINDOW) % 1024 == 0 {
             // Re-anchor: millions of repeated products would drift by rounding.
             for k in 0..POLES {
-                power[k] = op.coef[k] * (-rates[k] * (j - WINDOW) as f64).exp();
+                power[k] = kernel.coef[k] * (-rates[k] * (j - WINDOW) as f64).exp();
             }
         }
         let approx: f64 = power.iter().sum();
@@ -330,11 +365,11 @@ pub fn error_bound(mu: f64, step_s: f64, horizon: usize) -> Result<(f64, f64), F
             (delta - prev).abs()
         };
         prev = delta;
-        for (p, r) in power.iter_mut().zip(&op.decay) {
+        for (p, r) in power.iter_mut().zip(&kernel.decay) {
             *p *= r;
         }
     }
-    Ok((op.scale * sum_i, op.scale / step_s * sum_d))
+    Ok((kernel.scale * sum_i, kernel.scale / step_s * sum_d))
 }
 
 /// Γ(x) for x > 0 by the Lanczos approximation (g = 7, 9 terms; ~1e-15 relative), with the
@@ -367,6 +402,25 @@ pub fn gamma(x: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// An integral made with `empty_like` shares the tables and gives the bits of one made
+    /// afresh, even when made from an integral with a history.
+    #[test]
+    fn an_empty_like_integral_is_a_fresh_one() {
+        let mut first = FractionalDerivative::new(0.9, 1e-3).unwrap();
+        for n in 0..100 {
+            first.push((n as f64 * 0.1).sin());
+        }
+        let mut shared = first.empty_like();
+        assert!(Arc::ptr_eq(&first.integral.kernel, &shared.integral.kernel));
+        let mut fresh = FractionalDerivative::new(0.9, 1e-3).unwrap();
+        for n in 0..3_000 {
+            let f = (n as f64 * 0.01).cos();
+            let (a, b) = (shared.push(f), fresh.push(f));
+            assert_eq!(a.d_lambda.to_bits(), b.d_lambda.to_bits(), "step {n}");
+            assert_eq!(a.d_lambda_minus_1.to_bits(), b.d_lambda_minus_1.to_bits());
+        }
+    }
 
     /// The AVX build of `push` gives the portable build's bits, step for step: long enough for
     /// the pole tail to carry, with zero stretches (the flush), sign changes and large values.

@@ -181,17 +181,23 @@ impl Controller {
             ControllerGains::FontsmSta(g) => g.iter().map(|g| g.lambda).collect(),
             ControllerGains::DfontsmSta(g) => g.iter().map(|g| g.lambda).collect(),
         };
-        let joints = lambdas
-            .iter()
-            .map(|&l| {
-                Ok(JointState {
-                    frac: FractionalDerivative::new(l, cfg.period_s)?,
-                    sgn_integral_s: 0.0,
-                    last_x: 0.0,
-                    last_increment: 0.0,
-                })
-            })
-            .collect::<Result<Vec<_>, FractionalError>>()?;
+        let mut joints: Vec<JointState> = Vec::with_capacity(lambdas.len());
+        for &l in &lambdas {
+            // Joints of the same λ share the operator's tables: one copy in the cache per step.
+            let same = joints
+                .iter()
+                .find(|j| j.frac.lambda().to_bits() == l.to_bits());
+            let frac = match same {
+                Some(j) => j.frac.empty_like(),
+                None => FractionalDerivative::new(l, cfg.period_s)?,
+            };
+            joints.push(JointState {
+                frac,
+                sgn_integral_s: 0.0,
+                last_x: 0.0,
+                last_increment: 0.0,
+            });
+        }
         let warnings = cfg.gains.stability_warnings(cfg.delta_epsilon);
         Ok((
             Self {
