@@ -19,6 +19,7 @@
 //! ```
 
 mod batch;
+pub mod frames;
 
 pub use batch::{BatchSender, BatchStream};
 

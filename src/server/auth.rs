@@ -128,6 +128,12 @@ impl Tokens {
             .ok_or_else(|| {
                 Status::unauthenticated("authorization: not of the form 'Bearer <token>'")
             })?;
+        self.principal(token)
+            .ok_or_else(|| Status::unauthenticated("authorization: unknown token"))
+    }
+
+    /// The principal a bare token names, if any (compared in constant time with every entry).
+    pub fn principal(&self, token: &str) -> Option<Principal> {
         let mut found: Option<&Principal> = None;
         for (known, principal) in &self.entries {
             // Every entry is compared, whatever matched before.
@@ -135,9 +141,7 @@ impl Tokens {
                 found = Some(principal);
             }
         }
-        found
-            .cloned()
-            .ok_or_else(|| Status::unauthenticated("authorization: unknown token"))
+        found.cloned()
     }
 }
 

@@ -13,11 +13,14 @@
 use std::future::Future;
 use std::io;
 use std::pin::Pin;
+use std::sync::Arc;
 use std::task::{Context, Poll};
+use std::time::Duration;
 
 use futures_util::{Stream, StreamExt};
 use tokio::sync::mpsc;
 
+use super::frames::{self, Frames};
 use super::listener::{Accepted, Conn};
 
 /// The connections dealt to one thread, as the gRPC server there takes them. It ends when the
@@ -54,24 +57,46 @@ impl Dispatcher {
     /// then drops the listeners (new clients are refused at once) and the threads' queues, which
     /// starts each thread's graceful stop. An accept error (e.g. out of file descriptors) is
     /// logged and the next connection awaited, as tonic's own accept loop does.
+    ///
+    /// A Unix connection is first sniffed ([`frames::sniff`], in a task of its own so that a
+    /// slow client holds up nobody): a framed client's goes to `frames`, a gRPC one is dealt.
     pub async fn run(
         mut self,
         incoming: impl Stream<Item = io::Result<Accepted>>,
         stop: impl Future<Output = ()>,
+        frames: Arc<Frames>,
+        sniff_within: Duration,
     ) {
         let mut incoming = std::pin::pin!(incoming);
         let mut stop = std::pin::pin!(stop);
+        let (sniffed_tx, mut sniffed) = mpsc::unbounded_channel();
         loop {
             let conn = tokio::select! {
                 _ = &mut stop => break,
                 c = incoming.next() => c,
+                Some(grpc) = sniffed.recv() => {
+                    self.deal(Accepted::Unix(grpc));
+                    continue;
+                }
             };
             match conn {
                 None => break,
                 Some(Err(e)) => {
                     tracing::warn!(error = %e, "accepting a connection failed");
                     // Out of descriptors fails again at once: do not spin on it.
-                    tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+                    tokio::time::sleep(Duration::from_millis(10)).await;
+                }
+                Some(Ok(Accepted::Unix(s))) => {
+                    let (frames, back) = (frames.clone(), sniffed_tx.clone());
+                    tokio::spawn(async move {
+                        match frames::sniff(s, sniff_within).await {
+                            frames::Sniffed::Frames(s) => frames.serve(s),
+                            frames::Sniffed::Grpc(s) => {
+                                let _ = back.send(s);
+                            }
+                            frames::Sniffed::Gone => {}
+                        }
+                    });
                 }
                 Some(Ok(conn)) => self.deal(conn),
             }

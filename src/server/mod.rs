@@ -21,6 +21,7 @@ pub mod config;
 pub mod connection_threads;
 pub mod errors;
 pub mod experiments;
+pub mod frames;
 pub mod listener;
 pub mod quota;
 pub mod registry;
@@ -551,7 +552,15 @@ pub async fn serve_on(
         }
         let _ = workers_stop.send(true);
     };
-    let authenticator = Authenticator::new(tokens.map(Arc::new));
+    let tokens = tokens.map(Arc::new);
+    // The framed Control streams on the Unix sockets: the same sessions, tokens and stop switch.
+    let frames = Arc::new(frames::Frames::new(
+        service.registry.clone(),
+        metrics.clone(),
+        tokens.clone(),
+        service.stopping.clone(),
+    ));
+    let authenticator = Authenticator::new(tokens);
     let authenticated = tonic::service::interceptor::InterceptedService::new(
         service.into_server(),
         authenticator.clone(),
@@ -597,9 +606,16 @@ pub async fn serve_on(
         .collect();
     drop(router);
     let served = async {
-        dispatcher.run(incoming, stopping).await;
+        let sniff_within = limits.attach_timeout;
+        dispatcher
+            .run(incoming, stopping, frames.clone(), sniff_within)
+            .await;
         for s in servers {
             s.await.map_err(|e| ServeError::Thread(e.to_string()))??;
+        }
+        // A framed stream sees the stop within frames::STOP_POLL.
+        while frames.active() > 0 {
+            tokio::time::sleep(Duration::from_millis(10)).await;
         }
         Ok(())
     };

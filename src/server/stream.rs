@@ -299,11 +299,7 @@ impl Attached {
         if !self.greeted {
             self.greeted = true;
             // `Registry::attach` has already marked the info attached.
-            return Some(Ok(ControlResponseOut::Message(pb::ControlResponse {
-                msg: Some(pb::control_response::Msg::Attached(pb::Attached {
-                    session: Some(session_message(&self.held.info)),
-                })),
-            })));
+            return Some(Ok(self.held.attached_response()));
         }
         loop {
             let msg = match read(&mut self.inbound, &mut self.stopping).await {
@@ -319,26 +315,66 @@ impl Attached {
             }
             let received = Instant::now();
             // Read in place: the message gives its buffers back to the pool when dropped.
-            let reply = match &msg.0.msg {
-                Some(pb::control_request::Msg::State(s)) => match self.held.state(s, received) {
-                    Stepped::Torque { torque, ended } => {
-                        if ended {
-                            self.pending = Some(event_response(trajectory_end_event(s.seq)));
-                        }
-                        ControlResponseOut::Torque(torque)
-                    }
-                    Stepped::Rejected(e) => event_response(e),
-                },
-                Some(pb::control_request::Msg::Trajectory(u)) => match self.held.update(u) {
-                    None => continue,
-                    Some(rejection) => event_response(rejection),
-                },
-                Some(pb::control_request::Msg::Attach(_)) => event_response(second_attach_event()),
-                None => event_response(empty_message_event()),
+            let reply = match self.held.control(&msg.0, received) {
+                Answer::Nothing => continue,
+                Answer::One(reply) => reply,
+                Answer::Two(reply, then) => {
+                    self.pending = Some(then);
+                    reply
+                }
             };
             self.metrics.reply.observe(received.elapsed());
             return Some(Ok(reply));
         }
+    }
+}
+
+/// What one Control message is answered with, on either transport (a Control stream or a
+/// framed one, [`super::frames`]).
+// The torque is held inline on purpose: boxing it would allocate once per sample.
+#[allow(clippy::large_enum_variant)]
+pub(super) enum Answer {
+    /// An accepted trajectory update: no reply.
+    Nothing,
+    One(ControlResponseOut),
+    /// A torque and the trajectory-end event that follows it.
+    Two(ControlResponseOut, ControlResponseOut),
+}
+
+impl Held {
+    /// Answers one Control message (not the attach that opened the stream: a second one is
+    /// refused).
+    pub(super) fn control(&mut self, msg: &pb::ControlRequest, received: Instant) -> Answer {
+        match &msg.msg {
+            Some(pb::control_request::Msg::State(s)) => match self.state(s, received) {
+                Stepped::Torque { torque, ended } => {
+                    let torque = ControlResponseOut::Torque(torque);
+                    if ended {
+                        Answer::Two(torque, event_response(trajectory_end_event(s.seq)))
+                    } else {
+                        Answer::One(torque)
+                    }
+                }
+                Stepped::Rejected(e) => Answer::One(event_response(e)),
+            },
+            Some(pb::control_request::Msg::Trajectory(u)) => match self.update(u) {
+                None => Answer::Nothing,
+                Some(rejection) => Answer::One(event_response(rejection)),
+            },
+            Some(pb::control_request::Msg::Attach(_)) => {
+                Answer::One(event_response(second_attach_event()))
+            }
+            None => Answer::One(event_response(empty_message_event())),
+        }
+    }
+
+    /// The reply that greets an attached stream.
+    pub(super) fn attached_response(&self) -> ControlResponseOut {
+        ControlResponseOut::Message(pb::ControlResponse {
+            msg: Some(pb::control_response::Msg::Attached(pb::Attached {
+                session: Some(session_message(&self.info)),
+            })),
+        })
     }
 }
 

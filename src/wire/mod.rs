@@ -1,7 +1,8 @@
 //! The wire: the `torqued.v1` messages as generated from `proto/` ([`proto`]), their conversion
 //! to and from the core's types ([`convert`], every error a [`convert::FieldError`] naming the
-//! field), the message size limit every client and server shares, arm names ([`arm_name`]) and
-//! how long a run on an arm may take ([`run_timing`]).
+//! field), the message size limit every client and server shares, arm names ([`arm_name`]),
+//! how long a run on an arm may take ([`run_timing`]) and the framed Control stream's format for
+//! clients on the server's host ([`frames`]).
 //!
 //! Both sides of every gRPC connection use this module: the server (`crate::server`), the Rust
 //! client (`crate::client`), the edge agent (`crate::edge`) and the experiment planner
@@ -9,6 +10,7 @@
 
 pub mod arm_name;
 pub mod convert;
+pub mod frames;
 pub mod proto;
 pub mod run_timing;
 pub mod stream_messages;

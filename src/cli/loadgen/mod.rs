@@ -18,6 +18,7 @@
 //! per tick); its EchoStream phase echoes messages of the same size and its floor runs a
 //! ping-pong per stream, so the ratios still compare like with like.
 
+mod framed;
 mod report;
 mod server_child;
 mod streams;
@@ -31,7 +32,10 @@ use anyhow::{bail, Context, Result};
 use torqued::client::{Client, ClientConfig, ClientTls};
 use torqued::runtime_threads::{self, RuntimeThreads};
 
-use report::{print_report, Percentiles, Phase, Ratios, RatiosOut, Report, UnixRatios, UnixReport};
+use report::{
+    print_report, FramesRatios, FramesReport, Percentiles, Phase, Ratios, RatiosOut, Report,
+    UnixRatios, UnixReport,
+};
 use server_child::ServerChild;
 use streams::{phase, Connection, Load, StreamPlan};
 
@@ -286,6 +290,9 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
             (None, None, None);
         let (mut ufloor, mut uecho, mut ucontrol): (Option<Phase>, Option<Phase>, Option<Phase>) =
             (None, None, None);
+        // The framed Control stream over the same socket (one session per stream: not batched).
+        let mut uframes: Option<Phase> = None;
+        let framed_socket = server_socket.clone().filter(|_| !args.batch);
         let add = |acc: &mut Option<Phase>, p: Phase| -> Result<()> {
             match acc {
                 None => *acc = Some(p),
@@ -298,10 +305,12 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
             say(format!(
                 "slice {}/{slices}: TCP floor, EchoStream, Control{} ({k} samples each per stream)",
                 slice + 1,
-                if unix_url.is_some() {
-                    ", and the three over the Unix socket"
-                } else {
-                    ""
+                match (&unix_url, &framed_socket) {
+                    (Some(_), Some(_)) => {
+                        ", the three over the Unix socket, and framed Control over it"
+                    }
+                    (Some(_), None) => ", and the three over the Unix socket",
+                    _ => "",
                 }
             ));
             let addr = floor.addr.clone();
@@ -336,6 +345,28 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
                     phase(&unix_clients, control_load, k, period, server.as_ref()).await?,
                 )?;
             }
+            if let Some(socket) = &framed_socket {
+                let mut clients = Vec::with_capacity(unix_clients.len());
+                let mut sessions = Vec::with_capacity(unix_clients.len());
+                for plan in &unix_clients {
+                    let mut c = plan.conn.client.clone();
+                    sessions.push(streams::create_session(&mut c, period).await?);
+                    clients.push(c);
+                }
+                let plan = framed::FramedPlan {
+                    socket: socket.clone(),
+                    token: cfg.token.clone(),
+                    server_pid: server.as_ref().map(|s| s.child.id().to_string()),
+                    sessions: sessions.clone(),
+                };
+                let f = tokio::task::spawn_blocking(move || framed::phase(&plan, k, period))
+                    .await
+                    .context("the framed Control phase")??;
+                add(&mut uframes, f)?;
+                for (c, id) in clients.iter_mut().zip(&sessions) {
+                    let _ = c.close_session(id).await;
+                }
+            }
         }
         let (Some(tcp), Some(echo), Some(control)) = (tcp, echo, control) else {
             bail!("no slice ran");
@@ -348,7 +379,13 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
                 let floor_rtt = Percentiles::of(&f.rtt);
                 let echo_rtt = Percentiles::of(&e.rtt);
                 let control_rtt = Percentiles::of(&c.rtt);
-                let ratios = UnixRatios::of(&tcp_rtt, &rtt, &floor_rtt, &echo_rtt, &control_rtt);
+                let mut ratios =
+                    UnixRatios::of(&tcp_rtt, &rtt, &floor_rtt, &echo_rtt, &control_rtt);
+                let frames = uframes.map(|p| {
+                    let frames_rtt = Percentiles::of(&p.rtt);
+                    ratios.frames = Some(FramesRatios::of(&floor_rtt, &control_rtt, &frames_rtt));
+                    FramesReport::of(&p, frames_rtt)
+                });
                 let report = UnixReport {
                     unix_floor_rtt_us: floor_rtt,
                     unix_echo_rtt_us: echo_rtt,
@@ -361,8 +398,10 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
                     unix_sent: c.sent,
                     unix_received: c.received,
                     unix_server_cpu_percent: c.percent(c.server_cpu_s),
+                    unix_server_cpu_us_per_sample: c.server_us_per_sample(),
                     unix_echo_lost: e.sent - e.received,
                     unix_floor_lost: f.sent - f.received,
+                    frames,
                 };
                 (Some(report), Some(ratios))
             }

@@ -139,6 +139,58 @@ pub(super) struct UnixRatios {
     pub(super) unix_control_over_unix_floor_p99: f64,
     pub(super) unix_control_over_control_p99: f64,
     pub(super) unix_floor_over_tcp_p99: f64,
+    /// The framed Control stream's (not with `--batch`).
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    pub(super) frames: Option<FramesRatios>,
+}
+
+/// The framed Control stream against the Unix-socket floor and against Control over gRPC on
+/// the same socket.
+#[derive(serde::Serialize, Debug, Clone, Copy)]
+pub(super) struct FramesRatios {
+    pub(super) unix_frames_over_unix_floor_p50: f64,
+    pub(super) unix_frames_over_unix_control_p50: f64,
+    pub(super) unix_frames_over_unix_floor_p99: f64,
+    pub(super) unix_frames_over_unix_control_p99: f64,
+}
+
+impl FramesRatios {
+    pub(super) fn of(floor: &Percentiles, control: &Percentiles, frames: &Percentiles) -> Self {
+        Self {
+            unix_frames_over_unix_floor_p50: frames.p50 / floor.p50,
+            unix_frames_over_unix_control_p50: frames.p50 / control.p50,
+            unix_frames_over_unix_floor_p99: frames.p99 / floor.p99,
+            unix_frames_over_unix_control_p99: frames.p99 / control.p99,
+        }
+    }
+}
+
+/// `--unix` without `--batch`: the framed Control stream over the server's Unix socket.
+#[derive(serde::Serialize)]
+pub(super) struct FramesReport {
+    pub(super) unix_frames_rtt_us: Percentiles,
+    pub(super) unix_frames_late: u64,
+    pub(super) unix_frames_lost: u64,
+    pub(super) unix_frames_reordered: u64,
+    pub(super) unix_frames_rejected: u64,
+    pub(super) unix_frames_sent: u64,
+    pub(super) unix_frames_received: u64,
+    pub(super) unix_frames_server_cpu_us_per_sample: Option<f64>,
+}
+
+impl FramesReport {
+    pub(super) fn of(p: &Phase, rtt: Percentiles) -> Self {
+        Self {
+            unix_frames_rtt_us: rtt,
+            unix_frames_late: p.late,
+            unix_frames_lost: p.sent - p.received - p.rejected,
+            unix_frames_reordered: p.reordered,
+            unix_frames_rejected: p.rejected,
+            unix_frames_sent: p.sent,
+            unix_frames_received: p.received,
+            unix_frames_server_cpu_us_per_sample: p.server_us_per_sample(),
+        }
+    }
 }
 
 impl UnixRatios {
@@ -160,6 +212,7 @@ impl UnixRatios {
             unix_control_over_unix_floor_p99: unix_control.p99 / floor.p99,
             unix_control_over_control_p99: unix_control.p99 / control.p99,
             unix_floor_over_tcp_p99: floor.p99 / tcp.p99,
+            frames: None,
         }
     }
 }
@@ -181,8 +234,13 @@ pub(super) struct UnixReport {
     pub(super) unix_sent: u64,
     pub(super) unix_received: u64,
     pub(super) unix_server_cpu_percent: Option<f64>,
+    /// The server's CPU per answered sample over the Unix Control phase, µs.
+    pub(super) unix_server_cpu_us_per_sample: Option<f64>,
     pub(super) unix_echo_lost: u64,
     pub(super) unix_floor_lost: u64,
+    /// The framed Control stream (not with `--batch`).
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    pub(super) frames: Option<FramesReport>,
 }
 
 #[derive(serde::Serialize)]
@@ -273,6 +331,9 @@ pub(super) fn print_report(r: &Report) {
         row("u-ctl", &u.unix_rtt_us);
         row("u-echo", &u.unix_echo_rtt_us);
         row("u-floor", &u.unix_floor_rtt_us);
+        if let Some(f) = &u.frames {
+            row("u-frames", &f.unix_frames_rtt_us);
+        }
     }
     let q = &r.ratios.tcp;
     println!(
@@ -288,6 +349,13 @@ pub(super) fn print_report(r: &Report) {
             u.unix_control_over_unix_echo_p99, u.unix_echo_over_unix_floor_p99,
             u.unix_control_over_unix_floor_p99, u.unix_control_over_control_p99
         );
+        if let Some(f) = &u.frames {
+            println!(
+                "framed ratios p50: u-frames/u-floor {:.2}, u-frames/u-ctl {:.2};  p99: u-frames/u-floor {:.2}, u-frames/u-ctl {:.2}",
+                f.unix_frames_over_unix_floor_p50, f.unix_frames_over_unix_control_p50,
+                f.unix_frames_over_unix_floor_p99, f.unix_frames_over_unix_control_p99
+            );
+        }
     }
     println!(
         "late (RTT > {:.0} µs): {} of {}   lost: {}   reordered: {}   rejected: {}",
@@ -309,6 +377,18 @@ pub(super) fn print_report(r: &Report) {
             u.unix_echo_lost,
             u.unix_floor_lost
         );
+        if let Some(f) = &u.frames {
+            println!(
+                "unix frames: late {} of {}   lost: {}   reordered: {}   rejected: {}   server CPU per sample {}",
+                f.unix_frames_late,
+                f.unix_frames_sent,
+                f.unix_frames_lost,
+                f.unix_frames_reordered,
+                f.unix_frames_rejected,
+                f.unix_frames_server_cpu_us_per_sample
+                    .map_or("not measured".to_string(), |c| format!("{c:.2} µs"))
+            );
+        }
     }
     println!("achieved: {:.1} Hz per session", r.achieved_hz);
     let pct = |c: Option<f64>| c.map_or("not measured".to_string(), |c| format!("{c:.1} %"));

@@ -321,7 +321,7 @@ where
 }
 
 /// A session as loadgen drives it: the paper-sim preset at the run's period.
-async fn create_session(client: &mut Client, period: Duration) -> Result<String> {
+pub(super) async fn create_session(client: &mut Client, period: Duration) -> Result<String> {
     let mut req = preset_request("paper-sim");
     req.control_period_s = period.as_secs_f64();
     Ok(client

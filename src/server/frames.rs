@@ -1,0 +1,370 @@
+//! The framed Control stream (format: [`crate::wire::frames`]) on the server's Unix sockets, for
+//! a client on the same host: one session per connection, served by a thread of its own with
+//! blocking reads and writes, so a sample costs one `read` and one `write` and no runtime
+//! wake-up (over gRPC it crosses h2's connection task, tonic's codec and the runtime's epoll on
+//! each side: issue 17).
+//!
+//! The messages and their answers are the Control stream's: [`Held::control`] answers both, so
+//! the same samples give the same torques to the bit. Access is the socket's (file permissions,
+//! [`super::listener::bind_unix`]), plus the server's tokens when it has any (`FrameOpen.token`).
+//! A connection's first byte says which protocol it speaks ([`sniff`]): gRPC and frames share
+//! the socket.
+//!
+//! A thread per connection is the price of the blocking loop; it is bounded by the server's
+//! session limit (each framed connection holds at most one session), and a connection that does
+//! not open a session within the attach timeout is closed.
+
+use std::os::unix::io::AsRawFd;
+use std::os::unix::net::UnixStream;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use prost::Message;
+use tonic::Status;
+
+use super::auth::{Principal, Tokens};
+use super::registry::Registry;
+use super::stream::{stopping_status, Answer, Held};
+use crate::telemetry::Metrics;
+use crate::wire::frames::{
+    push_frame, write_frames, FrameError, FrameReader, Kind, MAX_BODY_BYTES,
+};
+use crate::wire::proto::v1 as pb;
+use crate::wire::stream_messages::ControlRequestIn;
+
+/// How often an idle framed stream looks whether the server is stopping (a blocked read cannot
+/// be woken otherwise; a busy one looks at every message).
+const STOP_POLL: Duration = Duration::from_millis(200);
+
+/// What the framed streams share with the gRPC service.
+pub struct Frames {
+    registry: Arc<Registry>,
+    metrics: Arc<Metrics>,
+    tokens: Option<Arc<Tokens>>,
+    stopping: tokio::sync::watch::Receiver<bool>,
+    attach_timeout: Duration,
+    max_connections: usize,
+    /// Connections being served (a thread each).
+    active: Arc<AtomicUsize>,
+}
+
+impl Frames {
+    pub(super) fn new(
+        registry: Arc<Registry>,
+        metrics: Arc<Metrics>,
+        tokens: Option<Arc<Tokens>>,
+        stopping: tokio::sync::watch::Receiver<bool>,
+    ) -> Self {
+        let limits = registry.limits();
+        Self {
+            attach_timeout: limits.attach_timeout,
+            max_connections: limits.max_sessions,
+            registry,
+            metrics,
+            tokens,
+            stopping,
+            active: Arc::new(AtomicUsize::new(0)),
+        }
+    }
+
+    /// Framed connections still being served.
+    pub fn active(&self) -> usize {
+        self.active.load(Ordering::Acquire)
+    }
+
+    /// Serves one framed connection on a thread of its own (or refuses it when as many are
+    /// served as the server hosts sessions).
+    pub fn serve(self: &Arc<Self>, sock: UnixStream) {
+        let conn = match Conn::new(sock) {
+            Ok(c) => c,
+            Err(e) => {
+                tracing::debug!(error = %e, "a framed connection could not be set up");
+                return;
+            }
+        };
+        if self.active.fetch_add(1, Ordering::AcqRel) >= self.max_connections {
+            self.active.fetch_sub(1, Ordering::AcqRel);
+            conn.end(
+                &self.metrics,
+                Status::resource_exhausted(format!(
+                    "the server serves at most {} framed connections (server.max_sessions)",
+                    self.max_connections
+                )),
+                "",
+            );
+            return;
+        }
+        let me = self.clone();
+        let spawned = std::thread::Builder::new()
+            .name("torqued-frames".into())
+            .spawn(move || {
+                me.connection(conn);
+                me.active.fetch_sub(1, Ordering::AcqRel);
+            });
+        if let Err(e) = spawned {
+            self.active.fetch_sub(1, Ordering::AcqRel);
+            tracing::warn!(error = %e, "no thread for a framed connection; closed");
+        }
+    }
+
+    fn connection(&self, mut conn: Conn) {
+        let ending = match self.open(&mut conn) {
+            Ok(held) => {
+                tracing::info!(session = %held.info.id, "framed stream attached");
+                self.run(&mut conn, held)
+            }
+            Err(ending) => ending,
+        };
+        if let Ending::Refused(status, field) = ending {
+            conn.end(&self.metrics, status, field);
+        }
+    }
+
+    /// The magic and the FrameOpen, within the attach timeout; the session's core, and the
+    /// Attached reply sent.
+    fn open(&self, conn: &mut Conn) -> Result<Held, Ending> {
+        let deadline = Instant::now() + self.attach_timeout;
+        let timed_out = || {
+            Status::deadline_exceeded(format!(
+                "attach: no FrameOpen within {} s of connecting",
+                self.attach_timeout.as_secs_f64()
+            ))
+        };
+        let left = |d: Instant| d.saturating_duration_since(Instant::now());
+        conn.set_timeout(left(deadline).max(Duration::from_millis(1)));
+        conn.reader.read_magic().map_err(|e| match e {
+            e if e.is_timeout() => Ending::Refused(timed_out(), "magic"),
+            e => refusal(e),
+        })?;
+        conn.set_timeout(left(deadline).max(Duration::from_millis(1)));
+        let open = match conn.reader.next(MAX_BODY_BYTES) {
+            Ok((Kind::Open, body)) => pb::FrameOpen::decode(body).map_err(|e| {
+                Ending::Refused(
+                    Status::invalid_argument(format!("frame.body: not a FrameOpen: {e}")),
+                    "frame.body",
+                )
+            })?,
+            Ok((kind, _)) => {
+                return Err(Ending::Refused(
+                    Status::invalid_argument(format!(
+                        "frame.kind: the first frame must be a FrameOpen (kind 1), not kind {}",
+                        kind as u8
+                    )),
+                    "frame.kind",
+                ))
+            }
+            Err(e) if e.is_timeout() => return Err(Ending::Refused(timed_out(), "open")),
+            Err(e) => return Err(refusal(e)),
+        };
+        let caller = self
+            .caller(&open.token)
+            .map_err(|s| Ending::Refused(s, "open.token"))?;
+        let (core, info, closed) = self
+            .registry
+            .attach(&open.session_id, &caller)
+            .map_err(|s| Ending::Refused(s, "open.session_id"))?;
+        let held = Held::new(
+            core,
+            info,
+            closed,
+            self.registry.clone(),
+            self.metrics.clone(),
+        );
+        push_frame(&mut conn.out, Kind::Response, &held.attached_response());
+        conn.send().map_err(|_| Ending::Gone)?;
+        Ok(held)
+    }
+
+    fn caller(&self, token: &str) -> Result<Principal, Status> {
+        match &self.tokens {
+            None => Ok(Principal::anonymous()),
+            Some(_) if token.is_empty() => Err(Status::unauthenticated(
+                "open.token: missing; this server takes bearer tokens",
+            )),
+            Some(tokens) => tokens
+                .principal(token)
+                .ok_or_else(|| Status::unauthenticated("open.token: unknown token")),
+        }
+    }
+
+    /// Answers every ControlRequest until the client leaves (the session is kept for a
+    /// re-attach: [`Held`]'s drop) or the stream must end with a status. The loop the Control
+    /// stream runs, with a read and a write for transport: no allocation once the buffers have
+    /// grown.
+    fn run(&self, conn: &mut Conn, mut held: Held) -> Ending {
+        conn.set_timeout(STOP_POLL);
+        loop {
+            if *self.stopping.borrow() {
+                return Ending::Refused(stopping_status(), "");
+            }
+            let msg = match conn.reader.next(MAX_BODY_BYTES) {
+                Ok((Kind::Request, body)) => match ControlRequestIn::decode(body) {
+                    Ok(m) => m,
+                    Err(e) => {
+                        return Ending::Refused(
+                            Status::invalid_argument(format!(
+                                "frame.body: not a ControlRequest: {e}"
+                            )),
+                            "frame.body",
+                        )
+                    }
+                },
+                Ok((kind, _)) => {
+                    return Ending::Refused(
+                        Status::invalid_argument(format!(
+                            "frame.kind: a client sends ControlRequests (kind 2) after its \
+                             FrameOpen, not kind {}",
+                            kind as u8
+                        )),
+                        "frame.kind",
+                    )
+                }
+                Err(e) if e.is_timeout() => continue,
+                Err(e) => return refusal(e),
+            };
+            if held.is_closed() {
+                return Ending::Refused(Status::not_found("the session was closed"), "");
+            }
+            let received = Instant::now();
+            match held.control(&msg.0, received) {
+                Answer::Nothing => continue,
+                Answer::One(reply) => push_frame(&mut conn.out, Kind::Response, &reply),
+                Answer::Two(reply, then) => {
+                    push_frame(&mut conn.out, Kind::Response, &reply);
+                    push_frame(&mut conn.out, Kind::Response, &then);
+                }
+            }
+            self.metrics.reply.observe(received.elapsed());
+            if conn.send().is_err() {
+                return Ending::Gone;
+            }
+        }
+    }
+}
+
+/// How a framed stream ends.
+enum Ending {
+    /// With a FrameStatus telling why, and the part at fault ("" for none).
+    Refused(Status, &'static str),
+    /// The client left or the connection failed: nobody to tell.
+    Gone,
+}
+
+/// How a stream that could not be read ends.
+fn refusal(e: FrameError) -> Ending {
+    match e {
+        FrameError::Closed | FrameError::Truncated | FrameError::Io(_) => Ending::Gone,
+        FrameError::BadMagic => Ending::Refused(Status::invalid_argument(e.to_string()), "magic"),
+        FrameError::UnknownKind(_) => {
+            Ending::Refused(Status::invalid_argument(e.to_string()), "frame.kind")
+        }
+        FrameError::TooLong { .. } => {
+            Ending::Refused(Status::resource_exhausted(e.to_string()), "frame.length")
+        }
+    }
+}
+
+/// One framed connection: its socket read through a [`FrameReader`], written directly, with
+/// one reply buffer reused.
+struct Conn {
+    reader: FrameReader<UnixStream>,
+    writer: UnixStream,
+    out: Vec<u8>,
+}
+
+impl Conn {
+    fn new(sock: UnixStream) -> std::io::Result<Self> {
+        sock.set_nonblocking(false)?;
+        let writer = sock.try_clone()?;
+        Ok(Self {
+            reader: FrameReader::new(sock),
+            writer,
+            out: Vec::with_capacity(1024),
+        })
+    }
+
+    fn set_timeout(&self, t: Duration) {
+        // Only fails for a zero duration, which no caller passes.
+        let _ = self.reader.get_ref().set_read_timeout(Some(t));
+    }
+
+    fn send(&mut self) -> std::io::Result<()> {
+        write_frames(&mut self.writer, &mut self.out)
+    }
+
+    /// Ends the stream with `status` (a FrameStatus frame, then the connection is closed),
+    /// counted with the server's other errors.
+    fn end(mut self, metrics: &Metrics, status: Status, field: &str) {
+        metrics.count_error(status.code());
+        tracing::debug!(code = ?status.code(), reason = status.message(), "framed stream ended");
+        let frame = pb::FrameStatus {
+            code: status.code() as i32,
+            message: status.message().to_string(),
+            field: field.to_string(),
+        };
+        push_frame(&mut self.out, Kind::Status, &frame);
+        let _ = self.send();
+        let _ = self.writer.shutdown(std::net::Shutdown::Write);
+    }
+}
+
+/// What a new Unix connection speaks.
+pub enum Sniffed {
+    /// Its first byte is the framed stream's magic's.
+    Frames(UnixStream),
+    /// Anything else: gRPC (HTTP/2's preface starts "PRI").
+    Grpc(UnixStream),
+    /// It closed, failed, or sent nothing within `within`.
+    Gone,
+}
+
+/// Waits for a new connection's first byte, without taking it, and tells which protocol the
+/// client speaks. Both send first and at once, so a connection that sends nothing within
+/// `within` is dropped.
+pub async fn sniff(sock: UnixStream, within: Duration) -> Sniffed {
+    let Ok(s) = tokio::net::UnixStream::from_std(sock) else {
+        return Sniffed::Gone;
+    };
+    let first = tokio::time::timeout(within, async {
+        loop {
+            if s.readable().await.is_err() {
+                return None;
+            }
+            match s.try_io(tokio::io::Interest::READABLE, || peek_byte(&s)) {
+                Ok(b) => return b,
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => continue,
+                Err(_) => return None,
+            }
+        }
+    })
+    .await;
+    let Ok(Some(byte)) = first else {
+        return Sniffed::Gone;
+    };
+    match s.into_std() {
+        Ok(std) if byte == crate::wire::frames::MAGIC[0] => Sniffed::Frames(std),
+        Ok(std) => Sniffed::Grpc(std),
+        Err(_) => Sniffed::Gone,
+    }
+}
+
+/// The next byte on the socket, left there (`MSG_PEEK`); `None` at end of stream.
+fn peek_byte(s: &impl AsRawFd) -> std::io::Result<Option<u8>> {
+    let mut b = 0u8;
+    // SAFETY: recv writes at most 1 byte into `b`, which lives through the call; the descriptor
+    // is the caller's open socket.
+    let n = unsafe {
+        libc::recv(
+            s.as_raw_fd(),
+            (&mut b as *mut u8).cast(),
+            1,
+            libc::MSG_PEEK | libc::MSG_DONTWAIT,
+        )
+    };
+    match n {
+        0 => Ok(None),
+        1 => Ok(Some(b)),
+        _ => Err(std::io::Error::last_os_error()),
+    }
+}
