@@ -140,6 +140,9 @@ pub enum ClientError {
     Status(#[from] Status),
     #[error("the stream ended")]
     StreamEnded,
+    /// A framed Control stream ([`frames`]) failed or was ended by the server.
+    #[error("framed stream: {0}")]
+    Framed(#[from] frames::FramedError),
     #[error("the server sent {0} where an attach answer was due")]
     Unexpected(String),
 }

@@ -105,6 +105,8 @@ struct FileAgent {
 #[serde(deny_unknown_fields)]
 struct FileServer {
     url: Spanned<String>,
+    /// "framed" (the default on a unix: url) or "grpc".
+    stream: Option<Spanned<String>>,
     token: Option<Spanned<String>>,
     /// The bearer token's file (first line), instead of `token` in this file.
     token_file: Option<Spanned<String>>,
@@ -347,6 +349,8 @@ pub struct EdgeConfig {
     /// sim only: arm as soon as the drives and the session are ready.
     pub arm_on_start: bool,
     pub server_url: String,
+    /// How the Control stream goes: framed on a `unix:` url (the default there), gRPC otherwise.
+    pub server_stream: ServerStream,
     /// TLS: the CA that signed the server's certificate, and the name to check.
     pub ca_file: Option<String>,
     pub domain: Option<String>,
@@ -388,9 +392,21 @@ struct Agent {
     realtime: Realtime,
 }
 
+/// How the agent's Control stream reaches the server.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ServerStream {
+    /// A gRPC Control stream (any url).
+    Grpc,
+    /// The framed Control stream over the server's Unix socket (`crate::wire::frames`): the
+    /// same messages without HTTP/2, for a server on this host. Sessions are still created over
+    /// gRPC on the same socket.
+    Framed,
+}
+
 /// `[server]`, checked.
 struct Server {
     url: String,
+    stream: ServerStream,
     trajectory: String,
     start: Start,
     token: Option<String>,
@@ -468,6 +484,7 @@ impl EdgeConfig {
             max_misses: agent.max_misses,
             feedback_timeout_cycles: agent.feedback_timeout_cycles,
             server_url: server.url,
+            server_stream: server.stream,
             token,
             gains,
             transport: bus.transport,
@@ -738,8 +755,30 @@ fn server(src: &Source<'_>, s: &FileServer) -> Result<Server, KeyError> {
             ));
         }
     }
+    let stream = match s.stream.as_ref().map(|v| (v, v.get_ref().as_str())) {
+        None if unix => ServerStream::Framed,
+        None | Some((_, "grpc")) => ServerStream::Grpc,
+        Some((_, "framed")) if unix => ServerStream::Framed,
+        Some((v, "framed")) => {
+            return Err(src.at(
+                v,
+                "server.stream",
+                format!(
+                    "framed: only over the server's Unix socket (a unix:PATH url), not '{url}'"
+                ),
+            ))
+        }
+        Some((v, other)) => {
+            return Err(src.at(
+                v,
+                "server.stream",
+                format!("'{other}': framed (a unix: url's default) or grpc"),
+            ))
+        }
+    };
     Ok(Server {
         url: url.clone(),
+        stream,
         trajectory,
         start,
         token: token.map(|(_, t)| t),
@@ -1112,6 +1151,38 @@ mod tests {
             ("server.start", line_with(&bad, "start = \"bumpy\""))
         );
         assert!(e.reason.contains("from-state or as-given"), "{e}");
+    }
+
+    #[test]
+    fn the_stream_is_framed_on_a_unix_url_by_default_and_checked() {
+        let text = example("edge-sim.toml");
+        let http = "url = \"http://127.0.0.1:50051\"";
+        let unix = "url = \"unix:/run/torqued/torqued.sock\"";
+        let parse = |t: &str| EdgeConfig::parse(t, "e.toml");
+        assert_eq!(parse(&text).unwrap().server_stream, ServerStream::Grpc);
+        let on_unix = replace(&text, http, unix);
+        assert_eq!(parse(&on_unix).unwrap().server_stream, ServerStream::Framed);
+        let grpc = replace(&text, http, &format!("{unix}\nstream = \"grpc\""));
+        assert_eq!(parse(&grpc).unwrap().server_stream, ServerStream::Grpc);
+        let framed = replace(&text, http, &format!("{unix}\nstream = \"framed\""));
+        assert_eq!(parse(&framed).unwrap().server_stream, ServerStream::Framed);
+        for (bad, says) in [
+            (
+                replace(&text, http, &format!("{http}\nstream = \"framed\"")),
+                "only over the server's Unix socket",
+            ),
+            (
+                replace(&text, http, &format!("{unix}\nstream = \"quic\"")),
+                "'quic': framed (a unix: url's default) or grpc",
+            ),
+        ] {
+            let e = parse(&bad).unwrap_err();
+            assert_eq!(
+                (e.key.as_str(), e.line),
+                ("server.stream", line_with(&bad, "stream = "))
+            );
+            assert!(e.reason.contains(says), "{e}");
+        }
     }
 
     #[test]

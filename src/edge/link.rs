@@ -30,7 +30,8 @@ use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, oneshot};
 
 use super::{JointState, Shared, TorqueCommand};
-use crate::client::{Client, ClientConfig, ClientError, ControlStream};
+use crate::client::frames::{AsyncFramedReader, AsyncFramedWriter, FramedError};
+use crate::client::{Client, ClientConfig, ClientError, ControlSender, ControlStream};
 use crate::edge::config::EdgeConfig;
 use crate::model::MAX_JOINTS;
 use crate::trajectory::Case;
@@ -45,6 +46,10 @@ pub struct LinkConfig {
     pub dof: usize,
     /// Send velocities (full feedback) or let the server estimate them.
     pub send_velocity: bool,
+    /// The server's Unix socket, when the link's own sessions run on framed streams
+    /// (`[server] stream = "framed"`, a unix: url's default); `None`: gRPC Control streams.
+    /// Sessions are created over gRPC either way, and a run's streams handed over are gRPC.
+    pub framed_socket: Option<std::path::PathBuf>,
 }
 
 impl LinkConfig {
@@ -67,11 +72,16 @@ impl LinkConfig {
         request.initial_trajectory = Case::preset(&c.trajectory)
             .and_then(|case| crate::wire::convert::trajectory_to_proto(&case.trajectory));
         request.start = crate::wire::convert::start_to_proto(c.start) as i32;
+        let framed_socket = match c.server_stream {
+            crate::edge::config::ServerStream::Framed => crate::wire::unix_path(&c.server_url),
+            crate::edge::config::ServerStream::Grpc => None,
+        };
         Self {
             client,
             request,
             dof: c.joints.len(),
             send_velocity: full,
+            framed_socket,
         }
     }
 }
@@ -324,13 +334,22 @@ async fn one_session(
         }
     };
     *current = Some(now.clone());
-    let stream = client.open(&now.id).await?;
-    let (mut tx, mut inbound) = stream.split();
+    let (mut tx, mut inbound) = match &cfg.framed_socket {
+        None => split(client.open(&now.id).await?),
+        Some(path) => {
+            let token = cfg.client.token.as_deref();
+            let (tx, rx, _) = crate::client::frames::open_async(path, token, &now.id).await?;
+            (Outbound::Framed(tx), Inbound::Framed(rx))
+        }
+    };
     let mut t0_s = now.t0_s;
     let mut recorder: Option<Recorder> = None;
     let mut pending: Option<Handover> = None;
     shared.link_up.store(true, Ordering::Release);
-    tracing::info!(session = %now.id, "Control stream attached");
+    tracing::info!(
+        session = %now.id, framed = cfg.framed_socket.is_some(),
+        "Control stream attached"
+    );
     let mut seen = shared.state.version();
     // Each sample sent, and when, by seq modulo the ring (round trips, the recorder).
     let mut sent = [None::<(JointState, Instant)>; 64];
@@ -347,7 +366,7 @@ async fn one_session(
                 seen = seen.max(read);
                 if let Some(h) = pending.take_if(|h| s.t_s >= h.at_s) {
                     // Switch before this sample: it is the new stream's time 0.
-                    (tx, inbound) = h.stream.split();
+                    (tx, inbound) = split(h.stream);
                     t0_s = s.t_s;
                     recorder = h.recorder;
                     let replaced = current
@@ -369,7 +388,7 @@ async fn one_session(
                 None => *handovers = None,
             },
             msg = inbound.message() => {
-                let Some(msg) = msg?.and_then(|m| m.msg) else { return Ok(()) };
+                let Some(msg) = msg? else { return Ok(()) };
                 match msg {
                     pb::control_response::Msg::Torque(t) => {
                         if let Some((s, at)) = &sent[(t.seq % 64) as usize] {
@@ -402,6 +421,55 @@ async fn one_session(
                 }
             }
             () = shutdown_requested(shared) => return Ok(()),
+        }
+    }
+}
+
+/// The sending half of the stream the link is on: gRPC, or framed over the server's Unix
+/// socket.
+enum Outbound {
+    Grpc(ControlSender),
+    Framed(AsyncFramedWriter),
+}
+
+/// The receiving half.
+enum Inbound {
+    Grpc(tonic::Streaming<pb::ControlResponse>),
+    Framed(AsyncFramedReader),
+}
+
+fn split(stream: ControlStream) -> (Outbound, Inbound) {
+    let (tx, rx) = stream.split();
+    (Outbound::Grpc(tx), Inbound::Grpc(rx))
+}
+
+impl Outbound {
+    async fn send_sample(
+        &mut self,
+        seq: u64,
+        t_s: f64,
+        q_rad: &[f64],
+        qd_rad_s: &[f64],
+        restart: bool,
+    ) -> Result<(), ClientError> {
+        match self {
+            Outbound::Grpc(tx) => tx.send_sample(seq, t_s, q_rad, qd_rad_s, restart).await,
+            Outbound::Framed(tx) => Ok(tx.send_sample(seq, t_s, q_rad, qd_rad_s, restart).await?),
+        }
+    }
+}
+
+impl Inbound {
+    /// The next server message; `None` when the server ended the stream without an error.
+    /// Cancel-safe (the link's `select!` drops it whenever another branch wins).
+    async fn message(&mut self) -> Result<Option<pb::control_response::Msg>, ClientError> {
+        match self {
+            Inbound::Grpc(rx) => Ok(rx.message().await?.and_then(|m| m.msg)),
+            Inbound::Framed(rx) => match rx.next().await {
+                Ok(m) => Ok(Some(m)),
+                Err(FramedError::Frame(crate::wire::frames::FrameError::Closed)) => Ok(None),
+                Err(e) => Err(e.into()),
+            },
         }
     }
 }

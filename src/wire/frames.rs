@@ -82,27 +82,139 @@ impl FrameError {
     }
 }
 
-/// Reads frames from a blocking socket into one buffer, reused: after the first frames no read
-/// allocates. Reads as much as the socket has, so a frame usually costs one `read`. A read that
-/// fails (a timeout) loses nothing: the bytes already read stay for the next call.
-pub struct FrameReader<R> {
-    inner: R,
+/// Received bytes not yet taken as frames: one buffer, reused (it grows to the largest frame
+/// seen, then no read allocates). Both readers, blocking ([`FrameReader`]) and async
+/// (`crate::client::frames`), read into it and take whole frames out of it; a read that fails
+/// or is cancelled loses nothing.
+pub struct FrameBuffer {
     buf: Vec<u8>,
     /// The unread bytes are `buf[start..end]`.
     start: usize,
     end: usize,
 }
 
-/// What a reader's buffer starts at; it grows to the largest frame seen.
+/// What a buffer starts at.
 const INITIAL_BUFFER: usize = 4096;
+
+impl Default for FrameBuffer {
+    fn default() -> Self {
+        Self {
+            buf: vec![0; INITIAL_BUFFER],
+            start: 0,
+            end: 0,
+        }
+    }
+}
+
+/// What [`FrameBuffer::take`] found.
+pub enum Taken {
+    /// A whole frame: its kind, and where its body is ([`FrameBuffer::body`], valid until the
+    /// next read).
+    Frame(Kind, std::ops::Range<usize>),
+    /// Read more first.
+    More,
+}
+
+impl FrameBuffer {
+    /// Whether nothing unread is buffered (a close here is between frames).
+    pub fn is_empty(&self) -> bool {
+        self.start == self.end
+    }
+
+    /// Free space to read into, room made for `n` unread bytes in all (moving the unread bytes
+    /// to the front, growing if even that is short).
+    pub fn room(&mut self, n: usize) -> &mut [u8] {
+        // Afterwards the free space is never empty: fewer than `n` bytes are unread.
+        if self.buf.len() - self.start < n {
+            self.buf.copy_within(self.start..self.end, 0);
+            self.end -= self.start;
+            self.start = 0;
+            if self.buf.len() < n {
+                self.buf.resize(n.max(2 * self.buf.len()), 0);
+            }
+        }
+        &mut self.buf[self.end..]
+    }
+
+    /// `n` bytes were read into [`Self::room`].
+    pub fn filled(&mut self, n: usize) {
+        self.end = (self.end + n).min(self.buf.len());
+    }
+
+    /// Takes the magic, once at least its 8 bytes are in (`Ok(false)`: read more).
+    pub fn take_magic(&mut self) -> Result<bool, FrameError> {
+        if self.end - self.start < MAGIC.len() {
+            return Ok(false);
+        }
+        let ok = self.buf[self.start..self.start + MAGIC.len()] == MAGIC;
+        self.start += MAGIC.len();
+        if ok {
+            Ok(true)
+        } else {
+            Err(FrameError::BadMagic)
+        }
+    }
+
+    /// The next frame if it is all in; a bad header (unknown kind, a body over `max` bytes) is
+    /// refused as soon as it is in, before the body is read.
+    pub fn take(&mut self, max: usize) -> Result<Taken, FrameError> {
+        let unread = &self.buf[self.start..self.end];
+        if unread.len() < HEADER_BYTES {
+            return Ok(Taken::More);
+        }
+        let len = u32::from_le_bytes([unread[0], unread[1], unread[2], unread[3]]) as usize;
+        let kind = Kind::from_byte(unread[4]).ok_or(FrameError::UnknownKind(unread[4]))?;
+        if len > max {
+            return Err(FrameError::TooLong { len, max });
+        }
+        if unread.len() < HEADER_BYTES + len {
+            return Ok(Taken::More);
+        }
+        let body = self.start + HEADER_BYTES;
+        self.start = body + len;
+        if self.start == self.end {
+            (self.start, self.end) = (0, 0);
+        }
+        Ok(Taken::Frame(kind, body..body + len))
+    }
+
+    /// A taken frame's body.
+    pub fn body(&self, at: std::ops::Range<usize>) -> &[u8] {
+        &self.buf[at]
+    }
+
+    /// How many unread bytes the next frame needs in all (its header, then the whole frame).
+    pub fn wanted(&self) -> usize {
+        let unread = &self.buf[self.start..self.end];
+        if unread.len() < HEADER_BYTES {
+            return HEADER_BYTES;
+        }
+        HEADER_BYTES + u32::from_le_bytes([unread[0], unread[1], unread[2], unread[3]]) as usize
+    }
+
+    /// The end of stream seen while reading: `Closed` between frames, `Truncated` inside one.
+    pub fn closed(&self) -> FrameError {
+        if self.is_empty() {
+            FrameError::Closed
+        } else {
+            FrameError::Truncated
+        }
+    }
+}
+
+/// Reads frames from a blocking socket through a [`FrameBuffer`]: as much as the socket has at
+/// each read, so a frame usually costs one `read`. A read that fails (a timeout) loses nothing:
+/// the bytes already read stay for the next call.
+pub struct FrameReader<R> {
+    inner: R,
+    buf: FrameBuffer,
+}
 
 impl<R: Read> FrameReader<R> {
     pub fn new(inner: R) -> Self {
         Self {
             inner,
-            buf: vec![0; INITIAL_BUFFER],
-            start: 0,
-            end: 0,
+            buf: FrameBuffer::default(),
         }
     }
 
@@ -110,61 +222,36 @@ impl<R: Read> FrameReader<R> {
         &self.inner
     }
 
-    /// Reads until at least `n` unread bytes are buffered. `Closed` if the peer closed before
-    /// any of them, `Truncated` if it closed after some.
-    fn fill(&mut self, n: usize) -> Result<(), FrameError> {
-        while self.end - self.start < n {
-            if self.buf.len() - self.start < n {
-                // Move the unread bytes to the front, and grow if even that is short.
-                self.buf.copy_within(self.start..self.end, 0);
-                self.end -= self.start;
-                self.start = 0;
-                if self.buf.len() < n {
-                    self.buf.resize(n.max(2 * self.buf.len()), 0);
-                }
-            }
-            let got = self.inner.read(&mut self.buf[self.end..])?;
-            if got == 0 {
-                return Err(if self.end == self.start {
-                    FrameError::Closed
-                } else {
-                    FrameError::Truncated
-                });
-            }
-            self.end += got;
+    /// One read into the buffer, for at least `n` unread bytes in all.
+    fn read_more(&mut self, n: usize) -> Result<(), FrameError> {
+        let got = self.inner.read(self.buf.room(n))?;
+        if got == 0 {
+            return Err(self.buf.closed());
         }
+        self.buf.filled(got);
         Ok(())
     }
 
     /// Reads the magic a framed client starts with.
     pub fn read_magic(&mut self) -> Result<(), FrameError> {
-        self.fill(MAGIC.len())?;
-        let ok = self.buf[self.start..self.start + MAGIC.len()] == MAGIC;
-        self.start += MAGIC.len();
-        if ok {
-            Ok(())
-        } else {
-            Err(FrameError::BadMagic)
+        while !self.buf.take_magic()? {
+            self.read_more(MAGIC.len())?;
         }
+        Ok(())
     }
 
     /// The next frame: its kind and its body (borrowed until the next read). A body longer than
     /// `max` bytes is refused before it is read.
     pub fn next(&mut self, max: usize) -> Result<(Kind, &[u8]), FrameError> {
-        self.fill(HEADER_BYTES)?;
-        let h = &self.buf[self.start..self.start + HEADER_BYTES];
-        let len = u32::from_le_bytes([h[0], h[1], h[2], h[3]]) as usize;
-        let kind = Kind::from_byte(h[4]).ok_or(FrameError::UnknownKind(h[4]))?;
-        if len > max {
-            return Err(FrameError::TooLong { len, max });
+        loop {
+            match self.buf.take(max)? {
+                Taken::Frame(kind, at) => return Ok((kind, self.buf.body(at))),
+                Taken::More => {
+                    let wanted = self.buf.wanted();
+                    self.read_more(wanted)?;
+                }
+            }
         }
-        self.fill(HEADER_BYTES + len)?;
-        let body = self.start + HEADER_BYTES;
-        self.start = body + len;
-        if self.start == self.end {
-            (self.start, self.end) = (0, 0);
-        }
-        Ok((kind, &self.buf[body..body + len]))
     }
 }
 
@@ -280,7 +367,13 @@ mod tests {
                 };
                 assert_eq!(&got, m);
             }
-            assert!(matches!(r.next(MAX_BODY_BYTES), Err(FrameError::Closed)));
+            let end = loop {
+                match r.next(MAX_BODY_BYTES) {
+                    Err(e) if e.is_timeout() => continue,
+                    other => break other.map(|(k, b)| (k, b.len())),
+                }
+            };
+            assert!(matches!(end, Err(FrameError::Closed)), "{end:?}");
         }
     }
 

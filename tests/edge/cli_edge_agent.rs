@@ -69,16 +69,38 @@ fn operator(agent: &str, cmd: &str) {
 
 #[test]
 fn the_agent_stops_when_the_server_dies_and_waits_for_an_arm() {
-    let dir = std::env::temp_dir().join(format!("torqued-cli-edge-{}", std::process::id()));
+    stops_when_the_server_dies_and_waits_for_an_arm(false);
+}
+
+/// The same on the server's Unix socket, where the agent's stream is framed (a unix: url's
+/// default): the server's death is seen on that stream too, and the link resumes on it.
+#[test]
+fn the_agent_on_a_framed_stream_stops_when_the_server_dies_and_waits_for_an_arm() {
+    stops_when_the_server_dies_and_waits_for_an_arm(true);
+}
+
+fn stops_when_the_server_dies_and_waits_for_an_arm(unix: bool) {
+    let dir = std::env::temp_dir().join(format!(
+        "torqued-cli-edge-{}-{}",
+        std::process::id(),
+        if unix { "unix" } else { "tcp" }
+    ));
     std::fs::create_dir_all(&dir).unwrap();
-    let (server, line) = spawn(
-        &["serve", "--listen", "127.0.0.1:0"],
-        &dir.join("serve1.log"),
-    );
+    let listen = if unix {
+        format!("unix:{}", dir.join("torqued.sock").display())
+    } else {
+        "127.0.0.1:0".to_string()
+    };
+    let (server, line) = spawn(&["serve", "--listen", &listen], &dir.join("serve1.log"));
     let server_addr = line
         .strip_prefix("torqued serve: listening on ")
         .unwrap_or_else(|| panic!("{line}"))
         .to_string();
+    let url = if unix {
+        server_addr.clone()
+    } else {
+        format!("http://{server_addr}")
+    };
     let example = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/examples/edge-sim.toml"
@@ -88,7 +110,7 @@ fn the_agent_stops_when_the_server_dies_and_waits_for_an_arm() {
     let config = example
         .replace(
             "url = \"http://127.0.0.1:50051\"",
-            &format!("url = \"http://{server_addr}\""),
+            &format!("url = \"{url}\""),
         )
         .replace(
             "control_listen = \"127.0.0.1:9310\"",
@@ -156,6 +178,16 @@ fn the_agent_stops_when_the_server_dies_and_waits_for_an_arm() {
         std::thread::sleep(Duration::from_millis(20));
     };
     assert!(code.success(), "{code:?}");
+    // Which stream the link was on, as its log says at each attach.
+    let log = without_ansi(&std::fs::read_to_string(dir.join("edge.log")).unwrap());
+    let attached: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains("Control stream attached"))
+        .collect();
+    assert!(attached.len() >= 2, "attached once per server: {log}");
+    let framed = if unix { "framed=true" } else { "framed=false" };
+    assert!(attached.iter().all(|l| l.contains(framed)), "{attached:?}");
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -200,4 +232,22 @@ fn a_bad_edge_config_names_file_line_and_key_and_a_dead_agent_is_a_clear_error()
         err.contains("is `torqued edge run` running there?"),
         "{err}"
     );
+}
+
+/// A log's text without its colour codes (ESC [ … m).
+fn without_ansi(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    let mut chars = s.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for d in chars.by_ref() {
+                if d == 'm' {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
 }

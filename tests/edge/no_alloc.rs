@@ -388,3 +388,70 @@ fn the_servers_stream_messages_do_not_allocate_once_warm() {
     };
     assert_eq!(r.replies.len(), 50);
 }
+
+/// The framed Control stream's transport work per sample (read a frame, decode the request,
+/// write the torque's frame) allocates nothing once its buffers have grown.
+#[test]
+fn a_framed_streams_reads_and_writes_do_not_allocate_once_warm() {
+    use prost::Message;
+    use torqued::session::Command;
+    use torqued::wire::frames::{push_frame, write_frames, FrameReader, Kind, MAGIC};
+    use torqued::wire::proto::v1 as pb;
+    use torqued::wire::stream_messages::{ControlRequestIn, ControlResponseOut, TorqueOut};
+
+    let mut bytes = MAGIC.to_vec();
+    for seq in 0..110u64 {
+        let request = pb::ControlRequest {
+            msg: Some(pb::control_request::Msg::State(pb::StateSample {
+                seq,
+                t_s: seq as f64 * 1e-3,
+                q_rad: vec![0.1, 0.2, 0.3, 0.4],
+                qd_rad_s: vec![0.0, 0.1, 0.0, -0.1],
+                restart: false,
+            })),
+        };
+        push_frame(&mut bytes, Kind::Request, &request);
+    }
+    let mut reader = FrameReader::new(std::io::Cursor::new(bytes));
+    reader.read_magic().unwrap();
+    let mut out = Vec::with_capacity(1024);
+    let mut sink = Vec::with_capacity(1 << 16);
+    let mut cmd = Command::default();
+    let mut one = |reader: &mut FrameReader<std::io::Cursor<Vec<u8>>>| {
+        let (kind, body) = reader.next(1 << 20).unwrap();
+        assert_eq!(kind, Kind::Request);
+        let request = ControlRequestIn::decode(body).unwrap();
+        if let Some(pb::control_request::Msg::State(s)) = &request.0.msg {
+            cmd.seq = s.seq;
+        }
+        push_frame(
+            &mut out,
+            Kind::Response,
+            &ControlResponseOut::Torque(TorqueOut::new(&cmd, 4)),
+        );
+        write_frames(&mut sink, &mut out).unwrap();
+    };
+    for _ in 0..10 {
+        one(&mut reader);
+    }
+    let n = allocations_in(|| {
+        for _ in 0..100 {
+            one(&mut reader);
+        }
+    });
+    assert_eq!(n, 0, "100 framed samples allocated {n} times");
+    // What was written is what a client reads: 110 torques, the last for seq 109.
+    let mut replies = FrameReader::new(std::io::Cursor::new(sink));
+    let mut last = None;
+    while let Ok((kind, body)) = replies.next(1 << 20) {
+        assert_eq!(kind, Kind::Response);
+        last = Some(pb::ControlResponse::decode(body).unwrap());
+    }
+    let Some(pb::ControlResponse {
+        msg: Some(pb::control_response::Msg::Torque(t)),
+    }) = last
+    else {
+        panic!("no torque came last: {last:?}");
+    };
+    assert_eq!(t.seq, 109);
+}
