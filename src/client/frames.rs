@@ -93,7 +93,7 @@ impl FramedStream {
             session: pb::Session::default(),
         };
         write_frames(&mut s.writer, &mut s.out)?;
-        s.session = attached(s.next()?)?;
+        s.session = attached(s.message()?)?;
         Ok(s)
     }
 
@@ -119,7 +119,7 @@ impl FramedStream {
 
     /// The next server message; [`FramedError::Ended`] when the server ended the stream,
     /// `Frame(Closed)` when the connection closed without a word.
-    pub fn next(&mut self) -> Result<pb::control_response::Msg, FramedError> {
+    pub fn message(&mut self) -> Result<pb::control_response::Msg, FramedError> {
         let (kind, body) = self.reader.next(MAX_BODY_BYTES)?;
         server_message(kind, body)
     }
@@ -135,7 +135,7 @@ impl FramedStream {
     ) -> Result<Reply, FramedError> {
         self.send_state(seq, t_s, q_rad, qd_rad_s)?;
         loop {
-            match self.next()? {
+            match self.message()? {
                 pb::control_response::Msg::Torque(t) => return Ok(Reply::Torque(t)),
                 pb::control_response::Msg::Event(e)
                     if e.kind == pb::EventKind::SampleRejected as i32 && e.seq == seq =>
@@ -220,7 +220,7 @@ fn server_message(kind: Kind, body: &[u8]) -> Result<pb::control_response::Msg, 
 }
 
 /// A framed stream opened from async code (the edge agent's link), in two halves a `select!`
-/// can use apart: the reader's [`AsyncFramedReader::next`] is cancel-safe (dropped before it
+/// can use apart: the reader's [`AsyncFramedReader::message`] is cancel-safe (dropped before it
 /// returns, it loses nothing; the next call goes on from there).
 pub async fn open_async(
     path: &Path,
@@ -244,7 +244,7 @@ pub async fn open_async(
         half: read,
         buf: FrameBuffer::default(),
     };
-    let session = attached(reader.next().await?)?;
+    let session = attached(reader.message().await?)?;
     Ok((writer, reader, session))
 }
 
@@ -305,8 +305,8 @@ pub struct AsyncFramedReader {
 }
 
 impl AsyncFramedReader {
-    /// The next server message ([`FramedStream::next`]'s errors). Cancel-safe.
-    pub async fn next(&mut self) -> Result<pb::control_response::Msg, FramedError> {
+    /// The next server message ([`FramedStream::message`]'s errors). Cancel-safe.
+    pub async fn message(&mut self) -> Result<pb::control_response::Msg, FramedError> {
         loop {
             match self.buf.take(MAX_BODY_BYTES)? {
                 Taken::Frame(kind, at) => return server_message(kind, self.buf.body(at)),

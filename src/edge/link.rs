@@ -465,7 +465,7 @@ impl Inbound {
     async fn message(&mut self) -> Result<Option<pb::control_response::Msg>, ClientError> {
         match self {
             Inbound::Grpc(rx) => Ok(rx.message().await?.and_then(|m| m.msg)),
-            Inbound::Framed(rx) => match rx.next().await {
+            Inbound::Framed(rx) => match rx.message().await {
                 Ok(m) => Ok(Some(m)),
                 Err(FramedError::Frame(crate::wire::frames::FrameError::Closed)) => Ok(None),
                 Err(e) => Err(e.into()),

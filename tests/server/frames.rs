@@ -147,7 +147,7 @@ fn framed_answers(stream: &mut FramedStream, s: &pb::StateSample) -> Vec<pb::Con
         .unwrap();
     let mut out = Vec::new();
     loop {
-        let m = stream.next().unwrap();
+        let m = stream.message().unwrap();
         let done = !matches!(&m, pb::control_response::Msg::Event(e)
             if e.kind != pb::EventKind::SampleRejected as i32);
         out.push(pb::ControlResponse { msg: Some(m) });
@@ -230,7 +230,7 @@ async fn a_framed_stream_answers_as_a_control_stream_does_bit_for_bit() {
     };
     let (_framed, reply) = blocking(move || {
         framed.send(&attach).unwrap();
-        let r = framed.next().unwrap();
+        let r = framed.message().unwrap();
         (framed, r)
     })
     .await;
@@ -451,7 +451,7 @@ async fn a_closed_session_and_a_stopping_server_end_a_framed_stream() {
     let _ = served.stop.take().unwrap().send(());
     let mut fb = fb;
     let status = blocking(move || loop {
-        match fb.next() {
+        match fb.message() {
             Err(FramedError::Ended { code, .. }) => break code,
             Err(e) => panic!("ended without a status: {e}"),
             Ok(_) => continue,

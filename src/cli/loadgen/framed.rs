@@ -48,7 +48,7 @@ fn framed_stream(
             break;
         }
         let seq = loop {
-            match s.next() {
+            match s.message() {
                 Ok(pb::control_response::Msg::Torque(tq)) => break tq.seq,
                 Ok(pb::control_response::Msg::Event(e))
                     if e.kind == pb::EventKind::SampleRejected as i32 =>
