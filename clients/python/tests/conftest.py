@@ -76,3 +76,12 @@ def rust_golden(tmp_path_factory) -> dict:
     _cargo("run", "--profile", profile, "--locked", "--quiet", "--example", "session_golden", "--",
            str(out))
     return json.loads(out.read_text())
+
+
+@pytest.fixture()
+def unix_server(torqued_bin, tmp_path):
+    """A fresh server on loopback TCP and on a Unix socket: (the socket's path, its gRPC
+    address)."""
+    path = tmp_path / "torqued.sock"
+    for _ in _serve(torqued_bin, "--listen", f"unix:{path}"):
+        yield str(path), f"unix:{path}"

@@ -157,3 +157,37 @@ def test_a_batch_stream_answers_each_session_as_its_own_stream_would(server):
         with pytest.raises(torqued.TorquedError) as err:
             client.control_batch([batched[0], batched[0]])
         assert "attach.session_ids[1]" in str(err.value)
+
+
+def test_a_framed_stream_gives_the_rust_librarys_torques_bit_for_bit(unix_server, rust_golden):
+    """This client's framing is written from docs/frames.md alone: a second implementation of the
+    format, against the server's, with the Rust library's torques as the reference."""
+    path, address = unix_server
+    with torqued.Client(address) as client:
+        session = client.create_session(controller="dfontsm_sta", gains="paper-sim",
+                                        trajectory=torqued.sinusoid([0.5, 0.4, 0.6, 0.8], 0.25))
+        with torqued.FramedStream(path, session.id) as stream:
+            assert stream.session.id == session.id
+            for sample, want in zip(rust_golden["samples"], rust_golden["tau_bits"]):
+                torque = stream.step(sample["seq"], sample["t_s"], sample["q_rad"], sample["qd_rad_s"])
+                assert torque.seq == sample["seq"]
+                assert [bits(x) for x in torque.tau_nm] == want, f"sample {sample['seq']}"
+            # A refused sample names its field and changes nothing.
+            with pytest.raises(torqued.Rejected) as err:
+                stream.step(500, 0.5, [0.0] * 3, [0.0] * 4)
+            assert err.value.field == "state.q_rad"
+
+
+def test_a_framed_stream_is_refused_with_the_code_and_the_part_at_fault(unix_server):
+    import grpc
+    path, address = unix_server
+    with pytest.raises(torqued.TorquedError) as err:
+        torqued.FramedStream(path, "no-such-session")
+    assert err.value.code == grpc.StatusCode.NOT_FOUND and err.value.field == "open.session_id"
+    with torqued.Client(address) as client:
+        session = client.create_session()
+        with torqued.FramedStream(path, session.id):
+            # One stream at a time holds a session, whichever transport.
+            with pytest.raises(torqued.TorquedError) as err:
+                client.control(session.id).step(0, 0.0, [0.0] * 4, [0.0] * 4)
+            assert err.value.code == grpc.StatusCode.FAILED_PRECONDITION

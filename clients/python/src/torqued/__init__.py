@@ -17,6 +17,9 @@ Experiments (a server started with ``--data-dir``)::
     for table in client.experiment_results(e.id).tables:
         print(table.title, [(r.name, list(r.cells)) for r in table.rows])
 
+On the server's host, ``torqued.FramedStream(socket_path, session.id)`` drives a session over
+the server's Unix socket without HTTP/2 (docs/frames.md): the same answers, a shorter round trip.
+
 The generated messages and stubs are in ``torqued.v1.control_pb2`` and
 ``torqued.v1.control_pb2_grpc`` for anything the helper does not cover.
 """
@@ -34,11 +37,13 @@ from .client import (
     sinusoid,
     waypoints,
 )
+from .frames import FramedStream
 
 __all__ = [
     "BatchStream",
     "Client",
     "ControlStream",
+    "FramedStream",
     "Rejected",
     "SessionInfo",
     "Torque",

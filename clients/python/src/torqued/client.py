@@ -299,7 +299,8 @@ class BatchStream(_Stream):
 
 
 class Client:
-    """A connection to ``torqued serve``.
+    """A connection to ``torqued serve``: ``address`` is ``HOST:PORT``, or ``unix:PATH`` for the
+    server's Unix socket on this host.
 
     ``token``: the bearer token, when the server has ``[[tokens]]`` configured. TLS: pass
     ``root_certificates`` (PEM bytes of the CA that signed the server's certificate), and for
@@ -313,7 +314,10 @@ class Client:
         if root_certificates is None:
             if private_key is not None or certificate_chain is not None:
                 raise ValueError("a client certificate needs TLS: pass root_certificates too")
-            self._channel = grpc.insecure_channel(address)
+            # gRPC's C core names a unix: target's authority after its path ("tmp%2Fx.sock"),
+            # which HTTP/2 servers (h2, the server's) refuse as malformed: name it localhost.
+            options = [("grpc.default_authority", "localhost")] if address.startswith("unix:") else []
+            self._channel = grpc.insecure_channel(address, options=options)
         else:
             creds = grpc.ssl_channel_credentials(root_certificates, private_key, certificate_chain)
             options = [("grpc.ssl_target_name_override", server_name)] if server_name else []

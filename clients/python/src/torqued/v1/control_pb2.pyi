@@ -386,6 +386,24 @@ class Event(_message.Message):
     seq: int
     def __init__(self, kind: _Optional[_Union[EventKind, str]] = ..., message: _Optional[str] = ..., field: _Optional[str] = ..., seq: _Optional[int] = ...) -> None: ...
 
+class FrameOpen(_message.Message):
+    __slots__ = ("token", "session_id")
+    TOKEN_FIELD_NUMBER: _ClassVar[int]
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    token: str
+    session_id: str
+    def __init__(self, token: _Optional[str] = ..., session_id: _Optional[str] = ...) -> None: ...
+
+class FrameStatus(_message.Message):
+    __slots__ = ("code", "message", "field")
+    CODE_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    FIELD_FIELD_NUMBER: _ClassVar[int]
+    code: int
+    message: str
+    field: str
+    def __init__(self, code: _Optional[int] = ..., message: _Optional[str] = ..., field: _Optional[str] = ...) -> None: ...
+
 class BatchRequest(_message.Message):
     __slots__ = ("attach", "samples", "trajectory")
     ATTACH_FIELD_NUMBER: _ClassVar[int]

@@ -1,0 +1,107 @@
+"""The framed Control stream (docs/frames.md): one session driven over the server's Unix socket
+without HTTP/2, for a client on the server's host. The same messages and answers as a Control
+stream (``Client.control``), to the bit; the session is created over gRPC as usual::
+
+    import torqued
+    with torqued.Client("unix:/run/torqued/torqued.sock") as client:
+        session = client.create_session()
+        with torqued.FramedStream("/run/torqued/torqued.sock", session.id) as stream:
+            torque = stream.step(seq=0, t_s=0.0, q_rad=[0.0] * 4, qd_rad_s=[0.0] * 4)
+
+Written from the format alone (``MAGIC``, then frames of a 4-byte little-endian body length, a
+kind byte and a protobuf body), so it is also a second implementation of it.
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+from typing import Optional, Sequence
+
+import grpc
+
+from torqued.v1 import control_pb2 as pb
+
+from .client import Rejected, Torque, TorquedError, _torque
+
+MAGIC = b"TQFRAME1"
+OPEN, REQUEST, RESPONSE, STATUS = 1, 2, 3, 4
+_HEADER = struct.Struct("<IB")
+_CODES = {c.value[0]: c for c in grpc.StatusCode}
+
+
+class FramedStream:
+    """One attached framed Control stream, driven in lockstep like ``ControlStream``:
+    trajectory-end and warning events are collected in ``events``. A ``FrameStatus`` from the
+    server (it ended the stream) is raised as ``TorquedError`` with its code and field."""
+
+    def __init__(self, path: str, session_id: str, token: str = "", timeout_s: float = 10.0):
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self._sock.settimeout(timeout_s)
+        self._sock.connect(path)
+        self._buf = bytearray()
+        self.events: list = []
+        self._send(OPEN, pb.FrameOpen(token=token, session_id=session_id), prefix=MAGIC)
+        first = self._next()
+        if not first.HasField("attached"):
+            raise TorquedError(f"expected an attach confirmation, got {first}")
+        self.session = first.attached.session
+
+    def _send(self, kind: int, msg, prefix: bytes = b"") -> None:
+        body = msg.SerializeToString()
+        self._sock.sendall(prefix + _HEADER.pack(len(body), kind) + body)
+
+    def _read(self, n: int) -> bytes:
+        while len(self._buf) < n:
+            chunk = self._sock.recv(65536)
+            if not chunk:
+                raise TorquedError("the server closed the framed stream", code=grpc.StatusCode.UNAVAILABLE)
+            self._buf += chunk
+        out = bytes(self._buf[:n])
+        del self._buf[:n]
+        return out
+
+    def _next(self) -> pb.ControlResponse:
+        length, kind = _HEADER.unpack(self._read(_HEADER.size))
+        body = self._read(length)
+        if kind == STATUS:
+            s = pb.FrameStatus.FromString(body)
+            raise TorquedError(s.message, code=_CODES.get(s.code), field=s.field or None)
+        if kind != RESPONSE:
+            raise TorquedError(f"the server sent a frame of kind {kind}")
+        return pb.ControlResponse.FromString(body)
+
+    def step(self, seq: int, t_s: float, q_rad: Sequence[float], qd_rad_s: Optional[Sequence[float]] = None,
+             restart: bool = False) -> Torque:
+        """Sends one state sample and returns its torque; raises ``Rejected`` if refused."""
+        self._send(REQUEST, pb.ControlRequest(state=pb.StateSample(
+            seq=seq, t_s=t_s, q_rad=list(q_rad), qd_rad_s=list(qd_rad_s or []), restart=restart)))
+        while True:
+            r = self._next()
+            if r.HasField("torque"):
+                return _torque(r.torque)
+            if r.HasField("event"):
+                e = r.event
+                if e.kind in (pb.EVENT_KIND_SAMPLE_REJECTED, pb.EVENT_KIND_UPDATE_REJECTED):
+                    raise Rejected(e.field, e.message, e.seq)
+                self.events.append(e)
+
+    def update_trajectory(self, trajectory: pb.Trajectory, splice_at_s: Optional[float] = None,
+                          blend_s: float = 0.2) -> None:
+        """As ``ControlStream.update_trajectory``: a refusal arrives from the next ``step``."""
+        if splice_at_s is None:
+            update = pb.TrajectoryUpdate(trajectory=trajectory, mode=pb.UPDATE_MODE_REPLACE)
+        else:
+            update = pb.TrajectoryUpdate(trajectory=trajectory, mode=pb.UPDATE_MODE_SPLICE,
+                                         splice_at_s=splice_at_s, blend_s=blend_s)
+        self._send(REQUEST, pb.ControlRequest(trajectory=update))
+
+    def close(self) -> None:
+        """Ends the stream; the server keeps the session for a re-attach."""
+        self._sock.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
