@@ -9,7 +9,9 @@
 #                                                     # link's at 79 (where the process may;
 #                                                     # refused: a warning, runs on)
 #   UNIX=1 bash examples/edge-sim-demo.sh             # server and agent over a Unix socket
-#                                                     # (the co-located transport), not TCP
+#                                                     # (the co-located transport), not TCP: the
+#                                                     # agent's stream is framed (docs/frames.md)
+#   UNIX=1 STREAM=grpc bash examples/edge-sim-demo.sh # the same over gRPC on the socket
 #   FLOOR=1 bash examples/edge-sim-demo.sh            # also cyclictest (rt-tests) over the armed
 #                                                     # seconds, at RT_PRIORITY + 1: the host's own
 #                                                     # wake-up floor in the same window
@@ -30,7 +32,9 @@ url="http://$server"
 case "$server" in unix:*) url="$server" ;; esac
 # MAX_MISSES: a shared CI machine without real-time scheduling may stall the loop for a few
 # periods; the misses are counted below either way (the stop itself is tested in edge::cycle).
-sed -e "s|url = \"http://127.0.0.1:50051\"|url = \"$url\"|" \
+stream=""
+[ -z "${STREAM:-}" ] || stream="\nstream = \"$STREAM\""
+sed -e "s|url = \"http://127.0.0.1:50051\"|url = \"$url\"$stream|" \
     -e 's|control_listen = "127.0.0.1:9310"|control_listen = "127.0.0.1:0"|' \
     -e "s|^max_misses = 5 |max_misses = ${MAX_MISSES:-5} |" \
     -e "s|^rt_priority = 0 |rt_priority = ${RT_PRIORITY:-0} |" \

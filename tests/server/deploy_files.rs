@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use torqued::edge::config::{EdgeConfig, Transport};
+use torqued::edge::config::{EdgeConfig, ServerStream, Transport};
 use torqued::server::config::{ConfigFile, Overrides, Settings};
 
 fn root() -> PathBuf {
@@ -51,6 +51,11 @@ fn the_edge_configs_pass_the_agents_checks() {
     );
     assert_eq!(arm.server_url, "unix:/run/torqued/torqued.sock");
     assert_eq!(
+        arm.server_stream,
+        ServerStream::Framed,
+        "the co-located stream"
+    );
+    assert_eq!(
         arm.control_listen, "127.0.0.1:9310",
         "the compose health check's address"
     );
@@ -62,6 +67,7 @@ fn the_edge_configs_pass_the_agents_checks() {
     let sim = EdgeConfig::load(&root().join("docker/config/edge-sim.toml")).unwrap();
     assert_eq!(sim.transport, Transport::Sim);
     assert_eq!(sim.server_url, "unix:/run/torqued/torqued.sock");
+    assert_eq!(sim.server_stream, ServerStream::Framed);
     assert!(
         !sim.arm_on_start,
         "restarts never arm, in the sim profile too"
