@@ -28,7 +28,7 @@ use std::time::Duration;
 
 use tokio::sync::{mpsc, oneshot};
 
-use super::link::{Handover, LinkConfig, Recorder, Switched};
+use super::link::{Handover, LinkConfig, LinkStream, Recorder, Switched};
 use super::{Phase, Shared};
 use crate::client::{self, Client};
 use crate::edge::config::ExperimentArm;
@@ -660,8 +660,7 @@ async fn hand_over(
         ))
     })?;
     let id = created.session.map(|s| s.id).unwrap_or_default();
-    let stream = client
-        .open(&id)
+    let stream = LinkStream::open(&ctx.link, client, &id)
         .await
         .map_err(|e| Abort::Failed(format!("attaching the run's session: {e}")))?;
     let (started, switched) = oneshot::channel();

@@ -48,7 +48,8 @@ pub struct LinkConfig {
     pub send_velocity: bool,
     /// The server's Unix socket, when the link's own sessions run on framed streams
     /// (`[server] stream = "framed"`, a unix: url's default); `None`: gRPC Control streams.
-    /// Sessions are created over gRPC either way, and a run's streams handed over are gRPC.
+    /// Sessions are created over gRPC either way; a run's streams are opened the same way
+    /// ([`LinkStream::open`]).
     pub framed_socket: Option<std::path::PathBuf>,
 }
 
@@ -91,7 +92,7 @@ impl LinkConfig {
 /// still pending.
 pub struct Handover {
     pub session_id: String,
-    pub stream: ControlStream,
+    pub stream: LinkStream,
     pub at_s: f64,
     /// Whether a reconnect may re-attach this session. A run's sessions may not (a re-armed
     /// arm must not resume a run's trajectory); the link then opens a fresh idle session.
@@ -335,12 +336,8 @@ async fn one_session(
     };
     *current = Some(now.clone());
     let (mut tx, mut inbound) = match &cfg.framed_socket {
-        None => split(client.open(&now.id).await?),
-        Some(path) => {
-            let token = cfg.client.token.as_deref();
-            let (tx, rx, _) = crate::client::frames::open_async(path, token, &now.id).await?;
-            (Outbound::Framed(tx), Inbound::Framed(rx))
-        }
+        None => LinkStream::Grpc(client.open(&now.id).await?).split(),
+        Some(_) => LinkStream::open(cfg, &mut client, &now.id).await?.split(),
     };
     let mut t0_s = now.t0_s;
     let mut recorder: Option<Recorder> = None;
@@ -366,7 +363,7 @@ async fn one_session(
                 seen = seen.max(read);
                 if let Some(h) = pending.take_if(|h| s.t_s >= h.at_s) {
                     // Switch before this sample: it is the new stream's time 0.
-                    (tx, inbound) = split(h.stream);
+                    (tx, inbound) = h.stream.split();
                     t0_s = s.t_s;
                     recorder = h.recorder;
                     let replaced = current
@@ -438,9 +435,40 @@ enum Inbound {
     Framed(AsyncFramedReader),
 }
 
-fn split(stream: ControlStream) -> (Outbound, Inbound) {
-    let (tx, rx) = stream.split();
-    (Outbound::Grpc(tx), Inbound::Grpc(rx))
+/// An attached Control stream for the link: gRPC, or framed over the server's Unix socket.
+pub enum LinkStream {
+    Grpc(ControlStream),
+    Framed(AsyncFramedWriter, AsyncFramedReader),
+}
+
+impl LinkStream {
+    /// Attaches `session_id` the way `cfg` says: framed when it names the server's socket,
+    /// else on a gRPC Control stream of `client`.
+    pub async fn open(
+        cfg: &LinkConfig,
+        client: &mut Client,
+        session_id: &str,
+    ) -> Result<Self, ClientError> {
+        Ok(match &cfg.framed_socket {
+            None => LinkStream::Grpc(client.open(session_id).await?),
+            Some(path) => {
+                let token = cfg.client.token.as_deref();
+                let (tx, rx, _) =
+                    crate::client::frames::open_async(path, token, session_id).await?;
+                LinkStream::Framed(tx, rx)
+            }
+        })
+    }
+
+    fn split(self) -> (Outbound, Inbound) {
+        match self {
+            LinkStream::Grpc(stream) => {
+                let (tx, rx) = stream.split();
+                (Outbound::Grpc(tx), Inbound::Grpc(rx))
+            }
+            LinkStream::Framed(tx, rx) => (Outbound::Framed(tx), Inbound::Framed(rx)),
+        }
+    }
 }
 
 impl Outbound {

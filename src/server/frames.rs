@@ -171,6 +171,7 @@ impl Frames {
             self.registry.clone(),
             self.metrics.clone(),
         );
+        self.metrics.framed_streams.fetch_add(1, Ordering::Relaxed);
         push_frame(&mut conn.out, Kind::Response, &held.attached_response());
         conn.send().map_err(|_| Ending::Gone)?;
         Ok(held)

@@ -6,6 +6,7 @@
 //! |---|---|---|
 //! | `torqued_sessions` | gauge | sessions hosted |
 //! | `torqued_streams_attached` | gauge | Control streams attached |
+//! | `torqued_framed_streams_total` | counter | framed Control streams attached (`docs/frames.md`; also counted in the gauge while attached) |
 //! | `torqued_samples_total` | counter | state samples answered with a torque (rate = samples/s) |
 //! | `torqued_samples_rejected_total` | counter | state samples refused |
 //! | `torqued_trajectory_updates_total{result}` | counter | trajectory updates, `accepted` / `rejected` |
@@ -48,6 +49,7 @@ const CODE_NAMES: [&str; 17] = [
 #[derive(Default)]
 pub struct Metrics {
     pub streams_attached: AtomicI64,
+    pub framed_streams: AtomicU64,
     pub samples: AtomicU64,
     pub samples_rejected: AtomicU64,
     pub updates_accepted: AtomicU64,
@@ -82,6 +84,12 @@ impl Metrics {
             "# HELP torqued_streams_attached Control streams attached.\n\
              # TYPE torqued_streams_attached gauge\ntorqued_streams_attached {}",
             self.streams_attached.load(Ordering::Relaxed)
+        );
+        let _ = writeln!(
+            out,
+            "# HELP torqued_framed_streams_total Framed Control streams attached.\n\
+             # TYPE torqued_framed_streams_total counter\ntorqued_framed_streams_total {}",
+            load(&self.framed_streams)
         );
         let _ = writeln!(
             out,

@@ -30,7 +30,33 @@ pub(crate) fn data_dir(name: &str) -> PathBuf {
 
 pub(crate) async fn serve(dir: &Path) -> String {
     let (listener, addr) = server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    serve_with_store(listener.into(), dir, Default::default());
+    format!("http://{addr}")
+}
+
+/// The same server on a Unix socket in `dir` (where an agent's stream is framed); its
+/// `unix:PATH` url and its metrics.
+pub(crate) async fn serve_unix(
+    dir: &Path,
+) -> (String, std::sync::Arc<torqued::telemetry::Metrics>) {
+    std::fs::create_dir_all(dir).unwrap();
+    let listen: torqued::server::listener::ListenAddr =
+        format!("unix:{}", dir.join("torqued.sock").display())
+            .parse()
+            .unwrap();
+    let (listener, url) = listen.bind().await.unwrap();
+    let metrics = std::sync::Arc::new(torqued::telemetry::Metrics::default());
+    serve_with_store(listener, dir, metrics.clone());
+    (url, metrics)
+}
+
+fn serve_with_store(
+    listener: torqued::server::listener::Listener,
+    dir: &Path,
+    metrics: std::sync::Arc<torqued::telemetry::Metrics>,
+) {
     let options = ServeOptions {
+        metrics,
         experiments: Some(ExperimentOptions {
             storage: Storage::Sqlite {
                 data_dir: dir.to_path_buf(),
@@ -44,7 +70,6 @@ pub(crate) async fn serve(dir: &Path) -> String {
         ..Default::default()
     };
     tokio::spawn(server::serve_on(listener, options, std::future::pending()));
-    format!("http://{addr}")
 }
 
 /// The example sim agent, in lockstep (deterministic, faster than real time), on `url`;
@@ -255,6 +280,104 @@ async fn a_comparison_runs_through_the_edge_agent_on_simulated_drives() {
         rows[0]
     );
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The same arm experiment through an agent whose streams are framed (the server on a Unix
+/// socket: the link's own session and every run's stream handed over) and through one on gRPC:
+/// the same runs, the same series' shape, and results that agree as closely as two gRPC agents
+/// agree with each other — not to the bit even in lockstep, since a run starts at the cycle
+/// where its handover lands (measured over three runs, framed against gRPC: DFONTSM-STA within
+/// 0.015 %, the hard-switching baselines within 1 %; two gRPC agents differ as much). Held to
+/// 0.1 % for DFONTSM-STA, 5 % for the baselines.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_arm_experiment_over_framed_streams_agrees_with_one_over_grpc() {
+    let mut outcomes = Vec::new();
+    for framed in [false, true] {
+        let dir = data_dir(if framed { "framed" } else { "grpc" });
+        let (url, metrics) = if framed {
+            let (url, m) = serve_unix(&dir).await;
+            (url, Some(m))
+        } else {
+            (serve(&dir).await, None)
+        };
+        let cfg = agent_config(&url, true, true);
+        let want = if framed {
+            torqued::edge::config::ServerStream::Framed
+        } else {
+            torqued::edge::config::ServerStream::Grpc
+        };
+        assert_eq!(cfg.server_stream, want);
+        let (_agent, stop) = start_agent(cfg).await;
+        let mut c = experiments(&url).await;
+        let e = submit(&mut c, arm_spec(0.5)).await;
+        let done = wait_until(&mut c, &e.id, "the arm's experiment ends", finished).await;
+        assert_eq!(state(&done), pb::ExperimentState::Succeeded, "{done:?}");
+        let results = c
+            .results(pb::ResultsRequest {
+                experiment_id: e.id.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let mut series = Vec::new();
+        for run in 0..results.runs.len() as u32 {
+            let mut s = c
+                .series(pb::SeriesRequest {
+                    experiment_id: e.id.clone(),
+                    run_index: run,
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            let mut csv = Vec::new();
+            while let Some(chunk) = s.message().await.unwrap() {
+                csv.extend_from_slice(&chunk.data);
+            }
+            series.push(csv);
+        }
+        let _ = stop.send(());
+        if let Some(m) = metrics {
+            // The link's own session, then each run's handed-over streams: all framed.
+            let framed_streams = m.framed_streams.load(std::sync::atomic::Ordering::Relaxed);
+            assert!(
+                framed_streams > results.runs.len() as u64,
+                "{framed_streams} framed streams"
+            );
+        }
+        outcomes.push((results.runs, series));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    let (grpc, framed) = (&outcomes[0], &outcomes[1]);
+    assert_eq!(grpc.0.len(), 3);
+    assert_eq!(framed.0.len(), 3);
+    for (g, f) in grpc.0.iter().zip(&framed.0) {
+        assert_eq!((g.index, g.kind), (f.index, f.kind));
+        let (gm, fm) = (g.metrics.as_ref().unwrap(), f.metrics.as_ref().unwrap());
+        let within = if g.kind == pb::ControllerKind::DfontsmSta as i32 {
+            1e-3
+        } else {
+            5e-2
+        };
+        for (a, b) in gm.terminal_rmse_mm.iter().zip(&fm.terminal_rmse_mm) {
+            println!(
+                "run {} kind {}: terminal RMSE gRPC {a:.4} mm, framed {b:.4} mm ({:+.4} %)",
+                g.index,
+                g.kind,
+                100.0 * (b - a) / a
+            );
+            assert!(a.is_finite() && *a > 0.0);
+            assert!(
+                ((a - b) / a).abs() < within,
+                "run {}: terminal RMSE {a} mm over gRPC, {b} mm framed",
+                g.index
+            );
+        }
+    }
+    for (g, f) in grpc.1.iter().zip(&framed.1) {
+        let (g, f) = (String::from_utf8_lossy(g), String::from_utf8_lossy(f));
+        assert_eq!(g.lines().next(), f.lines().next(), "the series' columns");
+        assert_eq!(g.lines().count(), f.lines().count(), "a sample per cycle");
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
