@@ -125,38 +125,24 @@ impl Frames {
     /// Attached reply sent.
     fn open(&self, conn: &mut Conn) -> Result<Held, Ending> {
         let deadline = Instant::now() + self.attach_timeout;
-        let timed_out = || {
-            Status::deadline_exceeded(format!(
-                "attach: no FrameOpen within {} s of connecting",
-                self.attach_timeout.as_secs_f64()
-            ))
-        };
-        let left = |d: Instant| d.saturating_duration_since(Instant::now());
-        conn.set_timeout(left(deadline).max(Duration::from_millis(1)));
-        conn.reader.read_magic().map_err(|e| match e {
-            e if e.is_timeout() => Ending::Refused(timed_out(), "magic"),
-            e => refusal(e),
-        })?;
-        conn.set_timeout(left(deadline).max(Duration::from_millis(1)));
-        let open = match conn.reader.next(MAX_BODY_BYTES) {
-            Ok((Kind::Open, body)) => pb::FrameOpen::decode(body).map_err(|e| {
-                Ending::Refused(
-                    Status::invalid_argument(format!("frame.body: not a FrameOpen: {e}")),
-                    "frame.body",
-                )
-            })?,
-            Ok((kind, _)) => {
-                return Err(Ending::Refused(
+        self.within(conn, deadline, "magic", |r| r.read_magic())?;
+        let open = self.within(conn, deadline, "open", |r| {
+            Ok(match r.next(MAX_BODY_BYTES)? {
+                (Kind::Open, body) => pb::FrameOpen::decode(body).map_err(|e| {
+                    Ending::Refused(
+                        Status::invalid_argument(format!("frame.body: not a FrameOpen: {e}")),
+                        "frame.body",
+                    )
+                }),
+                (kind, _) => Err(Ending::Refused(
                     Status::invalid_argument(format!(
                         "frame.kind: the first frame must be a FrameOpen (kind 1), not kind {}",
                         kind as u8
                     )),
                     "frame.kind",
-                ))
-            }
-            Err(e) if e.is_timeout() => return Err(Ending::Refused(timed_out(), "open")),
-            Err(e) => return Err(refusal(e)),
-        };
+                )),
+            })
+        })??;
         let caller = self
             .caller(&open.token)
             .map_err(|s| Ending::Refused(s, "open.token"))?;
@@ -175,6 +161,38 @@ impl Frames {
         push_frame(&mut conn.out, Kind::Response, &held.attached_response());
         conn.send().map_err(|_| Ending::Gone)?;
         Ok(held)
+    }
+
+    /// `read` until it gives its result (a timeout loses nothing: it is called again), the
+    /// server stops (UNAVAILABLE), or `deadline` passes (DEADLINE_EXCEEDED, `what` at fault).
+    fn within<T>(
+        &self,
+        conn: &mut Conn,
+        deadline: Instant,
+        what: &'static str,
+        mut read: impl FnMut(&mut FrameReader<UnixStream>) -> Result<T, FrameError>,
+    ) -> Result<T, Ending> {
+        loop {
+            if *self.stopping.borrow() {
+                return Err(Ending::Refused(stopping_status(), ""));
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Err(Ending::Refused(
+                    Status::deadline_exceeded(format!(
+                        "attach: no FrameOpen within {} s of connecting",
+                        self.attach_timeout.as_secs_f64()
+                    )),
+                    what,
+                ));
+            }
+            conn.set_timeout(left.min(STOP_POLL).max(Duration::from_millis(1)));
+            match read(&mut conn.reader) {
+                Ok(v) => return Ok(v),
+                Err(e) if e.is_timeout() => continue,
+                Err(e) => return Err(refusal(e)),
+            }
+        }
     }
 
     fn caller(&self, token: &str) -> Result<Principal, Status> {

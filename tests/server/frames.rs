@@ -466,3 +466,70 @@ async fn a_closed_session_and_a_stopping_server_end_a_framed_stream() {
         .unwrap();
     assert!(started.elapsed() < Duration::from_secs(20));
 }
+
+/// A framed client that does not open within the attach timeout is told so, naming what it
+/// had not sent; framed connections are bounded by the session limit; one still opening when
+/// the server stops is told UNAVAILABLE at once (not at its 60 s timeout).
+#[tokio::test]
+async fn a_framed_open_is_bounded_by_the_attach_timeout_and_by_the_stop() {
+    let limits = server::Limits {
+        attach_timeout: Duration::from_millis(300),
+        ..Default::default()
+    };
+    let served = serve(
+        "timeout",
+        ServeOptions {
+            limits,
+            ..Default::default()
+        },
+    )
+    .await;
+    let path = served.path.clone();
+    blocking(move || {
+        let s = raw_status(&path, &MAGIC[..3]);
+        assert_eq!(
+            (s.code, s.field.as_str()),
+            (Code::DeadlineExceeded as i32, "magic")
+        );
+        let s = raw_status(&path, &MAGIC);
+        assert_eq!(
+            (s.code, s.field.as_str()),
+            (Code::DeadlineExceeded as i32, "open")
+        );
+        assert!(s.message.contains("0.3 s"), "{}", s.message);
+    })
+    .await;
+
+    let mut slow = serve(
+        "stop-in-open",
+        ServeOptions {
+            limits: server::Limits {
+                attach_timeout: Duration::from_secs(60),
+                max_sessions: 1,
+                max_sessions_per_principal: 1,
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+    )
+    .await;
+    let path = slow.path.clone();
+    let opening = tokio::task::spawn_blocking(move || raw_status(&path, &MAGIC));
+    // The magic is in (sniffed, on its thread) before the next connection and the stop.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let path = slow.path.clone();
+    let s = blocking(move || raw_status(&path, &open_frame("", "any"))).await;
+    assert_eq!(s.code, Code::ResourceExhausted as i32, "{s:?}");
+    assert!(s.message.contains("max_sessions"), "{}", s.message);
+    let _ = slow.stop.take().unwrap().send(());
+    let s = tokio::time::timeout(Duration::from_secs(30), opening)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(s.code, Code::Unavailable as i32, "{s:?}");
+    tokio::time::timeout(Duration::from_secs(30), &mut slow.task)
+        .await
+        .expect("the server stopped")
+        .unwrap()
+        .unwrap();
+}
