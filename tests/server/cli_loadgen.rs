@@ -116,7 +116,7 @@ fn batch_puts_each_connections_sessions_on_one_stream_and_answers_every_sample()
 }
 
 #[test]
-fn unix_adds_the_three_phases_over_unix_sockets_in_the_same_run() {
+fn unix_adds_the_three_phases_over_unix_sockets_and_the_framed_stream_in_the_same_run() {
     let out = common::torqued(&[
         "loadgen",
         "--unix",
@@ -144,6 +144,7 @@ fn unix_adds_the_three_phases_over_unix_sockets_in_the_same_run() {
         "unix_rtt_us",
         "unix_echo_rtt_us",
         "unix_floor_rtt_us",
+        "unix_frames_rtt_us",
     ] {
         for p in ["p50", "p90", "p99", "p999", "max"] {
             let x = v[key][p]
@@ -154,12 +155,14 @@ fn unix_adds_the_three_phases_over_unix_sockets_in_the_same_run() {
     }
     let target = v["unix_target"].as_str().unwrap();
     assert!(target.starts_with("unix:"), "{target}");
-    // Two slices of each of the six phases, every sample answered on both transports.
+    // Two slices of each of the seven phases, every sample answered on every transport.
     assert_eq!(v["slices"], 2);
     assert_eq!(v["sent"], 400, "2 sessions × 200 Hz × 1 s");
     assert_eq!(v["received"], 400);
     assert_eq!(v["unix_sent"], 400);
     assert_eq!(v["unix_received"], 400);
+    assert_eq!(v["unix_frames_sent"], 400);
+    assert_eq!(v["unix_frames_received"], 400);
     for zero in [
         "lost",
         "reordered",
@@ -171,6 +174,9 @@ fn unix_adds_the_three_phases_over_unix_sockets_in_the_same_run() {
         "unix_rejected",
         "unix_echo_lost",
         "unix_floor_lost",
+        "unix_frames_lost",
+        "unix_frames_reordered",
+        "unix_frames_rejected",
     ] {
         assert_eq!(v[zero], 0, "{zero} in {v}");
     }
@@ -187,6 +193,10 @@ fn unix_adds_the_three_phases_over_unix_sockets_in_the_same_run() {
         "unix_control_over_unix_floor_p99",
         "unix_control_over_control_p99",
         "unix_floor_over_tcp_p99",
+        "unix_frames_over_unix_floor_p50",
+        "unix_frames_over_unix_control_p50",
+        "unix_frames_over_unix_floor_p99",
+        "unix_frames_over_unix_control_p99",
     ] {
         let x = v["ratios"][r]
             .as_f64()

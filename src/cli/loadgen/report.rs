@@ -318,10 +318,10 @@ pub(super) fn print_report(r: &Report) {
         "RTT (µs)       p50       p90       p99     p99.9       max   ({} interleaved slices of {} s: tcp, echo, control{})",
         r.slices,
         r.slice_s,
-        if r.unix.is_some() {
-            ", u-floor, u-echo, u-ctl"
-        } else {
-            ""
+        match &r.unix {
+            Some(u) if u.frames.is_some() => ", u-floor, u-echo, u-ctl, u-frames",
+            Some(_) => ", u-floor, u-echo, u-ctl",
+            None => "",
         }
     );
     row("control", &r.rtt_us);
