@@ -125,7 +125,8 @@ impl FramedStream {
     }
 
     /// Sends a sample and waits for its answer, skipping events that are not about it (as
-    /// [`super::ControlStream::step`]).
+    /// [`super::ControlStream::step`]) and a torque for an earlier sample (one a timed-out
+    /// `step` left behind).
     pub fn step(
         &mut self,
         seq: u64,
@@ -136,7 +137,9 @@ impl FramedStream {
         self.send_state(seq, t_s, q_rad, qd_rad_s)?;
         loop {
             match self.message()? {
-                pb::control_response::Msg::Torque(t) => return Ok(Reply::Torque(t)),
+                pb::control_response::Msg::Torque(t) if t.seq == seq => {
+                    return Ok(Reply::Torque(t))
+                }
                 pb::control_response::Msg::Event(e)
                     if e.kind == pb::EventKind::SampleRejected as i32 && e.seq == seq =>
                 {
@@ -221,7 +224,9 @@ fn server_message(kind: Kind, body: &[u8]) -> Result<pb::control_response::Msg, 
 
 /// A framed stream opened from async code (the edge agent's link), in two halves a `select!`
 /// can use apart: the reader's [`AsyncFramedReader::message`] is cancel-safe (dropped before it
-/// returns, it loses nothing; the next call goes on from there).
+/// returns, it loses nothing; the next call goes on from there); the writer's sends are not
+/// (dropped part-way, a frame is half written): await them to the end, in a `select!` branch's
+/// body rather than as one of its futures.
 pub async fn open_async(
     path: &Path,
     token: Option<&str>,

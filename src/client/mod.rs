@@ -140,6 +140,9 @@ pub enum ClientError {
     Status(#[from] Status),
     #[error("the stream ended")]
     StreamEnded,
+    /// The server answered nothing (or took nothing) for this long (the edge agent's link).
+    #[error("the server was silent for {0:?}")]
+    Silent(std::time::Duration),
     /// A framed Control stream ([`frames`]) failed or was ended by the server.
     #[error("framed stream: {0}")]
     Framed(#[from] frames::FramedError),

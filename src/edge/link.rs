@@ -335,10 +335,11 @@ async fn one_session(
         }
     };
     *current = Some(now.clone());
-    let (mut tx, mut inbound) = match &cfg.framed_socket {
-        None => LinkStream::Grpc(client.open(&now.id).await?).split(),
-        Some(_) => LinkStream::open(cfg, &mut client, &now.id).await?.split(),
-    };
+    let opened = tokio::time::timeout(OPEN_LIMIT, LinkStream::open(cfg, &mut client, &now.id));
+    let (mut tx, mut inbound) = opened
+        .await
+        .map_err(|_| ClientError::Silent(OPEN_LIMIT))??
+        .split();
     let mut t0_s = now.t0_s;
     let mut recorder: Option<Recorder> = None;
     let mut pending: Option<Handover> = None;
@@ -350,6 +351,10 @@ async fn one_session(
     let mut seen = shared.state.version();
     // Each sample sent, and when, by seq modulo the ring (round trips, the recorder).
     let mut sent = [None::<(JointState, Instant)>; 64];
+    // When the first sample sent since the last answer went out: a server that answers nothing
+    // for SILENCE_LIMIT is lost (gRPC's keepalive would notice in 10–20 s; a framed stream has
+    // none, and a hung server would leave the link up).
+    let mut unanswered_since: Option<Instant> = None;
     let n = cfg.dof;
     loop {
         tokio::select! {
@@ -375,7 +380,11 @@ async fn one_session(
                 let qd: &[f64] = if cfg.send_velocity { &s.qd_rad_s[..n] } else { &[] };
                 // The first sample of an arm restarts the session (the module's doc).
                 let restart = s.arms != *arms_sent;
-                tx.send_sample(s.seq, s.t_s - t0_s, &s.q_rad[..n], qd, restart).await?;
+                let send = tx.send_sample(s.seq, s.t_s - t0_s, &s.q_rad[..n], qd, restart);
+                tokio::time::timeout(SILENCE_LIMIT, send)
+                    .await
+                    .map_err(|_| ClientError::Silent(SILENCE_LIMIT))??;
+                unanswered_since.get_or_insert_with(Instant::now);
                 *arms_sent = s.arms;
                 sent[(s.seq % 64) as usize] = Some((s, Instant::now()));
             }
@@ -386,6 +395,7 @@ async fn one_session(
             },
             msg = inbound.message() => {
                 let Some(msg) = msg? else { return Ok(()) };
+                unanswered_since = None;
                 match msg {
                     pb::control_response::Msg::Torque(t) => {
                         if let Some((s, at)) = &sent[(t.seq % 64) as usize] {
@@ -417,8 +427,26 @@ async fn one_session(
                     pb::control_response::Msg::Attached(_) => {}
                 }
             }
+            () = silent(unanswered_since) => return Err(ClientError::Silent(SILENCE_LIMIT)),
             () = shutdown_requested(shared) => return Ok(()),
         }
+    }
+}
+
+/// How long the link waits for the server before it counts it lost: an answer to a sample sent,
+/// or a sample to go out. Far above any round trip (≤ a few ms), far below gRPC's keepalive
+/// (10 s + 20 s).
+const SILENCE_LIMIT: Duration = Duration::from_secs(2);
+
+/// How long a stream may take to open (an attach is one round trip; a loaded server may be slow
+/// to take a new connection).
+const OPEN_LIMIT: Duration = Duration::from_secs(10);
+
+/// Resolves once SILENCE_LIMIT has passed since `since` (never while nothing is unanswered).
+async fn silent(since: Option<Instant>) {
+    match since {
+        Some(t) => tokio::time::sleep_until((t + SILENCE_LIMIT).into()).await,
+        None => std::future::pending().await,
     }
 }
 

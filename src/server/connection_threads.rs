@@ -90,7 +90,7 @@ impl Dispatcher {
                     let (frames, back) = (frames.clone(), sniffed_tx.clone());
                     tokio::spawn(async move {
                         match frames::sniff(s, sniff_within).await {
-                            frames::Sniffed::Frames(s) => frames.serve(s),
+                            frames::Sniffed::Frames(s, accepted) => frames.serve(s, accepted),
                             frames::Sniffed::Grpc(s) => {
                                 let _ = back.send(s);
                             }

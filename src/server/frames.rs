@@ -75,7 +75,7 @@ impl Frames {
 
     /// Serves one framed connection on a thread of its own (or refuses it when as many are
     /// served as the server hosts sessions).
-    pub fn serve(self: &Arc<Self>, sock: UnixStream) {
+    pub fn serve(self: &Arc<Self>, sock: UnixStream, accepted: Instant) {
         let conn = match Conn::new(sock) {
             Ok(c) => c,
             Err(e) => {
@@ -95,21 +95,22 @@ impl Frames {
             );
             return;
         }
+        let slot = Slot(self.active.clone());
         let me = self.clone();
         let spawned = std::thread::Builder::new()
             .name("torqued-frames".into())
             .spawn(move || {
-                me.connection(conn);
-                me.active.fetch_sub(1, Ordering::AcqRel);
+                // Given back however the thread ends (a panic included).
+                let _slot = slot;
+                me.connection(conn, accepted);
             });
         if let Err(e) = spawned {
-            self.active.fetch_sub(1, Ordering::AcqRel);
             tracing::warn!(error = %e, "no thread for a framed connection; closed");
         }
     }
 
-    fn connection(&self, mut conn: Conn) {
-        let ending = match self.open(&mut conn) {
+    fn connection(&self, mut conn: Conn, accepted: Instant) {
+        let ending = match self.open(&mut conn, accepted) {
             Ok(held) => {
                 tracing::info!(session = %held.info.id, "framed stream attached");
                 self.run(&mut conn, held)
@@ -123,8 +124,8 @@ impl Frames {
 
     /// The magic and the FrameOpen, within the attach timeout; the session's core, and the
     /// Attached reply sent.
-    fn open(&self, conn: &mut Conn) -> Result<Held, Ending> {
-        let deadline = Instant::now() + self.attach_timeout;
+    fn open(&self, conn: &mut Conn, accepted: Instant) -> Result<Held, Ending> {
+        let deadline = accepted + self.attach_timeout;
         self.within(conn, deadline, "magic", |r| r.read_magic())?;
         let open = self.within(conn, deadline, "open", |r| {
             Ok(match r.next(MAX_BODY_BYTES)? {
@@ -262,6 +263,15 @@ impl Frames {
     }
 }
 
+/// One of the `active` connections, given back when dropped.
+struct Slot(Arc<AtomicUsize>);
+
+impl Drop for Slot {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
 /// How a framed stream ends.
 enum Ending {
     /// With a FrameStatus telling why, and the part at fault ("" for none).
@@ -295,6 +305,9 @@ struct Conn {
 impl Conn {
     fn new(sock: UnixStream) -> std::io::Result<Self> {
         sock.set_nonblocking(false)?;
+        // A client that stops reading fills the socket; a write that cannot finish within this
+        // ends the connection rather than pinning the thread past the server's stop.
+        sock.set_write_timeout(Some(STOP_POLL))?;
         let writer = sock.try_clone()?;
         Ok(Self {
             reader: FrameReader::new(sock),
@@ -330,8 +343,8 @@ impl Conn {
 
 /// What a new Unix connection speaks.
 pub enum Sniffed {
-    /// Its first byte is the framed stream's magic's.
-    Frames(UnixStream),
+    /// Its first byte is the framed stream's magic's; when it was accepted.
+    Frames(UnixStream, Instant),
     /// Anything else: gRPC (HTTP/2's preface starts "PRI").
     Grpc(UnixStream),
     /// It closed, failed, or sent nothing within `within`.
@@ -342,6 +355,7 @@ pub enum Sniffed {
 /// client speaks. Both send first and at once, so a connection that sends nothing within
 /// `within` is dropped.
 pub async fn sniff(sock: UnixStream, within: Duration) -> Sniffed {
+    let accepted = Instant::now();
     let Ok(s) = tokio::net::UnixStream::from_std(sock) else {
         return Sniffed::Gone;
     };
@@ -362,7 +376,7 @@ pub async fn sniff(sock: UnixStream, within: Duration) -> Sniffed {
         return Sniffed::Gone;
     };
     match s.into_std() {
-        Ok(std) if byte == crate::wire::frames::MAGIC[0] => Sniffed::Frames(std),
+        Ok(std) if byte == crate::wire::frames::MAGIC[0] => Sniffed::Frames(std, accepted),
         Ok(std) => Sniffed::Grpc(std),
         Err(_) => Sniffed::Gone,
     }

@@ -94,12 +94,12 @@ pub struct FrameBuffer {
 }
 
 /// What a buffer starts at.
-const INITIAL_BUFFER: usize = 4096;
+const INITIAL_BUFFER_BYTES: usize = 4096;
 
 impl Default for FrameBuffer {
     fn default() -> Self {
         Self {
-            buf: vec![0; INITIAL_BUFFER],
+            buf: vec![0; INITIAL_BUFFER_BYTES],
             start: 0,
             end: 0,
         }

@@ -136,9 +136,29 @@ fn stops_when_the_server_dies_and_waits_for_an_arm(unix: bool) {
     operator(&agent_addr, "arm");
     wait_for(&agent_addr, "running", |s| s["phase"] == "running");
 
-    drop(server);
-    let s = wait_for(&agent_addr, "stopped", |s| s["phase"] == "stopped");
+    // A server that hangs (SIGSTOP: alive, silent) is lost as a dead one is, within the
+    // link's silence limit (2 s), not at gRPC's keepalive (10–30 s) or never (a framed stream
+    // has no keepalive).
+    let signal = |sig: &str, pid: u32| {
+        assert!(Command::new("kill")
+            .args([sig, &pid.to_string()])
+            .status()
+            .unwrap()
+            .success());
+    };
+    let hung_at = Instant::now();
+    signal("-STOP", server.0.id());
+    let s = wait_for(&agent_addr, "stopped by a silent server", |s| {
+        s["phase"] == "stopped" && s["link_up"] == false
+    });
     assert_eq!(s["stop_reason"], "the server stream was lost", "{s}");
+    assert!(
+        hung_at.elapsed() < Duration::from_secs(10),
+        "noticed after {:?}",
+        hung_at.elapsed()
+    );
+    signal("-CONT", server.0.id());
+    drop(server);
     assert!(s["applied_nm"]
         .as_array()
         .unwrap()

@@ -337,7 +337,8 @@ async fn an_arm_experiment_over_framed_streams_agrees_with_one_over_grpc() {
         }
         let _ = stop.send(());
         if let Some(m) = metrics {
-            // The link's own session, then each run's handed-over streams: all framed.
+            // More framed attaches than runs: the link's own session alone would be one (the
+            // runs' handed-over streams would be gRPC's otherwise).
             let framed_streams = m.framed_streams.load(std::sync::atomic::Ordering::Relaxed);
             assert!(
                 framed_streams > results.runs.len() as u64,

@@ -121,8 +121,9 @@ fn bits(v: &[f64]) -> Vec<u64> {
 /// Every server message a gRPC Control stream gives for one sample: up to its torque or its
 /// refusal, and a trajectory-end event that follows at once.
 async fn grpc_answers(stream: &mut ControlStream, s: &pb::StateSample) -> Vec<pb::ControlResponse> {
+    // The whole message (its restart flag too).
     stream
-        .send_state(s.seq, s.t_s, &s.q_rad, &s.qd_rad_s)
+        .send(pb::control_request::Msg::State(s.clone()))
         .await
         .unwrap();
     let mut out = Vec::new();
@@ -142,9 +143,10 @@ async fn grpc_answers(stream: &mut ControlStream, s: &pb::StateSample) -> Vec<pb
 }
 
 fn framed_answers(stream: &mut FramedStream, s: &pb::StateSample) -> Vec<pb::ControlResponse> {
-    stream
-        .send_state(s.seq, s.t_s, &s.q_rad, &s.qd_rad_s)
-        .unwrap();
+    let msg = pb::ControlRequest {
+        msg: Some(pb::control_request::Msg::State(s.clone())),
+    };
+    stream.send(&msg).unwrap();
     let mut out = Vec::new();
     loop {
         let m = stream.message().unwrap();
@@ -222,7 +224,16 @@ async fn a_framed_stream_answers_as_a_control_stream_does_bit_for_bit() {
     assert_eq!(torques, 120);
     // The refused NaN sample and the trajectory's end.
     assert_eq!(events, 2);
-    // A second attach is refused on both, by an event.
+    // A second attach is refused on both, by the same event.
+    let again = pb::control_request::Msg::Attach(pb::Attach {
+        session_id: a.clone(),
+    });
+    control.send(again).await.unwrap();
+    let from_grpc = tokio::time::timeout(Duration::from_secs(20), control.next())
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
     let attach = pb::ControlRequest {
         msg: Some(pb::control_request::Msg::Attach(pb::Attach {
             session_id: b.clone(),
@@ -238,6 +249,7 @@ async fn a_framed_stream_answers_as_a_control_stream_does_bit_for_bit() {
         panic!("a second attach: {reply:?}");
     };
     assert_eq!(e.field, "attach");
+    assert_eq!(pb::control_response::Msg::Event(e), from_grpc);
 }
 
 /// Writes raw bytes to the socket and reads the FrameStatus the server answers with.

@@ -12,9 +12,8 @@ use tokio::sync::mpsc;
 use torqued::client::frames::FramedStream;
 use torqued::wire::proto::v1 as pb;
 
-use super::report::{histogram, Phase};
-use super::server_child::cpu_s_of;
-use super::streams::{pace, sample, StreamResult};
+use super::report::Phase;
+use super::streams::{sample, threaded_phase, StreamResult};
 
 /// What a framed phase needs: the server's socket, its process (for the CPU figures) and the
 /// sessions to drive, one per stream.
@@ -33,13 +32,7 @@ fn framed_stream(
     period: Duration,
     mut ticks: mpsc::UnboundedReceiver<u64>,
 ) -> Result<StreamResult> {
-    let mut r = StreamResult {
-        rtt: histogram(),
-        received: 0,
-        late: 0,
-        reordered: 0,
-        rejected: 0,
-    };
+    let mut r = StreamResult::new();
     let period_s = period.as_secs_f64();
     'ticks: while let Some(k) = ticks.blocking_recv() {
         let (t, q, qd) = sample(k, period_s);
@@ -60,15 +53,11 @@ fn framed_stream(
                 Err(_) => break 'ticks,
             }
         };
-        let rtt = (epoch.elapsed() - t0).as_nanos().max(1) as u64;
+        let rtt_ns = (epoch.elapsed() - t0).as_nanos().max(1) as u64;
         if seq != k {
             r.reordered += 1;
         }
-        r.rtt.record(rtt).context("recording an RTT")?;
-        if rtt > period.as_nanos() as u64 {
-            r.late += 1;
-        }
-        r.received += 1;
+        r.answered(rtt_ns, 1, period)?;
     }
     Ok(r)
 }
@@ -86,29 +75,11 @@ pub(super) fn phase(plan: &FramedPlan, n: u64, period: Duration) -> Result<Phase
         .with_context(|| format!("opening a framed stream on session {id}"))?;
         streams.push(s);
     }
-    let epoch = Instant::now();
-    let mut ticks = Vec::with_capacity(streams.len());
-    let workers: Vec<_> = streams
-        .into_iter()
-        .map(|s| {
-            let (tx, rx) = mpsc::unbounded_channel();
-            ticks.push(tx);
-            std::thread::spawn(move || framed_stream(s, epoch, period, rx))
-        })
-        .collect();
-    let start = Instant::now() + Duration::from_millis(5);
-    let server_cpu = || plan.server_pid.as_deref().and_then(cpu_s_of);
-    let (cpu0, own0) = (server_cpu(), cpu_s_of("self"));
-    pace(start, period, n, ticks);
-    let mut total = Phase::empty();
-    for w in workers {
-        let r = w
-            .join()
-            .map_err(|_| anyhow::anyhow!("a framed stream thread panicked"))??;
-        total.add(&r, n)?;
-    }
-    total.elapsed = start.elapsed();
-    total.server_cpu_s = server_cpu().zip(cpu0).map(|(b, a)| b - a);
-    total.own_cpu_s = cpu_s_of("self").zip(own0).map(|(b, a)| b - a);
-    Ok(total)
+    threaded_phase(
+        streams,
+        n,
+        period,
+        plan.server_pid.as_deref(),
+        framed_stream,
+    )
 }

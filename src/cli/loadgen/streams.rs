@@ -39,6 +39,67 @@ pub(super) struct StreamResult {
     pub(super) rejected: u64,
 }
 
+impl StreamResult {
+    pub(super) fn new() -> Self {
+        Self {
+            rtt: histogram(),
+            received: 0,
+            late: 0,
+            reordered: 0,
+            rejected: 0,
+        }
+    }
+
+    /// `count` answers that took `rtt_ns` (late when longer than `period`).
+    pub(super) fn answered(&mut self, rtt_ns: u64, count: u64, period: Duration) -> Result<()> {
+        self.rtt
+            .record_n(rtt_ns, count)
+            .context("recording an RTT")?;
+        if rtt_ns > period.as_nanos() as u64 {
+            self.late += count;
+        }
+        self.received += count;
+        Ok(())
+    }
+}
+
+/// A phase of blocking streams (the floor's ping-pongs, the framed streams): each stream on a
+/// thread of its own running `stream` over its connection, ticked by one pacing thread on the
+/// gRPC phases' schedule. `server_pid`: whose CPU to count over the ticks.
+pub(super) fn threaded_phase<C: Send + 'static>(
+    conns: Vec<C>,
+    n: u64,
+    period: Duration,
+    server_pid: Option<&str>,
+    stream: fn(C, Instant, Duration, mpsc::UnboundedReceiver<u64>) -> Result<StreamResult>,
+) -> Result<Phase> {
+    let epoch = Instant::now();
+    let mut ticks = Vec::with_capacity(conns.len());
+    let workers: Vec<_> = conns
+        .into_iter()
+        .map(|c| {
+            let (tx, rx) = mpsc::unbounded_channel();
+            ticks.push(tx);
+            std::thread::spawn(move || stream(c, epoch, period, rx))
+        })
+        .collect();
+    let start = Instant::now() + Duration::from_millis(5);
+    let server_cpu = || server_pid.and_then(cpu_s_of);
+    let (cpu0, own0) = (server_cpu(), cpu_s_of("self"));
+    pace(start, period, n, ticks);
+    let mut total = Phase::empty();
+    for w in workers {
+        let r = w
+            .join()
+            .map_err(|_| anyhow::anyhow!("a stream thread panicked"))??;
+        total.add(&r, n)?;
+    }
+    total.elapsed = start.elapsed();
+    total.server_cpu_s = server_cpu().zip(cpu0).map(|(b, a)| b - a);
+    total.own_cpu_s = cpu_s_of("self").zip(own0).map(|(b, a)| b - a);
+    Ok(total)
+}
+
 /// One message of answers: the tick it answers and how many of its samples were answered with a
 /// torque and how many refused (1 and 0 for a single session's torque; a batch's counts).
 pub(super) struct Answer {
@@ -157,13 +218,7 @@ pub(super) async fn read_replies(
     period: Duration,
     done_sending: &tokio::sync::Notify,
 ) -> Result<StreamResult> {
-    let mut r = StreamResult {
-        rtt: histogram(),
-        received: 0,
-        late: 0,
-        reordered: 0,
-        rejected: 0,
-    };
+    let mut r = StreamResult::new();
     let mut expected = 0u64;
     let mut sending = true;
     while r.received + r.rejected < n * per_tick {
@@ -198,12 +253,7 @@ pub(super) async fn read_replies(
         if accepted == 0 {
             continue;
         }
-        let rtt = now.saturating_sub(t0).max(1);
-        r.rtt.record_n(rtt, accepted).context("recording an RTT")?;
-        if rtt > period.as_nanos() as u64 {
-            r.late += accepted;
-        }
-        r.received += accepted;
+        r.answered(now.saturating_sub(t0).max(1), accepted, period)?;
     }
     Ok(r)
 }

@@ -21,8 +21,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use tokio::sync::mpsc;
 
-use super::report::{histogram, Phase};
-use super::streams::{pace, StreamResult};
+use super::report::Phase;
+use super::streams::{threaded_phase, StreamResult};
 
 /// The frame's size: about what an encoded state sample takes on the wire.
 pub(super) const FRAME_BYTES: usize = 96;
@@ -177,13 +177,7 @@ fn floor_stream(
     period: Duration,
     mut ticks: mpsc::UnboundedReceiver<u64>,
 ) -> Result<StreamResult> {
-    let mut r = StreamResult {
-        rtt: histogram(),
-        received: 0,
-        late: 0,
-        reordered: 0,
-        rejected: 0,
-    };
+    let mut r = StreamResult::new();
     let mut frame = [0u8; FRAME_BYTES];
     while let Some(k) = ticks.blocking_recv() {
         frame[..8].copy_from_slice(&k.to_le_bytes());
@@ -191,15 +185,11 @@ fn floor_stream(
         if s.round_trip(&mut frame).is_err() {
             break;
         }
-        let rtt = (epoch.elapsed() - t0).as_nanos().max(1) as u64;
+        let rtt_ns = (epoch.elapsed() - t0).as_nanos().max(1) as u64;
         if u64::from_le_bytes(frame[..8].try_into().unwrap_or([0; 8])) != k {
             r.reordered += 1;
         }
-        r.rtt.record(rtt).context("recording an RTT")?;
-        if rtt > period.as_nanos() as u64 {
-            r.late += 1;
-        }
-        r.received += 1;
+        r.answered(rtt_ns, 1, period)?;
     }
     Ok(r)
 }
@@ -211,25 +201,5 @@ pub(super) fn phase(addr: &FloorAddr, streams: usize, n: u64, period: Duration) 
     for _ in 0..streams {
         conns.push(FloorConn::connect(addr)?);
     }
-    let epoch = Instant::now();
-    let mut ticks = Vec::with_capacity(streams);
-    let workers: Vec<_> = conns
-        .into_iter()
-        .map(|c| {
-            let (tx, rx) = mpsc::unbounded_channel();
-            ticks.push(tx);
-            std::thread::spawn(move || floor_stream(c, epoch, period, rx))
-        })
-        .collect();
-    let start = Instant::now() + Duration::from_millis(5);
-    pace(start, period, n, ticks);
-    let mut total = Phase::empty();
-    for w in workers {
-        let r = w
-            .join()
-            .map_err(|_| anyhow::anyhow!("a floor stream thread panicked"))??;
-        total.add(&r, n)?;
-    }
-    total.elapsed = start.elapsed();
-    Ok(total)
+    threaded_phase(conns, n, period, None, floor_stream)
 }
