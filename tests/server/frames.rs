@@ -18,6 +18,8 @@ use torqued::server::{self, auth::Tokens, ServeOptions};
 use torqued::wire::frames::{push_frame, Kind, MAGIC};
 use torqued::wire::proto::v1 as pb;
 
+use super::grpc_batch::short_move;
+
 const TOKEN_A: &str = "token-of-lab-a-0123456789";
 const TOKEN_B: &str = "token-of-lab-b-0123456789";
 
@@ -98,22 +100,6 @@ fn state(k: u64) -> pb::StateSample {
 }
 
 /// A minimum-jerk move ending at `end_s`: its trajectory-end event comes mid-run.
-fn short_move(end_s: f64) -> pb::TrajectoryUpdate {
-    pb::TrajectoryUpdate {
-        trajectory: Some(pb::Trajectory {
-            kind: Some(pb::trajectory::Kind::MinimumJerk(pb::MinimumJerk {
-                from_rad: vec![0.0; 4],
-                to_rad: vec![0.1, -0.1, 0.05, 0.2],
-                start_s: 0.0,
-                duration_s: end_s,
-            })),
-        }),
-        mode: pb::UpdateMode::Replace as i32,
-        splice_at_s: 0.0,
-        blend_s: 0.0,
-    }
-}
-
 fn bits(v: &[f64]) -> Vec<u64> {
     v.iter().map(|x| x.to_bits()).collect()
 }

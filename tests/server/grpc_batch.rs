@@ -98,8 +98,9 @@ fn bits(v: &[f64]) -> Vec<u64> {
     v.iter().map(|x| x.to_bits()).collect()
 }
 
-/// A minimum-jerk move that ends at `end_s`, so the trajectory-end event shows up mid-run.
-fn short_move(end_s: f64) -> pb::TrajectoryUpdate {
+/// A minimum-jerk move that ends at `end_s`, so the trajectory-end event shows up mid-run (also
+/// used by `frames.rs`).
+pub(super) fn short_move(end_s: f64) -> pb::TrajectoryUpdate {
     pb::TrajectoryUpdate {
         trajectory: Some(pb::Trajectory {
             kind: Some(pb::trajectory::Kind::MinimumJerk(pb::MinimumJerk {

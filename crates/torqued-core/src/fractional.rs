@@ -35,7 +35,7 @@
 //! ```
 
 use std::f64::consts::PI;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, PoisonError, Weak};
 
 use thiserror::Error;
 
@@ -106,9 +106,9 @@ pub fn gl_integral_weights(mu: f64, len: usize) -> Vec<f64> {
     w
 }
 
-/// An integral's tables, fixed by its order and step: shared by integrals of the same order and
-/// step ([`FractionalIntegral::empty_like`]), so a session whose joints share λ keeps one copy in
-/// the cache and each joint only its own history (1 KiB against 2.7 KiB with the tables).
+/// An integral's tables, fixed by its order and step: shared by every integral of the same order
+/// and step ([`KERNELS`]), so the joints and the sessions that share λ keep one copy in the cache
+/// and each joint only its own history (1 KiB against 2.7 KiB with the tables).
 #[derive(Debug)]
 struct Kernel {
     scale: f64,
@@ -116,6 +116,60 @@ struct Kernel {
     weights_rev: [f64; WINDOW],
     coef: [f64; POLE_SLOTS],
     decay: [f64; POLE_SLOTS],
+}
+
+/// The kernels in use, by the bits of (order, step): every integral of one order and step in the
+/// process reads one set of tables, so 100 sessions of one controller keep one copy in the cache
+/// rather than 100 (the tables are 1.7 KiB, a session's histories 4 KiB). Only setting an integral
+/// up takes the lock, never a push; an entry dies with the last integral using it.
+static KERNELS: Mutex<KernelTable> = Mutex::new(Vec::new());
+
+/// (the order's bits, the step's bits) and the tables, while any integral uses them.
+type KernelTable = Vec<((u64, u64), Weak<Kernel>)>;
+
+impl Kernel {
+    fn new(order: f64, step_s: f64) -> Self {
+        let w = gl_integral_weights(order, WINDOW);
+        let mut weights_rev = [0.0; WINDOW];
+        for (i, v) in weights_rev.iter_mut().enumerate() {
+            *v = w[WINDOW - 1 - i];
+        }
+        let s = pole_rates();
+        let c = pole_coefficients(order, &s);
+        // Slots past POLES keep coefficient and decay 0: they contribute nothing.
+        let mut coef = [0.0; POLE_SLOTS];
+        let mut decay = [0.0; POLE_SLOTS];
+        for k in 0..POLES {
+            // The tail starts at j = W: fold e^(−s_k W) into the coefficient.
+            coef[k] = c[k] * (-s[k] * WINDOW as f64).exp();
+            decay[k] = (-s[k]).exp();
+        }
+        Self {
+            scale: step_s.powf(order),
+            weights_rev,
+            coef,
+            decay,
+        }
+    }
+
+    /// The tables of this order and step: those already in use, or new ones.
+    fn shared(order: f64, step_s: f64) -> Arc<Self> {
+        let key = (order.to_bits(), step_s.to_bits());
+        // Nothing under the lock can leave the table half-changed (a retain, a push), so a
+        // panic elsewhere while it was held is no reason to stop: carry on with the table.
+        let mut table = KERNELS.lock().unwrap_or_else(PoisonError::into_inner);
+        table.retain(|(_, kernel)| kernel.strong_count() > 0);
+        if let Some(kernel) = table
+            .iter()
+            .find(|(k, _)| *k == key)
+            .and_then(|(_, kernel)| kernel.upgrade())
+        {
+            return kernel;
+        }
+        let kernel = Arc::new(Self::new(order, step_s));
+        table.push((key, Arc::downgrade(&kernel)));
+        kernel
+    }
 }
 
 /// The streaming GL integral of order μ with bounded cost per step.
@@ -138,30 +192,10 @@ impl FractionalIntegral {
         if !(step_s.is_finite() && step_s > 0.0) {
             return Err(FractionalError::Step(step_s));
         }
-        let w = gl_integral_weights(order, WINDOW);
-        let mut weights_rev = [0.0; WINDOW];
-        for (i, v) in weights_rev.iter_mut().enumerate() {
-            *v = w[WINDOW - 1 - i];
-        }
-        let s = pole_rates();
-        let c = pole_coefficients(order, &s);
-        // Slots past POLES keep coefficient and decay 0: they contribute nothing.
-        let mut coef = [0.0; POLE_SLOTS];
-        let mut decay = [0.0; POLE_SLOTS];
-        for k in 0..POLES {
-            // The tail starts at j = W: fold e^(−s_k W) into the coefficient.
-            coef[k] = c[k] * (-s[k] * WINDOW as f64).exp();
-            decay[k] = (-s[k]).exp();
-        }
         Ok(Self {
             order,
             step_s,
-            kernel: Arc::new(Kernel {
-                scale: step_s.powf(order),
-                weights_rev,
-                coef,
-                decay,
-            }),
+            kernel: Kernel::shared(order, step_s),
             buffer: [0.0; 2 * WINDOW],
             state: [0.0; POLE_SLOTS],
             n: 0,
@@ -420,6 +454,27 @@ mod tests {
             assert_eq!(a.d_lambda.to_bits(), b.d_lambda.to_bits(), "step {n}");
             assert_eq!(a.d_lambda_minus_1.to_bits(), b.d_lambda_minus_1.to_bits());
         }
+    }
+
+    /// Integrals set up apart share their tables when order and step agree, and only then.
+    #[test]
+    fn integrals_of_one_order_and_step_share_their_tables() {
+        let a = FractionalIntegral::new(0.37, 1e-3).unwrap();
+        let b = FractionalIntegral::new(0.37, 1e-3).unwrap();
+        assert!(Arc::ptr_eq(&a.kernel, &b.kernel));
+        let other_order = FractionalIntegral::new(0.38, 1e-3).unwrap();
+        let other_step = FractionalIntegral::new(0.37, 2e-3).unwrap();
+        assert!(!Arc::ptr_eq(&a.kernel, &other_order.kernel));
+        assert!(!Arc::ptr_eq(&a.kernel, &other_step.kernel));
+        assert_eq!(a.kernel.scale, 1e-3f64.powf(0.37));
+        assert_eq!(other_step.kernel.scale, 2e-3f64.powf(0.37));
+        // Once the last user is gone its tables go too; new ones are made alike.
+        let coef = a.kernel.coef;
+        let weak = Arc::downgrade(&a.kernel);
+        drop((a, b));
+        assert!(weak.upgrade().is_none());
+        let again = FractionalIntegral::new(0.37, 1e-3).unwrap();
+        assert_eq!(again.kernel.coef.map(f64::to_bits), coef.map(f64::to_bits));
     }
 
     /// The AVX build of `push` gives the portable build's bits, step for step: long enough for

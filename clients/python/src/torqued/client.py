@@ -236,13 +236,18 @@ class ControlStream(_Stream):
                           blend_s: float = 0.2) -> None:
         """Replaces the reference now, or splices it in at ``splice_at_s`` with a C² blend.
         A refusal arrives as ``Rejected`` from the next ``step``."""
-        if splice_at_s is None:
-            update = pb.TrajectoryUpdate(trajectory=trajectory, mode=pb.UPDATE_MODE_REPLACE)
-        else:
-            update = pb.TrajectoryUpdate(trajectory=trajectory, mode=pb.UPDATE_MODE_SPLICE,
-                                         splice_at_s=splice_at_s, blend_s=blend_s)
-        self._requests.put(pb.ControlRequest(trajectory=update))
+        self._requests.put(pb.ControlRequest(trajectory=trajectory_update(trajectory, splice_at_s, blend_s)))
 
+
+
+def trajectory_update(trajectory: pb.Trajectory, splice_at_s: Optional[float] = None,
+                      blend_s: float = 0.2) -> pb.TrajectoryUpdate:
+    """The update that replaces the reference now (``splice_at_s`` None) or splices it in at
+    ``splice_at_s`` with a C² blend of ``blend_s``: what every stream's ``update_trajectory`` sends."""
+    if splice_at_s is None:
+        return pb.TrajectoryUpdate(trajectory=trajectory, mode=pb.UPDATE_MODE_REPLACE)
+    return pb.TrajectoryUpdate(trajectory=trajectory, mode=pb.UPDATE_MODE_SPLICE,
+                               splice_at_s=splice_at_s, blend_s=blend_s)
 
 
 def _torque(t: pb.TorqueCommand) -> Torque:
@@ -293,7 +298,7 @@ class BatchStream(_Stream):
 
     def update_trajectory(self, session: int, trajectory: pb.Trajectory) -> None:
         """Replaces the reference of the ``session``-th attached session from its next sample."""
-        update = pb.TrajectoryUpdate(trajectory=trajectory, mode=pb.UPDATE_MODE_REPLACE)
+        update = trajectory_update(trajectory)
         self._requests.put(pb.BatchRequest(trajectory=pb.BatchTrajectoryUpdate(session=session, update=update)))
 
 

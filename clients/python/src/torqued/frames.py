@@ -22,7 +22,7 @@ import grpc
 
 from torqued.v1 import control_pb2 as pb
 
-from .client import Rejected, Torque, TorquedError, _torque
+from .client import Rejected, Torque, TorquedError, _torque, trajectory_update
 
 MAGIC = b"TQFRAME1"
 OPEN, REQUEST, RESPONSE, STATUS = 1, 2, 3, 4
@@ -89,12 +89,7 @@ class FramedStream:
     def update_trajectory(self, trajectory: pb.Trajectory, splice_at_s: Optional[float] = None,
                           blend_s: float = 0.2) -> None:
         """As ``ControlStream.update_trajectory``: a refusal arrives from the next ``step``."""
-        if splice_at_s is None:
-            update = pb.TrajectoryUpdate(trajectory=trajectory, mode=pb.UPDATE_MODE_REPLACE)
-        else:
-            update = pb.TrajectoryUpdate(trajectory=trajectory, mode=pb.UPDATE_MODE_SPLICE,
-                                         splice_at_s=splice_at_s, blend_s=blend_s)
-        self._send(REQUEST, pb.ControlRequest(trajectory=update))
+        self._send(REQUEST, pb.ControlRequest(trajectory=trajectory_update(trajectory, splice_at_s, blend_s)))
 
     def close(self) -> None:
         """Ends the stream; the server keeps the session for a re-attach."""
