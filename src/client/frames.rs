@@ -1,5 +1,6 @@
-//! The framed Control stream's client ([`crate::wire::frames`]): one session driven over the
-//! server's Unix socket with blocking reads and writes, for a client on the server's host. The
+//! The framed Control stream's client ([`crate::wire::frames`]): one session ([`FramedStream`])
+//! or a batch of them ([`FramedBatch`]) driven over the server's Unix socket with blocking reads
+//! and writes, for a client on the server's host. The
 //! session is created over gRPC as usual ([`super::Client::create_session`]); only its stream
 //! is framed. The answers are a Control stream's, to the bit.
 //!
@@ -88,7 +89,7 @@ impl FramedStream {
         let mut s = Self {
             reader: FrameReader::new(sock),
             writer,
-            out: opening(token, session_id),
+            out: opening(token, session_id, &[]),
             state: empty_state(),
             session: pb::Session::default(),
         };
@@ -151,13 +152,14 @@ impl FramedStream {
     }
 }
 
-/// The bytes a client opens with: the magic and its FrameOpen.
-fn opening(token: Option<&str>, session_id: &str) -> Vec<u8> {
+/// The bytes a client opens with: the magic and its FrameOpen (one session, or a batch).
+fn opening(token: Option<&str>, session_id: &str, session_ids: &[String]) -> Vec<u8> {
     let mut out = Vec::with_capacity(256);
     out.extend_from_slice(&MAGIC);
     let open = pb::FrameOpen {
         token: token.unwrap_or_default().to_string(),
         session_id: session_id.to_string(),
+        session_ids: session_ids.to_vec(),
     };
     push_frame(&mut out, Kind::Open, &open);
     out
@@ -201,11 +203,23 @@ fn set_state(
 
 /// A server frame read as what it says: a reply, or the status that ended the stream.
 fn server_message(kind: Kind, body: &[u8]) -> Result<pb::control_response::Msg, FramedError> {
+    server_frame::<pb::ControlResponse>(kind, body, Kind::Response)?
+        .msg
+        .ok_or_else(|| FramedError::Protocol("an empty ControlResponse".into()))
+}
+
+/// A server frame of kind `want` read as its message `M`; a FrameStatus as the status that
+/// ended the stream; anything else as a protocol error.
+fn server_frame<M: Message + Default>(
+    kind: Kind,
+    body: &[u8],
+    want: Kind,
+) -> Result<M, FramedError> {
+    if kind == want {
+        return M::decode(body)
+            .map_err(|e| FramedError::Protocol(format!("an unreadable {want:?} frame: {e}")));
+    }
     match kind {
-        Kind::Response => pb::ControlResponse::decode(body)
-            .map_err(|e| FramedError::Protocol(format!("an unreadable ControlResponse: {e}")))?
-            .msg
-            .ok_or_else(|| FramedError::Protocol("an empty ControlResponse".into())),
         Kind::Status => {
             let s = pb::FrameStatus::decode(body)
                 .map_err(|e| FramedError::Protocol(format!("an unreadable FrameStatus: {e}")))?;
@@ -215,10 +229,107 @@ fn server_message(kind: Kind, body: &[u8]) -> Result<pb::control_response::Msg, 
                 field: s.field,
             })
         }
-        Kind::Open | Kind::Request => Err(FramedError::Protocol(format!(
-            "a client's frame (kind {})",
+        _ => Err(FramedError::Protocol(format!(
+            "a {kind:?} frame (kind {}) where a {want:?} was due",
             kind as u8
         ))),
+    }
+}
+
+/// An attached framed batch: several sessions on one connection, each tick's samples in one
+/// BatchRequest and their answers in one BatchResponse — a ControlBatch stream
+/// ([`super::BatchStream`]) without HTTP/2, answered by the same server code, so to the bit.
+/// The sessions are created over gRPC as usual.
+pub struct FramedBatch {
+    reader: FrameReader<UnixStream>,
+    writer: UnixStream,
+    out: Vec<u8>,
+    /// The sessions as they were at the attach, in the open's order: `BatchSample.session`
+    /// indexes this.
+    pub sessions: Vec<pb::Session>,
+}
+
+impl FramedBatch {
+    /// Connects to the server's Unix socket at `path` and attaches `session_ids` (1 to 64, all
+    /// or none), as [`FramedStream::open`] does one.
+    pub fn open(
+        path: &Path,
+        token: Option<&str>,
+        session_ids: &[String],
+        timeout: Option<Duration>,
+    ) -> Result<Self, FramedError> {
+        let sock = UnixStream::connect(path).map_err(|source| FramedError::Connect {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        sock.set_read_timeout(timeout)?;
+        let writer = sock.try_clone()?;
+        let mut b = Self {
+            reader: FrameReader::new(sock),
+            writer,
+            out: opening(token, "", session_ids),
+            sessions: Vec::new(),
+        };
+        write_frames(&mut b.writer, &mut b.out)?;
+        b.sessions = match b.message()? {
+            pb::batch_response::Msg::Attached(a) => a.sessions,
+            other => {
+                return Err(FramedError::Protocol(format!(
+                    "{other:?} where a BatchAttached was due"
+                )))
+            }
+        };
+        Ok(b)
+    }
+
+    /// Sends any client message (a reused one allocates nothing once the first has been sent).
+    pub fn send(&mut self, msg: &pb::BatchRequest) -> Result<(), FramedError> {
+        push_frame(&mut self.out, Kind::BatchRequest, msg);
+        Ok(write_frames(&mut self.writer, &mut self.out)?)
+    }
+
+    /// The next server message ([`FramedStream::message`]'s errors).
+    pub fn message(&mut self) -> Result<pb::batch_response::Msg, FramedError> {
+        let (kind, body) = self.reader.next(MAX_BODY_BYTES)?;
+        server_frame::<pb::BatchResponse>(kind, body, Kind::BatchResponse)?
+            .msg
+            .ok_or_else(|| FramedError::Protocol("an empty BatchResponse".into()))
+    }
+
+    /// Sends one tick's message and waits for its replies. For a `SampleBatch` a reply batch
+    /// about other samples is skipped (one a timed-out `step` left behind, or a refused
+    /// trajectory update's): the one returned answers a sample of this seq.
+    pub fn step(&mut self, msg: &pb::BatchRequest) -> Result<pb::ReplyBatch, FramedError> {
+        self.send(msg)?;
+        let seq = match &msg.msg {
+            Some(pb::batch_request::Msg::Samples(b)) => b
+                .samples
+                .first()
+                .and_then(|s| s.state.as_ref())
+                .map(|s| s.seq),
+            _ => None,
+        };
+        loop {
+            let pb::batch_response::Msg::Replies(r) = self.message()? else {
+                continue;
+            };
+            if seq.is_none_or(|seq| r.replies.iter().any(|x| reply_seq(x) == Some(seq))) {
+                return Ok(r);
+            }
+        }
+    }
+}
+
+/// The sample a batch reply is about: a torque's seq, or a refused sample's.
+fn reply_seq(r: &pb::BatchReply) -> Option<u64> {
+    match &r.reply {
+        Some(pb::batch_reply::Reply::Torque(t)) => Some(t.seq),
+        Some(pb::batch_reply::Reply::Event(e))
+            if e.kind == pb::EventKind::SampleRejected as i32 =>
+        {
+            Some(e.seq)
+        }
+        _ => None,
     }
 }
 
@@ -241,7 +352,7 @@ pub async fn open_async(
     let (read, write) = sock.into_split();
     let mut writer = AsyncFramedWriter {
         half: write,
-        out: opening(token, session_id),
+        out: opening(token, session_id, &[]),
         state: empty_state(),
     };
     writer.flush().await?;

@@ -27,9 +27,9 @@ use crate::wire::stream_messages::{
 /// The most sessions one ControlBatch stream may carry.
 pub const MAX_BATCH_SESSIONS: usize = 64;
 
-/// A ControlBatch stream's sessions, in the order of its BatchAttach.
+/// A ControlBatch stream: its sessions and the client's messages.
 pub(super) struct BatchAttached {
-    held: Vec<Held>,
+    batch: HeldBatch,
     metrics: Arc<Metrics>,
     stopping: tokio::sync::watch::Receiver<bool>,
     inbound: Streaming<BatchRequestIn>,
@@ -42,13 +42,13 @@ pub(super) type Item = Result<BatchResponseOut, Status>;
 
 impl BatchAttached {
     pub(super) fn new(
-        held: Vec<Held>,
+        batch: HeldBatch,
         metrics: Arc<Metrics>,
         stopping: tokio::sync::watch::Receiver<bool>,
         inbound: Streaming<BatchRequestIn>,
     ) -> Self {
         Self {
-            held,
+            batch,
             metrics,
             stopping,
             inbound,
@@ -77,12 +77,7 @@ impl BatchAttached {
         }
         if !self.greeted {
             self.greeted = true;
-            let sessions = self.held.iter().map(|h| session_message(&h.info)).collect();
-            return Some(Ok(BatchResponseOut::Message(pb::BatchResponse {
-                msg: Some(pb::batch_response::Msg::Attached(pb::BatchAttached {
-                    sessions,
-                })),
-            })));
+            return Some(Ok(self.batch.attached_response()));
         }
         loop {
             let msg = match read(&mut self.inbound, &mut self.stopping).await {
@@ -93,27 +88,114 @@ impl BatchAttached {
                     return None;
                 }
             };
-            if let Some(h) = self.held.iter().find(|h| h.is_closed()) {
-                let status = Status::not_found(format!("session {} was closed", h.info.id));
+            if let Some(status) = self.batch.closed() {
                 return self.end_with(status);
             }
             let received = Instant::now();
             // Read in place: the message gives its buffers back to the pool when dropped.
-            let replies = match &msg.0.msg {
-                Some(pb::batch_request::Msg::Samples(batch)) => self.samples(batch),
-                Some(pb::batch_request::Msg::Trajectory(u)) => match self.update(u) {
-                    None => continue,
-                    Some(rejection) => Replies::one(rejection),
-                },
-                Some(pb::batch_request::Msg::Attach(_)) => {
-                    Replies::one(reply_event(0, second_attach_event()))
-                }
-                None => Replies::one(reply_event(0, empty_message_event())),
+            let Some(replies) = self.batch.answer(&msg.0) else {
+                continue;
             };
             // Per message: a batch's whole, decoded → its replies handed to the transport.
             self.metrics.reply.observe(received.elapsed());
             return Some(Ok(BatchResponseOut::Replies(replies)));
         }
+    }
+}
+
+/// A batch's sessions, in the order of its attach, and the per-message work both transports
+/// share (a ControlBatch stream and a framed batch, [`super::frames`]): the same messages give
+/// the same replies, to the bit.
+pub(super) struct HeldBatch {
+    held: Vec<Held>,
+    metrics: Arc<Metrics>,
+}
+
+/// Why a batch could not be attached: the status and the field at fault
+/// (`attach.session_ids[i]` on a ControlBatch stream, `open.session_ids[i]` on a framed one).
+pub(super) struct BatchRefusal {
+    pub(super) status: Status,
+    pub(super) field: String,
+}
+
+impl HeldBatch {
+    /// Takes the cores of `ids` with `hold`, all or none: 1 to [`MAX_BATCH_SESSIONS`] distinct
+    /// sessions. On a refusal (naming `{prefix}[i]`, the first that could not be held) the cores
+    /// already taken go back to the registry as they drop.
+    pub(super) fn hold_all(
+        ids: &[String],
+        prefix: &str,
+        metrics: Arc<Metrics>,
+        mut hold: impl FnMut(&str) -> Result<Held, Status>,
+    ) -> Result<Self, BatchRefusal> {
+        if ids.is_empty() || ids.len() > MAX_BATCH_SESSIONS {
+            return Err(BatchRefusal {
+                status: Status::invalid_argument(format!(
+                    "{prefix}: must name 1 to {MAX_BATCH_SESSIONS} sessions, got {}",
+                    ids.len()
+                )),
+                field: prefix.to_string(),
+            });
+        }
+        let mut held = Vec::with_capacity(ids.len());
+        for (i, id) in ids.iter().enumerate() {
+            let field = format!("{prefix}[{i}]");
+            if let Some(j) = ids[..i].iter().position(|earlier| earlier == id) {
+                return Err(BatchRefusal {
+                    status: Status::invalid_argument(format!(
+                        "{field}: session {id} is already named at [{j}]"
+                    )),
+                    field,
+                });
+            }
+            match hold(id) {
+                Ok(h) => held.push(h),
+                Err(e) => {
+                    return Err(BatchRefusal {
+                        status: Status::new(e.code(), format!("{field}: {}", e.message())),
+                        field,
+                    })
+                }
+            }
+        }
+        Ok(Self { held, metrics })
+    }
+
+    /// How many sessions the batch carries.
+    pub(super) fn len(&self) -> usize {
+        self.held.len()
+    }
+
+    /// The reply that greets an attached batch: its sessions, in the attach's order.
+    pub(super) fn attached_response(&self) -> BatchResponseOut {
+        let sessions = self.held.iter().map(|h| session_message(&h.info)).collect();
+        BatchResponseOut::Message(pb::BatchResponse {
+            msg: Some(pb::batch_response::Msg::Attached(pb::BatchAttached {
+                sessions,
+            })),
+        })
+    }
+
+    /// NOT_FOUND naming the first of the sessions that was closed (CloseSession) while the
+    /// batch held it, if any: the stream ends with it.
+    pub(super) fn closed(&self) -> Option<Status> {
+        self.held
+            .iter()
+            .find(|h| h.is_closed())
+            .map(|h| Status::not_found(format!("session {} was closed", h.info.id)))
+    }
+
+    /// Answers one client message (not the attach that opened the stream: a second one is
+    /// refused); `None` for an accepted trajectory update, which has no answer.
+    pub(super) fn answer(&mut self, msg: &pb::BatchRequest) -> Option<Replies> {
+        Some(match &msg.msg {
+            Some(pb::batch_request::Msg::Samples(batch)) => self.samples(batch),
+            Some(pb::batch_request::Msg::Trajectory(u)) => Replies::one(self.update(u)?),
+            Some(pb::batch_request::Msg::Attach(_)) => {
+                Replies::one(reply_event(0, second_attach_event()))
+            }
+            None => Replies::one(reply_event(0, empty_message_event())),
+        })
     }
 
     /// One reply per sample, in order (plus a trajectory-end event after a torque that ended

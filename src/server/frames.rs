@@ -1,19 +1,21 @@
 //! The framed Control stream (format: [`crate::wire::frames`]) on the server's Unix sockets, for
-//! a client on the same host: one session per connection, served by a thread of its own with
-//! blocking reads and writes, so a sample costs one `read` and one `write` and no runtime
-//! wake-up (over gRPC it crosses h2's connection task, tonic's codec and the runtime's epoll on
-//! each side: issue 17).
+//! a client on the same host: one session per connection (or one batch of them), served by a
+//! thread of its own with blocking reads and writes, so a message costs one `read` and one
+//! `write` and no runtime wake-up (over gRPC it crosses h2's connection task, tonic's codec and
+//! the runtime's epoll on each side: issue 17).
 //!
-//! The messages and their answers are the Control stream's: [`Held::control`] answers both, so
-//! the same samples give the same torques to the bit. Access is the socket's (file permissions,
+//! The messages and their answers are the Control stream's ([`Held::control`] answers both) or,
+//! after a batch open, the ControlBatch stream's ([`HeldBatch::answer`] answers both), so the
+//! same samples give the same torques to the bit. Access is the socket's (file permissions,
 //! [`super::listener::bind_unix`]), plus the server's tokens when it has any (`FrameOpen.token`).
 //! A connection's first byte says which protocol it speaks ([`sniff`]): gRPC and frames share
 //! the socket.
 //!
 //! A thread per connection is the price of the blocking loop; it is bounded by the server's
-//! session limit (each framed connection holds at most one session), and a connection that does
-//! not open a session within the attach timeout is closed.
+//! session limit (each framed connection holds at least one session), and a connection that does
+//! not open within the attach timeout is closed.
 
+use std::borrow::Cow;
 use std::os::unix::io::AsRawFd;
 use std::os::unix::net::UnixStream;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -24,6 +26,7 @@ use prost::Message;
 use tonic::Status;
 
 use super::auth::{Principal, Tokens};
+use super::batch_stream::HeldBatch;
 use super::registry::Registry;
 use super::stream::{stopping_status, Answer, Held};
 use crate::telemetry::Metrics;
@@ -31,7 +34,7 @@ use crate::wire::frames::{
     push_frame, write_frames, FrameError, FrameReader, Kind, MAX_BODY_BYTES,
 };
 use crate::wire::proto::v1 as pb;
-use crate::wire::stream_messages::ControlRequestIn;
+use crate::wire::stream_messages::{BatchRequestIn, BatchResponseOut, ControlRequestIn};
 
 /// How often an idle framed stream looks whether the server is stopping (a blocked read cannot
 /// be woken otherwise; a busy one looks at every message).
@@ -111,31 +114,35 @@ impl Frames {
 
     fn connection(&self, mut conn: Conn, accepted: Instant) {
         let ending = match self.open(&mut conn, accepted) {
-            Ok(held) => {
+            Ok(Opened::One(held)) => {
                 tracing::info!(session = %held.info.id, "framed stream attached");
-                self.run(&mut conn, held)
+                self.run(&mut conn, *held)
+            }
+            Ok(Opened::Batch(batch)) => {
+                tracing::info!(sessions = batch.len(), "framed batch attached");
+                self.run_batch(&mut conn, batch)
             }
             Err(ending) => ending,
         };
         if let Ending::Refused(status, field) = ending {
-            conn.end(&self.metrics, status, field);
+            conn.end(&self.metrics, status, &field);
         }
     }
 
-    /// The magic and the FrameOpen, within the attach timeout; the session's core, and the
-    /// Attached reply sent.
-    fn open(&self, conn: &mut Conn, accepted: Instant) -> Result<Held, Ending> {
+    /// The magic and the FrameOpen, within the attach timeout; the session's core (or, for a
+    /// batch open, the sessions' cores), and the Attached (BatchAttached) reply sent.
+    fn open(&self, conn: &mut Conn, accepted: Instant) -> Result<Opened, Ending> {
         let deadline = accepted + self.attach_timeout;
         self.within(conn, deadline, "magic", |r| r.read_magic())?;
         let open = self.within(conn, deadline, "open", |r| {
             Ok(match r.next(MAX_BODY_BYTES)? {
                 (Kind::Open, body) => pb::FrameOpen::decode(body).map_err(|e| {
-                    Ending::Refused(
+                    refused(
                         Status::invalid_argument(format!("frame.body: not a FrameOpen: {e}")),
                         "frame.body",
                     )
                 }),
-                (kind, _) => Err(Ending::Refused(
+                (kind, _) => Err(refused(
                     Status::invalid_argument(format!(
                         "frame.kind: the first frame must be a FrameOpen (kind 1), not kind {}",
                         kind as u8
@@ -146,22 +153,51 @@ impl Frames {
         })??;
         let caller = self
             .caller(&open.token)
-            .map_err(|s| Ending::Refused(s, "open.token"))?;
-        let (core, info, closed) = self
-            .registry
-            .attach(&open.session_id, &caller)
-            .map_err(|s| Ending::Refused(s, "open.session_id"))?;
-        let held = Held::new(
-            core,
-            info,
-            closed,
-            self.registry.clone(),
-            self.metrics.clone(),
-        );
+            .map_err(|s| refused(s, "open.token"))?;
+        let hold = |id: &str| -> Result<Held, Status> {
+            let (core, info, closed) = self.registry.attach(id, &caller)?;
+            Ok(Held::new(
+                core,
+                info,
+                closed,
+                self.registry.clone(),
+                self.metrics.clone(),
+            ))
+        };
+        let opened = match (open.session_id.is_empty(), open.session_ids.is_empty()) {
+            (false, true) => {
+                let held = hold(&open.session_id).map_err(|s| refused(s, "open.session_id"))?;
+                push_frame(&mut conn.out, Kind::Response, &held.attached_response());
+                Opened::One(Box::new(held))
+            }
+            (true, false) => {
+                let batch = HeldBatch::hold_all(
+                    &open.session_ids,
+                    "open.session_ids",
+                    self.metrics.clone(),
+                    hold,
+                )
+                .map_err(|r| refused(r.status, r.field))?;
+                push_frame(
+                    &mut conn.out,
+                    Kind::BatchResponse,
+                    &batch.attached_response(),
+                );
+                Opened::Batch(batch)
+            }
+            _ => {
+                return Err(refused(
+                    Status::invalid_argument(
+                        "open.session_id: name one session (session_id) or a batch \
+                         (session_ids), not both or neither",
+                    ),
+                    "open.session_id",
+                ))
+            }
+        };
         self.metrics.framed_streams.fetch_add(1, Ordering::Relaxed);
-        push_frame(&mut conn.out, Kind::Response, &held.attached_response());
         conn.send().map_err(|_| Ending::Gone)?;
-        Ok(held)
+        Ok(opened)
     }
 
     /// `read` until it gives its result (a timeout loses nothing: it is called again), the
@@ -175,11 +211,11 @@ impl Frames {
     ) -> Result<T, Ending> {
         loop {
             if *self.stopping.borrow() {
-                return Err(Ending::Refused(stopping_status(), ""));
+                return Err(refused(stopping_status(), ""));
             }
             let left = deadline.saturating_duration_since(Instant::now());
             if left.is_zero() {
-                return Err(Ending::Refused(
+                return Err(refused(
                     Status::deadline_exceeded(format!(
                         "attach: no FrameOpen within {} s of connecting",
                         self.attach_timeout.as_secs_f64()
@@ -216,13 +252,13 @@ impl Frames {
         conn.set_timeout(STOP_POLL);
         loop {
             if *self.stopping.borrow() {
-                return Ending::Refused(stopping_status(), "");
+                return refused(stopping_status(), "");
             }
             let msg = match conn.reader.next(MAX_BODY_BYTES) {
                 Ok((Kind::Request, body)) => match ControlRequestIn::decode(body) {
                     Ok(m) => m,
                     Err(e) => {
-                        return Ending::Refused(
+                        return refused(
                             Status::invalid_argument(format!(
                                 "frame.body: not a ControlRequest: {e}"
                             )),
@@ -231,7 +267,7 @@ impl Frames {
                     }
                 },
                 Ok((kind, _)) => {
-                    return Ending::Refused(
+                    return refused(
                         Status::invalid_argument(format!(
                             "frame.kind: a client sends ControlRequests (kind 2) after its \
                              FrameOpen, not kind {}",
@@ -244,7 +280,7 @@ impl Frames {
                 Err(e) => return refusal(e),
             };
             if held.is_closed() {
-                return Ending::Refused(Status::not_found("the session was closed"), "");
+                return refused(Status::not_found("the session was closed"), "");
             }
             let received = Instant::now();
             match held.control(&msg.0, received) {
@@ -263,6 +299,68 @@ impl Frames {
     }
 }
 
+impl Frames {
+    /// Answers every BatchRequest until the client leaves (the sessions are kept for a
+    /// re-attach) or the stream must end with a status: the ControlBatch stream's loop
+    /// ([`HeldBatch::answer`]), with a read and a write for transport.
+    fn run_batch(&self, conn: &mut Conn, mut batch: HeldBatch) -> Ending {
+        conn.set_timeout(STOP_POLL);
+        loop {
+            if *self.stopping.borrow() {
+                return refused(stopping_status(), "");
+            }
+            let msg = match conn.reader.next(MAX_BODY_BYTES) {
+                Ok((Kind::BatchRequest, body)) => match BatchRequestIn::decode(body) {
+                    Ok(m) => m,
+                    Err(e) => {
+                        return refused(
+                            Status::invalid_argument(format!(
+                                "frame.body: not a BatchRequest: {e}"
+                            )),
+                            "frame.body",
+                        )
+                    }
+                },
+                Ok((kind, _)) => {
+                    return refused(
+                        Status::invalid_argument(format!(
+                            "frame.kind: after a batch open a client sends BatchRequests \
+                             (kind 5), not kind {}",
+                            kind as u8
+                        )),
+                        "frame.kind",
+                    )
+                }
+                Err(e) if e.is_timeout() => continue,
+                Err(e) => return refusal(e),
+            };
+            if let Some(status) = batch.closed() {
+                return refused(status, "");
+            }
+            let received = Instant::now();
+            let Some(replies) = batch.answer(&msg.0) else {
+                continue;
+            };
+            push_frame(
+                &mut conn.out,
+                Kind::BatchResponse,
+                &BatchResponseOut::Replies(replies),
+            );
+            self.metrics.reply.observe(received.elapsed());
+            if conn.send().is_err() {
+                return Ending::Gone;
+            }
+        }
+    }
+}
+
+/// What a FrameOpen attached.
+enum Opened {
+    /// Boxed: a session's held core is large beside a batch's list (once per open).
+    One(Box<Held>),
+    Batch(HeldBatch),
+}
+
 /// One of the `active` connections, given back when dropped.
 struct Slot(Arc<AtomicUsize>);
 
@@ -275,21 +373,26 @@ impl Drop for Slot {
 /// How a framed stream ends.
 enum Ending {
     /// With a FrameStatus telling why, and the part at fault ("" for none).
-    Refused(Status, &'static str),
+    Refused(Status, Cow<'static, str>),
     /// The client left or the connection failed: nobody to tell.
     Gone,
+}
+
+/// Ends with a FrameStatus: `status`, and `field` the part at fault ("" for none).
+fn refused(status: Status, field: impl Into<Cow<'static, str>>) -> Ending {
+    Ending::Refused(status, field.into())
 }
 
 /// How a stream that could not be read ends.
 fn refusal(e: FrameError) -> Ending {
     match e {
         FrameError::Closed | FrameError::Truncated | FrameError::Io(_) => Ending::Gone,
-        FrameError::BadMagic => Ending::Refused(Status::invalid_argument(e.to_string()), "magic"),
+        FrameError::BadMagic => refused(Status::invalid_argument(e.to_string()), "magic"),
         FrameError::UnknownKind(_) => {
-            Ending::Refused(Status::invalid_argument(e.to_string()), "frame.kind")
+            refused(Status::invalid_argument(e.to_string()), "frame.kind")
         }
         FrameError::TooLong { .. } => {
-            Ending::Refused(Status::resource_exhausted(e.to_string()), "frame.length")
+            refused(Status::resource_exhausted(e.to_string()), "frame.length")
         }
     }
 }

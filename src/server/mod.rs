@@ -337,40 +337,22 @@ impl Service {
                 "attach: the first message of a ControlBatch stream must be an attach",
             ));
         };
-        let ids = &attach.session_ids;
-        if ids.is_empty() || ids.len() > MAX_BATCH_SESSIONS {
-            return Err(convert::invalid(
-                "attach.session_ids",
-                format!(
-                    "must name 1 to {MAX_BATCH_SESSIONS} sessions, got {}",
-                    ids.len()
-                ),
-            )
-            .into());
-        }
-        let mut held = Vec::with_capacity(ids.len());
-        for (i, id) in ids.iter().enumerate() {
-            if let Some(j) = ids[..i].iter().position(|earlier| earlier == id) {
-                return Err(convert::invalid(
-                    &format!("attach.session_ids[{i}]"),
-                    format!("session {id} is already named at [{j}]"),
-                )
-                .into());
+        let batch = batch_stream::HeldBatch::hold_all(
+            &attach.session_ids,
+            "attach.session_ids",
+            self.metrics.clone(),
+            |id| self.hold(id, &caller),
+        )
+        .map_err(|refusal| {
+            let mut status = refusal.status;
+            if let Ok(v) = refusal.field.parse() {
+                status.metadata_mut().insert(convert::FIELD_TRAILER, v);
             }
-            // On an error the cores already taken go back to the registry as `held` drops.
-            let h = self.hold(id, &caller).map_err(|e| {
-                let field = format!("attach.session_ids[{i}]");
-                let mut s = Status::new(e.code(), format!("{field}: {}", e.message()));
-                if let Ok(v) = field.parse() {
-                    s.metadata_mut().insert(convert::FIELD_TRAILER, v);
-                }
-                s
-            })?;
-            held.push(h);
-        }
-        tracing::info!(sessions = held.len(), owner = %caller, "batch stream attached");
+            status
+        })?;
+        tracing::info!(sessions = batch.len(), owner = %caller, "batch stream attached");
         let attached = batch_stream::BatchAttached::new(
-            held,
+            batch,
             self.metrics.clone(),
             self.stopping.clone(),
             inbound,

@@ -6,7 +6,7 @@
 //! |---|---|---|
 //! | `torqued_sessions` | gauge | sessions hosted |
 //! | `torqued_streams_attached` | gauge | Control streams attached |
-//! | `torqued_framed_streams_total` | counter | framed Control streams attached (`docs/frames.md`; also counted in the gauge while attached) |
+//! | `torqued_framed_streams_total` | counter | framed connections attached (`docs/frames.md`; a framed batch counts once; its sessions are counted in the gauge while attached) |
 //! | `torqued_samples_total` | counter | state samples answered with a torque (rate = samples/s) |
 //! | `torqued_samples_rejected_total` | counter | state samples refused |
 //! | `torqued_trajectory_updates_total{result}` | counter | trajectory updates, `accepted` / `rejected` |
@@ -87,7 +87,7 @@ impl Metrics {
         );
         let _ = writeln!(
             out,
-            "# HELP torqued_framed_streams_total Framed Control streams attached.\n\
+            "# HELP torqued_framed_streams_total Framed connections attached (a batch counts once).\n\
              # TYPE torqued_framed_streams_total counter\ntorqued_framed_streams_total {}",
             load(&self.framed_streams)
         );

@@ -8,6 +8,7 @@
 //! frame             u32 LE body length | u8 kind | body (protobuf)
 //! kinds             1 FrameOpen, 2 ControlRequest (client → server)
 //!                   3 ControlResponse, 4 FrameStatus (server → client; a status ends it)
+//!                   5 BatchRequest (client), 6 BatchResponse (server): a batch open's stream
 //! ```
 //!
 //! Why a second transport: one session's Control round trip over gRPC costs ≈ 2.5–4× the bare
@@ -32,7 +33,8 @@ pub const MAX_BODY_BYTES: usize = super::MAX_MESSAGE_BYTES;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u8)]
 pub enum Kind {
-    /// `FrameOpen`: the token and the session to attach (client, first frame).
+    /// `FrameOpen`: the token and the session (or, for a batch, the sessions) to attach
+    /// (client, first frame).
     Open = 1,
     /// `ControlRequest` (client).
     Request = 2,
@@ -40,6 +42,10 @@ pub enum Kind {
     Response = 3,
     /// `FrameStatus` (server): why the stream ends; the server closes after it.
     Status = 4,
+    /// `BatchRequest` (client, after a batch open): the ControlBatch stream's messages.
+    BatchRequest = 5,
+    /// `BatchResponse` (server, after a batch open).
+    BatchResponse = 6,
 }
 
 impl Kind {
@@ -49,6 +55,8 @@ impl Kind {
             2 => Kind::Request,
             3 => Kind::Response,
             4 => Kind::Status,
+            5 => Kind::BatchRequest,
+            6 => Kind::BatchResponse,
             _ => return None,
         })
     }
@@ -65,7 +73,10 @@ pub enum FrameError {
     Truncated,
     #[error("frame.length: {len} bytes, more than the {max} allowed")]
     TooLong { len: usize, max: usize },
-    #[error("frame.kind: {0} is no frame kind (1 open, 2 request, 3 response, 4 status)")]
+    #[error(
+        "frame.kind: {0} is no frame kind (1 open, 2 request, 3 response, 4 status, \
+         5 batch request, 6 batch response)"
+    )]
     UnknownKind(u8),
     #[error("magic: the stream does not start with \"TQFRAME1\"")]
     BadMagic,

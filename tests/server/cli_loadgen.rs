@@ -78,8 +78,10 @@ fn a_short_run_prints_one_json_object_with_every_sample_answered() {
 
 #[test]
 fn batch_puts_each_connections_sessions_on_one_stream_and_answers_every_sample() {
+    // With --unix, also over the socket and in a framed batch per connection.
     let out = common::torqued(&[
         "loadgen",
+        "--unix",
         "--sessions",
         "5",
         "--connections",
@@ -110,7 +112,24 @@ fn batch_puts_each_connections_sessions_on_one_stream_and_answers_every_sample()
     assert_eq!(v["rejected"], 0);
     assert_eq!(v["echo_lost"], 0);
     assert_eq!(v["tcp_lost"], 0);
-    for key in ["server_cpu_us_per_sample", "echo_server_cpu_us_per_sample"] {
+    for (sent, received, lost) in [
+        ("unix_sent", "unix_received", "unix_lost"),
+        (
+            "unix_frames_sent",
+            "unix_frames_received",
+            "unix_frames_lost",
+        ),
+    ] {
+        assert_eq!(v[sent], 500, "{sent} in {v}");
+        assert_eq!(v[received], 500, "{received} in {v}");
+        assert_eq!(v[lost], 0, "{lost} in {v}");
+    }
+    assert_eq!(v["unix_frames_reordered"], 0);
+    for key in [
+        "server_cpu_us_per_sample",
+        "echo_server_cpu_us_per_sample",
+        "unix_frames_server_cpu_us_per_sample",
+    ] {
         assert!(v[key].as_f64().is_some_and(|x| x >= 0.0), "{key} in {v}");
     }
 }

@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use prost::Message;
 use tonic::Code;
-use torqued::client::frames::{FramedError, FramedStream};
+use torqued::client::frames::{FramedBatch, FramedError, FramedStream};
 use torqued::client::{preset_request, Client, ClientConfig, ControlStream, Reply};
 use torqued::server::listener::ListenAddr;
 use torqued::server::{self, auth::Tokens, ServeOptions};
@@ -238,6 +238,203 @@ async fn a_framed_stream_answers_as_a_control_stream_does_bit_for_bit() {
     assert_eq!(pb::control_response::Msg::Event(e), from_grpc);
 }
 
+fn open_batch(path: &Path, ids: &[String]) -> Result<FramedBatch, FramedError> {
+    FramedBatch::open(path, None, ids, Some(Duration::from_secs(20)))
+}
+
+/// A framed batch answers as a ControlBatch stream does, to the bit: three sessions on each,
+/// the same messages — a trajectory update, samples in reverse order, a NaN sample, a sample
+/// naming no session, a restart, the trajectory's end — reply for reply; a second attach is
+/// refused by an event naming `attach`; and a wrong batch open (a repeated, unknown or busy
+/// entry, too many, neither or both kinds of open, a wrong frame after it) is refused by code
+/// and part, changing nothing (the sessions then attach).
+#[tokio::test]
+async fn a_framed_batch_answers_as_a_control_batch_stream_does_bit_for_bit() {
+    let served = serve("batch", ServeOptions::default()).await;
+    let mut client = grpc(&served.url, None).await;
+    let (mut on_grpc, mut on_frames) = (Vec::new(), Vec::new());
+    for _ in 0..3 {
+        on_grpc.push(create(&mut client).await);
+        on_frames.push(create(&mut client).await);
+    }
+    let busy = create(&mut client).await;
+    let path = served.path.clone();
+    // Refusals first: each names the entry at fault and takes no session (the sessions named
+    // before it are given back: the batch below attaches them).
+    let (p, ids, b2) = (path.clone(), on_frames.clone(), busy.clone());
+    let (holder, refused) = blocking(move || {
+        let holder = open(&p, None, &b2).unwrap();
+        let refused = match open_batch(&p, &[ids[0].clone(), b2]) {
+            Err(FramedError::Ended { code, field, .. }) => (code, field),
+            other => panic!("a batch with a busy session: {:?}", other.map(|_| ())),
+        };
+        (holder, refused)
+    })
+    .await;
+    assert_eq!(
+        refused,
+        (Code::FailedPrecondition, "open.session_ids[1]".to_string())
+    );
+    // Both a session and a batch named; then a single-stream frame after a batch open.
+    let (p, ids) = (path.clone(), on_frames.clone());
+    let (both, wrong_kind) = blocking(move || {
+        let both = raw_status(
+            &p,
+            &frame(
+                Kind::Open,
+                &pb::FrameOpen {
+                    session_id: ids[0].clone(),
+                    session_ids: vec![ids[1].clone()],
+                    ..Default::default()
+                },
+            ),
+        );
+        let mut s = UnixStream::connect(&p).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+        let mut bytes = frame(
+            Kind::Open,
+            &pb::FrameOpen {
+                session_ids: vec![ids[1].clone()],
+                ..Default::default()
+            },
+        );
+        push_frame(&mut bytes, Kind::Request, &pb::ControlRequest::default());
+        s.write_all(&bytes).unwrap();
+        let mut reader = torqued::wire::frames::FrameReader::new(s);
+        assert_eq!(reader.next(1 << 20).unwrap().0, Kind::BatchResponse);
+        let (kind, body) = reader.next(1 << 20).unwrap();
+        assert_eq!(kind, Kind::Status);
+        (both, pb::FrameStatus::decode(body).unwrap())
+    })
+    .await;
+    assert_eq!(
+        (both.code, both.field.as_str()),
+        (Code::InvalidArgument as i32, "open.session_id")
+    );
+    assert_eq!(
+        (wrong_kind.code, wrong_kind.field.as_str()),
+        (Code::InvalidArgument as i32, "frame.kind")
+    );
+    drop(holder);
+    let ids = vec![
+        on_frames[0].clone(),
+        on_frames[1].clone(),
+        on_frames[0].clone(),
+    ];
+    let unknown = vec![on_frames[0].clone(), "no-such-session".to_string()];
+    let too_many: Vec<String> = (0..65).map(|i| format!("s{i}")).collect();
+    let p = path.clone();
+    let refusals = blocking(move || {
+        [ids, unknown, too_many, Vec::new()].map(|ids| match open_batch(&p, &ids) {
+            Err(FramedError::Ended { code, field, .. }) => (code, field),
+            Err(e) => panic!("not a status: {e}"),
+            Ok(_) => panic!("a wrong batch opened"),
+        })
+    })
+    .await;
+    assert_eq!(
+        refusals,
+        [
+            (Code::InvalidArgument, "open.session_ids[2]".to_string()),
+            (Code::NotFound, "open.session_ids[1]".to_string()),
+            (Code::InvalidArgument, "open.session_ids".to_string()),
+            // Neither a session nor a batch.
+            (Code::InvalidArgument, "open.session_id".to_string()),
+        ]
+    );
+
+    let mut batch = client.open_batch(&on_grpc).await.unwrap();
+    let (p, ids) = (path.clone(), on_frames.clone());
+    let mut framed = blocking(move || open_batch(&p, &ids).unwrap()).await;
+    let attached: Vec<_> = framed.sessions.iter().map(|s| s.id.clone()).collect();
+    assert_eq!(attached, on_frames, "in the open's order");
+    assert!(framed
+        .sessions
+        .iter()
+        .all(|s| s.state == pb::SessionState::Attached as i32));
+
+    batch.update_trajectory(1, short_move(0.05)).await.unwrap();
+    let update = pb::BatchRequest {
+        msg: Some(pb::batch_request::Msg::Trajectory(
+            pb::BatchTrajectoryUpdate {
+                session: 1,
+                update: Some(short_move(0.05)),
+            },
+        )),
+    };
+    framed = blocking(move || {
+        framed.send(&update).unwrap();
+        framed
+    })
+    .await;
+    let (mut torques, mut events) = (0, 0);
+    for k in 0..120u64 {
+        let mut samples: Vec<pb::BatchSample> = (0..3u32)
+            .rev()
+            .map(|session| pb::BatchSample {
+                session,
+                state: Some(state(k)),
+            })
+            .collect();
+        if k == 30 {
+            samples[0].state.as_mut().unwrap().q_rad[1] = f64::NAN;
+        }
+        if k == 50 {
+            samples.push(pb::BatchSample {
+                session: 7,
+                state: Some(state(k)),
+            });
+        }
+        let from_grpc = tokio::time::timeout(Duration::from_secs(20), batch.step(samples.clone()))
+            .await
+            .unwrap()
+            .unwrap();
+        let msg = pb::BatchRequest {
+            msg: Some(pb::batch_request::Msg::Samples(pb::SampleBatch { samples })),
+        };
+        let (f, from_frames) = blocking(move || {
+            let r = framed.step(&msg).unwrap();
+            (framed, r.replies)
+        })
+        .await;
+        framed = f;
+        assert_eq!(from_grpc.len(), from_frames.len(), "step {k}");
+        for (g, f) in from_grpc.iter().zip(&from_frames) {
+            match (&g.reply, &f.reply) {
+                (
+                    Some(pb::batch_reply::Reply::Torque(gt)),
+                    Some(pb::batch_reply::Reply::Torque(ft)),
+                ) => {
+                    torques += 1;
+                    assert_eq!(bits(&gt.tau_nm), bits(&ft.tau_nm), "step {k}");
+                }
+                (
+                    Some(pb::batch_reply::Reply::Event(_)),
+                    Some(pb::batch_reply::Reply::Event(_)),
+                ) => events += 1,
+                other => panic!("step {k}: different answers {other:?}"),
+            }
+            assert_eq!(g, f, "step {k}");
+        }
+    }
+    // Three a step, but the NaN sample; the NaN, the unknown session, the trajectory's end.
+    assert_eq!((torques, events), (359, 3));
+    let again = pb::BatchRequest {
+        msg: Some(pb::batch_request::Msg::Attach(pb::BatchAttach {
+            session_ids: on_frames.clone(),
+        })),
+    };
+    let reply = blocking(move || framed.step(&again).unwrap()).await;
+    let [pb::BatchReply {
+        reply: Some(pb::batch_reply::Reply::Event(e)),
+        ..
+    }] = &reply.replies[..]
+    else {
+        panic!("a second attach: {reply:?}");
+    };
+    assert_eq!(e.field, "attach");
+}
+
 /// Writes raw bytes to the socket and reads the FrameStatus the server answers with.
 fn raw_status(path: &Path, bytes: &[u8]) -> pb::FrameStatus {
     let mut s = UnixStream::connect(path).unwrap();
@@ -264,6 +461,7 @@ fn open_frame(token: &str, id: &str) -> Vec<u8> {
         &pb::FrameOpen {
             token: token.into(),
             session_id: id.into(),
+            ..Default::default()
         },
     )
 }
@@ -410,10 +608,11 @@ async fn a_wrong_framed_stream_is_refused_by_code_and_part_and_changes_nothing()
     ));
 }
 
-/// CloseSession ends the session's framed stream with NOT_FOUND at its next sample; a stopping
-/// server ends one with UNAVAILABLE, and stops without waiting out its grace for it.
+/// CloseSession ends the session's framed stream (or the framed batch that carries it) with
+/// NOT_FOUND at its next sample; a stopping server ends an idle stream and an idle batch with
+/// UNAVAILABLE, and stops without waiting out its grace for them.
 #[tokio::test]
-async fn a_closed_session_and_a_stopping_server_end_a_framed_stream() {
+async fn a_closed_session_and_a_stopping_server_end_a_framed_stream_and_batch() {
     let mut served = serve(
         "ends",
         ServeOptions {
@@ -424,21 +623,53 @@ async fn a_closed_session_and_a_stopping_server_end_a_framed_stream() {
     .await;
     let mut client = grpc(&served.url, None).await;
     let (a, b) = (create(&mut client).await, create(&mut client).await);
+    // And two batches: one of whose sessions will be closed, one that idles.
+    let (c, d, e) = (
+        create(&mut client).await,
+        create(&mut client).await,
+        create(&mut client).await,
+    );
     let path = served.path.clone();
-    let (mut fa, fb) = blocking(move || {
+    let tick = |k: u64, sessions: u32| pb::BatchRequest {
+        msg: Some(pb::batch_request::Msg::Samples(pb::SampleBatch {
+            samples: (0..sessions)
+                .map(|session| pb::BatchSample {
+                    session,
+                    state: Some(state(k)),
+                })
+                .collect(),
+        })),
+    };
+    let (cd, c2, d2, path2) = (vec![c.clone(), d.clone()], c.clone(), d, path.clone());
+    let (mut fa, fb, mut fcd, fe) = blocking(move || {
         let mut fa = open(&path, None, &a).unwrap();
         let mut fb = open(&path, None, &b).unwrap();
         fa.step(0, 0.0, &[0.0; 4], &[0.0; 4]).unwrap();
         fb.step(0, 0.0, &[0.0; 4], &[0.0; 4]).unwrap();
-        (fa, fb)
+        let mut fcd = open_batch(&path, &cd).unwrap();
+        let mut fe = open_batch(&path, &[e]).unwrap();
+        assert_eq!(fcd.step(&tick(0, 2)).unwrap().replies.len(), 2);
+        assert_eq!(fe.step(&tick(0, 1)).unwrap().replies.len(), 1);
+        (fa, fb, fcd, fe)
     })
     .await;
     client.close_session(&fa.session.id).await.unwrap();
+    client.close_session(&c2).await.unwrap();
     fa = blocking(move || {
         match fa.step(1, 0.001, &[0.0; 4], &[0.0; 4]) {
             Err(FramedError::Ended { code, .. }) => assert_eq!(code, Code::NotFound),
             other => panic!("after CloseSession: {:?}", other.map(|_| ())),
         }
+        match fcd.step(&tick(1, 2)) {
+            Err(FramedError::Ended { code, message, .. }) => {
+                assert_eq!(code, Code::NotFound);
+                assert!(message.contains(&c), "{message}");
+            }
+            other => panic!("a batch after CloseSession: {:?}", other.map(|_| ())),
+        }
+        // The batch's other session was given back: it attaches again.
+        let mut again = open(&path2, None, &d2).unwrap();
+        again.step(0, 0.0, &[0.0; 4], &[0.0; 4]).unwrap();
         fa
     })
     .await;
@@ -452,6 +683,16 @@ async fn a_closed_session_and_a_stopping_server_end_a_framed_stream() {
         match fb.message() {
             Err(FramedError::Ended { code, .. }) => break code,
             Err(e) => panic!("ended without a status: {e}"),
+            Ok(_) => continue,
+        }
+    })
+    .await;
+    assert_eq!(status, Code::Unavailable);
+    let mut fe = fe;
+    let status = blocking(move || loop {
+        match fe.message() {
+            Err(FramedError::Ended { code, .. }) => break code,
+            Err(e) => panic!("a batch ended without a status: {e}"),
             Ok(_) => continue,
         }
     })

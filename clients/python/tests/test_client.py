@@ -191,3 +191,28 @@ def test_a_framed_stream_is_refused_with_the_code_and_the_part_at_fault(unix_ser
             with pytest.raises(torqued.TorquedError) as err:
                 client.control(session.id).step(0, 0.0, [0.0] * 4, [0.0] * 4)
             assert err.value.code == grpc.StatusCode.FAILED_PRECONDITION
+
+
+def test_a_framed_batch_answers_as_a_batch_stream_does_bit_for_bit(unix_server):
+    """The batch framing, written from docs/frames.md: the same samples through a framed batch
+    and a ControlBatch stream give the same torques to the bit, a refusal in its place."""
+    import grpc
+    path, address = unix_server
+    with torqued.Client(address) as client:
+        traj = torqued.sinusoid([0.5, 0.4, 0.6, 0.8], 0.25)
+        framed_ids = [client.create_session(trajectory=traj).id for _ in range(2)]
+        grpc_ids = [client.create_session(trajectory=traj).id for _ in range(2)]
+        with pytest.raises(torqued.TorquedError) as err:
+            torqued.FramedBatch(path, [framed_ids[0], "no-such-session"])
+        assert err.value.code == grpc.StatusCode.NOT_FOUND and err.value.field == "open.session_ids[1]"
+        # The refused open took nothing: both sessions attach now.
+        with torqued.FramedBatch(path, framed_ids) as framed, client.control_batch(grpc_ids) as batch:
+            assert [s.id for s in framed.sessions] == framed_ids
+            for k in range(50):
+                t = k * 1e-3
+                states = [(t, [0.1 * i + 0.2 * t] * 4, [0.2] * 4) for i in range(2)]
+                got, want = framed.step(k, states), batch.step(k, states)
+                assert [[bits(x) for x in g.tau_nm] for g in got] == [[bits(x) for x in w.tau_nm] for w in want]
+            got = framed.step(50, [(0.05, [0.0] * 3, [0.0] * 4), (0.05, [0.0] * 4, [0.0] * 4)])
+            assert isinstance(got[0], torqued.Rejected) and got[0].field == "state.q_rad"
+            assert isinstance(got[1], torqued.Torque) and got[1].seq == 50

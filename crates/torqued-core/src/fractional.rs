@@ -127,6 +127,12 @@ static KERNELS: Mutex<KernelTable> = Mutex::new(Vec::new());
 /// (the order's bits, the step's bits) and the tables, while any integral uses them.
 type KernelTable = Vec<((u64, u64), Weak<Kernel>)>;
 
+/// The table, locked. Nothing under the lock can leave it half-changed (a retain, a push), so a
+/// panic elsewhere while it was held is no reason to stop: carry on with it.
+fn kernels() -> std::sync::MutexGuard<'static, KernelTable> {
+    KERNELS.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
 impl Kernel {
     fn new(order: f64, step_s: f64) -> Self {
         let w = gl_integral_weights(order, WINDOW);
@@ -155,20 +161,25 @@ impl Kernel {
     /// The tables of this order and step: those already in use, or new ones.
     fn shared(order: f64, step_s: f64) -> Arc<Self> {
         let key = (order.to_bits(), step_s.to_bits());
-        // Nothing under the lock can leave the table half-changed (a retain, a push), so a
-        // panic elsewhere while it was held is no reason to stop: carry on with the table.
-        let mut table = KERNELS.lock().unwrap_or_else(PoisonError::into_inner);
-        table.retain(|(_, kernel)| kernel.strong_count() > 0);
-        if let Some(kernel) = table
-            .iter()
-            .find(|(k, _)| *k == key)
-            .and_then(|(_, kernel)| kernel.upgrade())
-        {
+        let in_use = |table: &KernelTable| {
+            table
+                .iter()
+                .find(|(k, _)| *k == key)
+                .and_then(|(_, kernel)| kernel.upgrade())
+        };
+        if let Some(kernel) = in_use(&kernels()) {
             return kernel;
         }
-        let kernel = Arc::new(Self::new(order, step_s));
-        table.push((key, Arc::downgrade(&kernel)));
-        kernel
+        // Computed without the lock, so sessions set up at once on other threads do not wait
+        // for it; if one of them made the same tables meanwhile, theirs are taken.
+        let made = Arc::new(Self::new(order, step_s));
+        let mut table = kernels();
+        if let Some(kernel) = in_use(&table) {
+            return kernel;
+        }
+        table.retain(|(_, kernel)| kernel.strong_count() > 0);
+        table.push((key, Arc::downgrade(&made)));
+        made
     }
 }
 
@@ -459,21 +470,22 @@ mod tests {
     /// Integrals set up apart share their tables when order and step agree, and only then.
     #[test]
     fn integrals_of_one_order_and_step_share_their_tables() {
-        let a = FractionalIntegral::new(0.37, 1e-3).unwrap();
-        let b = FractionalIntegral::new(0.37, 1e-3).unwrap();
+        // An order no other test uses, so that nothing else holds these tables.
+        let a = FractionalIntegral::new(0.3711, 1e-3).unwrap();
+        let b = FractionalIntegral::new(0.3711, 1e-3).unwrap();
         assert!(Arc::ptr_eq(&a.kernel, &b.kernel));
-        let other_order = FractionalIntegral::new(0.38, 1e-3).unwrap();
-        let other_step = FractionalIntegral::new(0.37, 2e-3).unwrap();
+        let other_order = FractionalIntegral::new(0.3712, 1e-3).unwrap();
+        let other_step = FractionalIntegral::new(0.3711, 2e-3).unwrap();
         assert!(!Arc::ptr_eq(&a.kernel, &other_order.kernel));
         assert!(!Arc::ptr_eq(&a.kernel, &other_step.kernel));
-        assert_eq!(a.kernel.scale, 1e-3f64.powf(0.37));
-        assert_eq!(other_step.kernel.scale, 2e-3f64.powf(0.37));
+        assert_eq!(a.kernel.scale, 1e-3f64.powf(0.3711));
+        assert_eq!(other_step.kernel.scale, 2e-3f64.powf(0.3711));
         // Once the last user is gone its tables go too; new ones are made alike.
         let coef = a.kernel.coef;
         let weak = Arc::downgrade(&a.kernel);
         drop((a, b));
         assert!(weak.upgrade().is_none());
-        let again = FractionalIntegral::new(0.37, 1e-3).unwrap();
+        let again = FractionalIntegral::new(0.3711, 1e-3).unwrap();
         assert_eq!(again.kernel.coef.map(f64::to_bits), coef.map(f64::to_bits));
     }
 

@@ -12,7 +12,9 @@
 //!
 //! `--unix` adds the same three phases over Unix domain sockets in a private temporary
 //! directory (the floor's partner and the server child each listen on one there too), in the
-//! same interleaving: tcp, echo, control, unix floor, unix echo, unix control, tcp, …
+//! same interleaving: tcp, echo, control, unix floor, unix echo, unix control, framed, tcp, …
+//! (framed: the framed Control stream over the server's socket, or with `--batch` a framed
+//! batch per connection).
 //!
 //! `--batch` puts each connection's sessions on one ControlBatch stream (a message of samples
 //! per tick); its EchoStream phase echoes messages of the same size and its floor runs a
@@ -75,8 +77,8 @@ pub struct LoadgenArgs {
     #[arg(long, requires = "ca")]
     domain: Option<String>,
     /// Also measure the co-located transport, in the same interleaved run: a Unix-socket
-    /// ping-pong floor, EchoStream and Control over the server child's Unix socket (own server
-    /// only).
+    /// ping-pong floor, EchoStream and Control over the server child's Unix socket, and the
+    /// framed stream over it (a framed batch with --batch) (own server only).
     #[arg(long, conflicts_with = "target")]
     unix: bool,
     /// Each connection's sessions share one ControlBatch stream: one message per tick carries
@@ -290,9 +292,10 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
             (None, None, None);
         let (mut ufloor, mut uecho, mut ucontrol): (Option<Phase>, Option<Phase>, Option<Phase>) =
             (None, None, None);
-        // The framed Control stream over the same socket (one session per stream: not batched).
+        // The framed stream over the same socket: Control, or with --batch a framed batch per
+        // connection.
         let mut uframes: Option<Phase> = None;
-        let framed_socket = server_socket.clone().filter(|_| !args.batch);
+        let framed_socket = server_socket.clone();
         let add = |acc: &mut Option<Phase>, p: Phase| -> Result<()> {
             match acc {
                 None => *acc = Some(p),
@@ -307,7 +310,7 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
                 slice + 1,
                 match (&unix_url, &framed_socket) {
                     (Some(_), Some(_)) => {
-                        ", the three over the Unix socket, and framed Control over it"
+                        ", the three over the Unix socket, and framed over it"
                     }
                     (Some(_), None) => ", and the three over the Unix socket",
                     _ => "",
@@ -346,25 +349,31 @@ pub fn run(args: &LoadgenArgs) -> Result<()> {
                 )?;
             }
             if let Some(socket) = &framed_socket {
-                let mut clients = Vec::with_capacity(unix_clients.len());
-                let mut sessions = Vec::with_capacity(unix_clients.len());
+                // Each stream's sessions, created over gRPC on its connection.
+                let mut made = Vec::with_capacity(unix_clients.len());
                 for plan in &unix_clients {
                     let mut c = plan.conn.client.clone();
-                    sessions.push(streams::create_session(&mut c, period).await?);
-                    clients.push(c);
+                    let mut ids = Vec::with_capacity(plan.sessions);
+                    for _ in 0..plan.sessions {
+                        ids.push(streams::create_session(&mut c, period).await?);
+                    }
+                    made.push((c, ids));
                 }
                 let plan = framed::FramedPlan {
                     socket: socket.clone(),
                     token: cfg.token.clone(),
                     server_pid: server.as_ref().map(|s| s.child.id().to_string()),
-                    sessions: sessions.clone(),
+                    streams: made.iter().map(|(_, ids)| ids.clone()).collect(),
+                    batch: args.batch,
                 };
                 let f = tokio::task::spawn_blocking(move || framed::phase(&plan, k, period))
                     .await
-                    .context("the framed Control phase")??;
+                    .context("the framed phase")??;
                 add(&mut uframes, f)?;
-                for (c, id) in clients.iter_mut().zip(&sessions) {
-                    let _ = c.close_session(id).await;
+                for (c, ids) in &mut made {
+                    for id in ids.iter() {
+                        let _ = c.close_session(id).await;
+                    }
                 }
             }
         }

@@ -139,13 +139,13 @@ pub(super) struct UnixRatios {
     pub(super) unix_control_over_unix_floor_p99: f64,
     pub(super) unix_control_over_control_p99: f64,
     pub(super) unix_floor_over_tcp_p99: f64,
-    /// The framed Control stream's (not with `--batch`).
+    /// The framed stream's (Control, or a framed batch with `--batch`).
     #[serde(flatten, skip_serializing_if = "Option::is_none")]
     pub(super) frames: Option<FramesRatios>,
 }
 
-/// The framed Control stream against the Unix-socket floor and against Control over gRPC on
-/// the same socket.
+/// The framed stream against the Unix-socket floor and against gRPC on the same socket
+/// (Control, or with `--batch` a framed batch against ControlBatch).
 #[derive(serde::Serialize, Debug, Clone, Copy)]
 pub(super) struct FramesRatios {
     pub(super) unix_frames_over_unix_floor_p50: f64,
@@ -165,7 +165,8 @@ impl FramesRatios {
     }
 }
 
-/// `--unix` without `--batch`: the framed Control stream over the server's Unix socket.
+/// `--unix`: the framed stream over the server's Unix socket (Control; with `--batch` a framed
+/// batch per connection).
 #[derive(serde::Serialize)]
 pub(super) struct FramesReport {
     pub(super) unix_frames_rtt_us: Percentiles,
@@ -238,7 +239,7 @@ pub(super) struct UnixReport {
     pub(super) unix_server_cpu_us_per_sample: Option<f64>,
     pub(super) unix_echo_lost: u64,
     pub(super) unix_floor_lost: u64,
-    /// The framed Control stream (not with `--batch`).
+    /// The framed stream (Control; with `--batch` a framed batch per connection).
     #[serde(flatten, skip_serializing_if = "Option::is_none")]
     pub(super) frames: Option<FramesReport>,
 }

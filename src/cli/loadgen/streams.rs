@@ -65,9 +65,10 @@ impl StreamResult {
 
 /// A phase of blocking streams (the floor's ping-pongs, the framed streams): each stream on a
 /// thread of its own running `stream` over its connection, ticked by one pacing thread on the
-/// gRPC phases' schedule. `server_pid`: whose CPU to count over the ticks.
+/// gRPC phases' schedule. Each connection comes with the samples a tick sends on it (1, or a
+/// batch's sessions). `server_pid`: whose CPU to count over the ticks.
 pub(super) fn threaded_phase<C: Send + 'static>(
-    conns: Vec<C>,
+    conns: Vec<(C, u64)>,
     n: u64,
     period: Duration,
     server_pid: Option<&str>,
@@ -77,10 +78,13 @@ pub(super) fn threaded_phase<C: Send + 'static>(
     let mut ticks = Vec::with_capacity(conns.len());
     let workers: Vec<_> = conns
         .into_iter()
-        .map(|c| {
+        .map(|(c, per_tick)| {
             let (tx, rx) = mpsc::unbounded_channel();
             ticks.push(tx);
-            std::thread::spawn(move || stream(c, epoch, period, rx))
+            (
+                std::thread::spawn(move || stream(c, epoch, period, rx)),
+                per_tick,
+            )
         })
         .collect();
     let start = Instant::now() + Duration::from_millis(5);
@@ -88,11 +92,11 @@ pub(super) fn threaded_phase<C: Send + 'static>(
     let (cpu0, own0) = (server_cpu(), cpu_s_of("self"));
     pace(start, period, n, ticks);
     let mut total = Phase::empty();
-    for w in workers {
+    for (w, per_tick) in workers {
         let r = w
             .join()
             .map_err(|_| anyhow::anyhow!("a stream thread panicked"))??;
-        total.add(&r, n)?;
+        total.add(&r, n * per_tick)?;
     }
     total.elapsed = start.elapsed();
     total.server_cpu_s = server_cpu().zip(cpu0).map(|(b, a)| b - a);

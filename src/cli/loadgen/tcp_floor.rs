@@ -199,7 +199,7 @@ fn floor_stream(
 pub(super) fn phase(addr: &FloorAddr, streams: usize, n: u64, period: Duration) -> Result<Phase> {
     let mut conns = Vec::with_capacity(streams);
     for _ in 0..streams {
-        conns.push(FloorConn::connect(addr)?);
+        conns.push((FloorConn::connect(addr)?, 1));
     }
     threaded_phase(conns, n, period, None, floor_stream)
 }

@@ -18,7 +18,8 @@ Experiments (a server started with ``--data-dir``)::
         print(table.title, [(r.name, list(r.cells)) for r in table.rows])
 
 On the server's host, ``torqued.FramedStream(socket_path, session.id)`` drives a session over
-the server's Unix socket without HTTP/2 (docs/frames.md): the same answers, a shorter round trip.
+the server's Unix socket without HTTP/2 (docs/frames.md): the same answers, a shorter round trip;
+``torqued.FramedBatch(socket_path, [id, ...])`` drives several, as ``client.control_batch`` does.
 
 The generated messages and stubs are in ``torqued.v1.control_pb2`` and
 ``torqued.v1.control_pb2_grpc`` for anything the helper does not cover.
@@ -37,12 +38,13 @@ from .client import (
     sinusoid,
     waypoints,
 )
-from .frames import FramedStream
+from .frames import FramedBatch, FramedStream
 
 __all__ = [
     "BatchStream",
     "Client",
     "ControlStream",
+    "FramedBatch",
     "FramedStream",
     "Rejected",
     "SessionInfo",

@@ -250,6 +250,30 @@ def trajectory_update(trajectory: pb.Trajectory, splice_at_s: Optional[float] = 
                                splice_at_s=splice_at_s, blend_s=blend_s)
 
 
+def batch_samples(seq: int, states: Sequence[tuple], sessions: int) -> list:
+    """One tick's samples for a batch of ``sessions``: ``states[i] = (t_s, q_rad, qd_rad_s)``
+    for the i-th attached session, all with ``seq``."""
+    if len(states) != sessions:
+        raise ValueError(f"states: one per attached session ({sessions}), got {len(states)}")
+    return [pb.BatchSample(session=i, state=pb.StateSample(
+        seq=seq, t_s=t_s, q_rad=list(q_rad), qd_rad_s=list(qd_rad_s or [])))
+        for i, (t_s, q_rad, qd_rad_s) in enumerate(states)]
+
+
+def batch_answers(replies: pb.ReplyBatch, events: list) -> list:
+    """A ReplyBatch as one answer per sample, in order: a ``Torque`` or a ``Rejected``; other
+    events (a trajectory's end) go to ``events`` as ``(session index, event)``."""
+    answers: list = []
+    for r in replies.replies:
+        if r.HasField("torque"):
+            answers.append(_torque(r.torque))
+        elif r.event.kind in (pb.EVENT_KIND_SAMPLE_REJECTED, pb.EVENT_KIND_UPDATE_REJECTED):
+            answers.append(Rejected(r.event.field, r.event.message, r.event.seq))
+        else:
+            events.append((r.session, r.event))
+    return answers
+
+
 def _torque(t: pb.TorqueCommand) -> Torque:
     d = t.diagnostics
     return Torque(t.seq, t.t_s, tuple(t.tau_nm), t.deadline_s, tuple(d.e_rad), tuple(d.s),
@@ -280,21 +304,9 @@ class BatchStream(_Stream):
         attached session (``qd_rad_s`` may be None when the session estimates velocities), all
         with this ``seq``. Returns one answer per session, in order: a ``Torque``, or a
         ``Rejected`` (returned, not raised, so the other sessions' torques are not lost)."""
-        if len(states) != len(self.sessions):
-            raise ValueError(f"states: one per attached session ({len(self.sessions)}), got {len(states)}")
-        samples = [pb.BatchSample(session=i, state=pb.StateSample(
-            seq=seq, t_s=t_s, q_rad=list(q_rad), qd_rad_s=list(qd_rad_s or [])))
-            for i, (t_s, q_rad, qd_rad_s) in enumerate(states)]
+        samples = batch_samples(seq, states, len(self.sessions))
         self._requests.put(pb.BatchRequest(samples=pb.SampleBatch(samples=samples)))
-        answers: list = []
-        for r in self._next().replies.replies:
-            if r.HasField("torque"):
-                answers.append(_torque(r.torque))
-            elif r.event.kind in (pb.EVENT_KIND_SAMPLE_REJECTED, pb.EVENT_KIND_UPDATE_REJECTED):
-                answers.append(Rejected(r.event.field, r.event.message, r.event.seq))
-            else:
-                self.events.append((r.session, r.event))
-        return answers
+        return batch_answers(self._next().replies, self.events)
 
     def update_trajectory(self, session: int, trajectory: pb.Trajectory) -> None:
         """Replaces the reference of the ``session``-th attached session from its next sample."""

@@ -387,12 +387,14 @@ class Event(_message.Message):
     def __init__(self, kind: _Optional[_Union[EventKind, str]] = ..., message: _Optional[str] = ..., field: _Optional[str] = ..., seq: _Optional[int] = ...) -> None: ...
 
 class FrameOpen(_message.Message):
-    __slots__ = ("token", "session_id")
+    __slots__ = ("token", "session_id", "session_ids")
     TOKEN_FIELD_NUMBER: _ClassVar[int]
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    SESSION_IDS_FIELD_NUMBER: _ClassVar[int]
     token: str
     session_id: str
-    def __init__(self, token: _Optional[str] = ..., session_id: _Optional[str] = ...) -> None: ...
+    session_ids: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, token: _Optional[str] = ..., session_id: _Optional[str] = ..., session_ids: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class FrameStatus(_message.Message):
     __slots__ = ("code", "message", "field")
