@@ -80,14 +80,9 @@ impl FramedStream {
         session_id: &str,
         timeout: Option<Duration>,
     ) -> Result<Self, FramedError> {
-        let sock = UnixStream::connect(path).map_err(|source| FramedError::Connect {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        sock.set_read_timeout(timeout)?;
-        let writer = sock.try_clone()?;
+        let (reader, writer) = connect(path, timeout)?;
         let mut s = Self {
-            reader: FrameReader::new(sock),
+            reader,
             writer,
             out: opening(token, session_id, &[]),
             state: empty_state(),
@@ -150,6 +145,21 @@ impl FramedStream {
             }
         }
     }
+}
+
+/// A blocking connection to the server's socket at `path`, in a reading and a writing half;
+/// `timeout` bounds every read (`None`: wait for ever).
+fn connect(
+    path: &Path,
+    timeout: Option<Duration>,
+) -> Result<(FrameReader<UnixStream>, UnixStream), FramedError> {
+    let sock = UnixStream::connect(path).map_err(|source| FramedError::Connect {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    sock.set_read_timeout(timeout)?;
+    let writer = sock.try_clone()?;
+    Ok((FrameReader::new(sock), writer))
 }
 
 /// The bytes a client opens with: the magic and its FrameOpen (one session, or a batch).
@@ -258,14 +268,9 @@ impl FramedBatch {
         session_ids: &[String],
         timeout: Option<Duration>,
     ) -> Result<Self, FramedError> {
-        let sock = UnixStream::connect(path).map_err(|source| FramedError::Connect {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        sock.set_read_timeout(timeout)?;
-        let writer = sock.try_clone()?;
+        let (reader, writer) = connect(path, timeout)?;
         let mut b = Self {
-            reader: FrameReader::new(sock),
+            reader,
             writer,
             out: opening(token, "", session_ids),
             sessions: Vec::new(),
