@@ -34,7 +34,7 @@ use crate::wire::frames::{
     push_frame, write_frames, FrameError, FrameReader, Kind, MAX_BODY_BYTES,
 };
 use crate::wire::proto::v1 as pb;
-use crate::wire::stream_messages::{BatchRequestIn, BatchResponseOut, ControlRequestIn};
+use crate::wire::stream_messages::{BatchResponseOut, HotRequest, Pooled};
 
 /// How often an idle framed stream looks whether the server is stopping (a blocked read cannot
 /// be woken otherwise; a busy one looks at every message).
@@ -254,30 +254,14 @@ impl Frames {
             if *self.stopping.borrow() {
                 return refused(stopping_status(), "");
             }
-            let msg = match conn.reader.next(MAX_BODY_BYTES) {
-                Ok((Kind::Request, body)) => match ControlRequestIn::decode(body) {
-                    Ok(m) => m,
-                    Err(e) => {
-                        return refused(
-                            Status::invalid_argument(format!(
-                                "frame.body: not a ControlRequest: {e}"
-                            )),
-                            "frame.body",
-                        )
-                    }
-                },
-                Ok((kind, _)) => {
-                    return refused(
-                        Status::invalid_argument(format!(
-                            "frame.kind: a client sends ControlRequests (kind 2) after its \
-                             FrameOpen, not kind {}",
-                            kind as u8
-                        )),
-                        "frame.kind",
-                    )
-                }
-                Err(e) if e.is_timeout() => continue,
-                Err(e) => return refusal(e),
+            let msg = match next_request::<pb::ControlRequest>(
+                conn,
+                Kind::Request,
+                "a client sends ControlRequests (kind 2) after its FrameOpen",
+            ) {
+                Ok(Some(m)) => m,
+                Ok(None) => continue,
+                Err(ending) => return ending,
             };
             if held.is_closed() {
                 return refused(Status::not_found("the session was closed"), "");
@@ -309,30 +293,14 @@ impl Frames {
             if *self.stopping.borrow() {
                 return refused(stopping_status(), "");
             }
-            let msg = match conn.reader.next(MAX_BODY_BYTES) {
-                Ok((Kind::BatchRequest, body)) => match BatchRequestIn::decode(body) {
-                    Ok(m) => m,
-                    Err(e) => {
-                        return refused(
-                            Status::invalid_argument(format!(
-                                "frame.body: not a BatchRequest: {e}"
-                            )),
-                            "frame.body",
-                        )
-                    }
-                },
-                Ok((kind, _)) => {
-                    return refused(
-                        Status::invalid_argument(format!(
-                            "frame.kind: after a batch open a client sends BatchRequests \
-                             (kind 5), not kind {}",
-                            kind as u8
-                        )),
-                        "frame.kind",
-                    )
-                }
-                Err(e) if e.is_timeout() => continue,
-                Err(e) => return refusal(e),
+            let msg = match next_request::<pb::BatchRequest>(
+                conn,
+                Kind::BatchRequest,
+                "after a batch open a client sends BatchRequests (kind 5)",
+            ) {
+                Ok(Some(m)) => m,
+                Ok(None) => continue,
+                Err(ending) => return ending,
             };
             if let Some(status) = batch.closed() {
                 return refused(status, "");
@@ -351,6 +319,31 @@ impl Frames {
                 return Ending::Gone;
             }
         }
+    }
+}
+
+/// The next request of a framed stream's loop, a frame of `kind` decoded through the pool:
+/// `Ok(None)` when the read timed out (the loop looks at the stop flag again), `Err` the ending
+/// for a frame of another kind (`expected` says what the stream takes), a body that does not
+/// decode, or a read that failed.
+fn next_request<M: HotRequest>(
+    conn: &mut Conn,
+    kind: Kind,
+    expected: &str,
+) -> Result<Option<Pooled<M>>, Ending> {
+    match conn.reader.next(MAX_BODY_BYTES) {
+        Ok((k, body)) if k == kind => Pooled::<M>::decode(body).map(Some).map_err(|e| {
+            refused(
+                Status::invalid_argument(format!("frame.body: not a {}: {e}", M::NAME)),
+                "frame.body",
+            )
+        }),
+        Ok((k, _)) => Err(refused(
+            Status::invalid_argument(format!("frame.kind: {expected}, not kind {}", k as u8)),
+            "frame.kind",
+        )),
+        Err(e) if e.is_timeout() => Ok(None),
+        Err(e) => Err(refusal(e)),
     }
 }
 

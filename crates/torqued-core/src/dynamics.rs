@@ -405,7 +405,7 @@ fn crba_current(model: &ArmModel, ws: &mut Workspace) {
 }
 
 /// M(q) (left in `ws.mass` and returned) and c(q, q̇) + g(q) in `nle`, sharing one evaluation of
-/// the joint rotations: what a computed-torque controller needs each step.
+/// the joint rotations (the controllers need only M v + c + g, which [`rnea`] gives in one pass).
 pub fn mass_and_nonlinear_effects<'w>(
     model: &ArmModel,
     ws: &'w mut Workspace,

@@ -915,8 +915,8 @@ mod tests {
 
     /// The fingerprints of [`golden_run`] as the code before `Start` existed gave them (commit
     /// 2b74ea4, where every session started as given).
-    const GOLDEN_FOLLOW: u64 = 0x4773_f31e_b50f_4310;
-    const GOLDEN_HOLD: u64 = 0x381a_4aba_f3b9_efdc;
+    const GOLDEN_FOLLOW: u64 = 0xcd3b_71aa_ef11_85c7;
+    const GOLDEN_HOLD: u64 = 0xded0_f111_8c5a_82eb;
 
     fn with_start(
         velocity: VelocitySource,

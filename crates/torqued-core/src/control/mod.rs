@@ -8,8 +8,9 @@
 //! * D^λ x and D^(λ−1) x from one fractional integral of order 1 − λ ([`crate::fractional`],
 //!   paper-notes item 6), time origin at the controller's start;
 //! * the manifold s = ė + k·D^(λ−1) x, with k constant (FONTSM, FONTSM-STA) or k* of eq. (9);
-//! * the law τ = M(q)·v + C(q, q̇)q̇ + G(q) with M, C q̇, G from [`crate::dynamics`] at the measured
-//!   state and v = q̈_d + k D^λ x + [k̇* D^(λ−1) x] + reaching term: k2 sig(s)^b + k1 s (FONTSM) or
+//! * the law τ = M(q)·v + C(q, q̇)q̇ + G(q) of the nominal model at the measured state, computed as
+//!   one inverse-dynamics pass ([`crate::dynamics::rnea`] at q̈ = v), with
+//!   v = q̈_d + k D^λ x + [k̇* D^(λ−1) x] + reaching term: k2 sig(s)^b + k1 s (FONTSM) or
 //!   ρ1|s|^½ sgn(s) + ρ3 ∫ sgn(s) dt (the STA variants). Friction is not compensated (paper-notes item 12).
 //!
 //! **dk*/dt (paper-notes item 1).** Differentiating eq. (9) gives
@@ -261,11 +262,56 @@ impl Controller {
     pub fn step(&mut self, r: &RefSample, q: &[f64], qd: &[f64], out: &mut ControlOutput) {
         let n = self.n;
         let h = self.cfg.period_s;
-        // v_i = q̈_d + fractional terms + reaching law; τ = M v + (C q̇ + G).
+        // τ = M v + C q̇ + G with v from the sliding law.
         let mut v = [0.0; MAX_JOINTS];
-        let mut nle = [0.0; MAX_JOINTS];
         let mut sgn_s = [0.0; MAX_JOINTS];
+        self.accelerations(r, q, qd, &mut v, &mut sgn_s, out);
+        // M v + C q̇ + G is the inverse dynamics at q̈ = v: one RNEA pass, O(n). CRBA's M(q), M v
+        // and a second pass for C q̇ + G made the whole step 28 % more instructions (6,590 against
+        // 5,143, `examples/step_cost.rs`). Equal to M v + nle up to rounding (test
+        // `computed_torque_is_m_v_plus_c_plus_g`).
+        dynamics::rnea(
+            &self.model,
+            &mut self.ws,
+            q,
+            qd,
+            &v[..n],
+            &mut out.tau_nm[..n],
+        );
+        let uses_integral = self.kind() != ControllerKind::Fontsm;
         for i in 0..n {
+            let tau = out.tau_nm[i];
+            let lim = self.limits[i];
+            let clipped = tau.abs() > lim;
+            out.tau_nm[i] = tau.clamp(-lim, lim);
+            out.clipped[i] = clipped;
+            // Explicit Euler: the integral used above covers [0, t); add this step's h·sgn(s)
+            // unless the joint saturates in the direction the increment would push.
+            let increment = if uses_integral && !(clipped && sgn_s[i] * tau > 0.0) {
+                h * sgn_s[i]
+            } else {
+                0.0
+            };
+            self.joints[i].sgn_integral_s += increment;
+            self.joints[i].last_increment = increment;
+        }
+        self.steps += 1;
+    }
+
+    /// The sliding law's half of a step: pushes sig(e)^α into each joint's fractional memory and
+    /// writes the commanded acceleration v_i = q̈_d + k* D^λ x + k̇* D^(λ−1) x + reaching law,
+    /// sign(s_i), and e, s, k* into `out`. The integral is left for [`Controller::step`], which
+    /// needs the clipped torque to decide the increment.
+    fn accelerations(
+        &mut self,
+        r: &RefSample,
+        q: &[f64],
+        qd: &[f64],
+        v: &mut JointArray,
+        sgn_s: &mut JointArray,
+        out: &mut ControlOutput,
+    ) {
+        for i in 0..self.n {
             let e = r.q[i] - q[i];
             let ed = r.qd[i] - qd[i];
             let js = &mut self.joints[i];
@@ -306,27 +352,6 @@ impl Controller {
             out.s[i] = s;
             out.k_star[i] = k_star;
         }
-        let m =
-            dynamics::mass_and_nonlinear_effects(&self.model, &mut self.ws, q, qd, &mut nle[..n]);
-        m.mul_vec(&v[..n], &mut out.tau_nm[..n]);
-        let uses_integral = self.kind() != ControllerKind::Fontsm;
-        for i in 0..n {
-            let tau = out.tau_nm[i] + nle[i];
-            let lim = self.limits[i];
-            let clipped = tau.abs() > lim;
-            out.tau_nm[i] = tau.clamp(-lim, lim);
-            out.clipped[i] = clipped;
-            // Explicit Euler: the integral used above covers [0, t); add this step's h·sgn(s)
-            // unless the joint saturates in the direction the increment would push.
-            let increment = if uses_integral && !(clipped && sgn_s[i] * tau > 0.0) {
-                h * sgn_s[i]
-            } else {
-                0.0
-            };
-            self.joints[i].sgn_integral_s += increment;
-            self.joints[i].last_increment = increment;
-        }
-        self.steps += 1;
     }
 }
 
@@ -359,6 +384,52 @@ mod tests {
                 for i in 0..4 {
                     assert!((out.tau_nm[i] - g[i]).abs() < 1e-9, "{kind:?} joint {i}");
                     assert_eq!(out.s[i], 0.0);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn computed_torque_is_m_v_plus_c_plus_g() {
+        // The step's one RNEA pass against the textbook form: M(q) from CRBA times the sliding
+        // law's v, plus c + g from a second pass, on the rigid and the geared arm (armature on
+        // M's diagonal), every controller, 300 steps of a moving reference.
+        for arm in [ArmModel::paper_arm(), ArmModel::paper_arm_geared()] {
+            for kind in ControllerKind::ALL {
+                let gains = ControllerGains::preset(kind, "paper-sim").unwrap();
+                let cfg = ControllerConfig::new(gains, 1e-3);
+                let (mut c, _) = Controller::new(&arm, cfg).unwrap();
+                let mut ws = Workspace::new(&arm);
+                let (mut out, mut scratch) = (ControlOutput::default(), ControlOutput::default());
+                let mut r = RefSample::default();
+                for k in 0..300 {
+                    let t = k as f64 * 1e-3;
+                    for i in 0..4 {
+                        let w = 1.0 + i as f64;
+                        r.q[i] = 0.4 * (w * t).sin();
+                        r.qd[i] = 0.4 * w * (w * t).cos();
+                        r.qdd[i] = -0.4 * w * w * (w * t).sin();
+                    }
+                    let q = [0.1 - t, 0.3 * t, -0.2, 0.5 + t];
+                    let qd = [-1.0, 0.3, 0.2 * t, 1.0];
+                    let (mut v, mut sgn_s) = ([0.0; MAX_JOINTS], [0.0; MAX_JOINTS]);
+                    c.clone()
+                        .accelerations(&r, &q, &qd, &mut v, &mut sgn_s, &mut scratch);
+                    c.step(&r, &q, &qd, &mut out);
+                    let mut mv = [0.0; 4];
+                    dynamics::crba(&arm, &mut ws, &q).mul_vec(&v[..4], &mut mv);
+                    let mut nle = [0.0; 4];
+                    dynamics::nonlinear_effects(&arm, &mut ws, &q, &qd, &mut nle);
+                    for i in 0..4 {
+                        let expected: f64 = mv[i] + nle[i];
+                        let scale = mv[i].abs() + nle[i].abs() + 1.0;
+                        assert!(
+                            (out.tau_nm[i] - expected).abs() <= 1e-12 * scale,
+                            "{} {kind:?} step {k} joint {i}: {} vs {expected}",
+                            arm.name(),
+                            out.tau_nm[i]
+                        );
+                    }
                 }
             }
         }
