@@ -27,6 +27,7 @@ pub use torqued_core::{
 // The drive layer.
 pub use torqued_canopen::{canopen, cia402, drive, epos4};
 
+pub mod affinity;
 pub mod client;
 pub mod config_file;
 pub mod edge;

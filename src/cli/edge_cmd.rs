@@ -19,6 +19,11 @@ pub enum EdgeCommand {
         /// Log filter (tracing-subscriber EnvFilter syntax).
         #[arg(long, default_value = "info", env = "TORQUED_LOG")]
         log: String,
+        /// Run the agent's threads on these cores only (comma-separated, as `taskset -c`; the
+        /// cycle thread then pins itself to `[agent] cpu_core` if set). Beside the server, give
+        /// both the same core: docs/operations.md, *Real-time tuning*. [default: every core]
+        #[arg(long, env = "TORQUED_CPUS", value_delimiter = ',')]
+        cpus: Vec<usize>,
     },
     /// Print a running agent's status (JSON).
     Status {
@@ -122,7 +127,8 @@ pub fn run(cmd: &EdgeCommand) -> Result<()> {
             config,
             log_format,
             log,
-        } => run_agent(config, *log_format, log),
+            cpus,
+        } => run_agent(config, *log_format, log, cpus),
         EdgeCommand::Status { agent } => operator(agent, "GET", "/status"),
         EdgeCommand::Arm {
             agent,
@@ -213,10 +219,13 @@ fn run_agent(
     path: &std::path::Path,
     log_format: torqued::server::config::LogFormat,
     log: &str,
+    cpus: &[usize],
 ) -> Result<()> {
     use anyhow::Context;
     let c = EdgeConfig::load(path)?;
     super::serve_cmd::init_logging(log_format, log)?;
+    // Before any thread starts, so that all of them inherit it.
+    super::serve_cmd::pin_process(cpus)?;
     let load = c.bus_load();
     if load.verdict(c.cycle_hz, f64::from(c.bitrate)) == Verdict::Warn {
         tracing::warn!(

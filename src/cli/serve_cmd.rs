@@ -59,6 +59,25 @@ pub struct ServeArgs {
     /// Simulated experiments run at once [default: cores − 1, at least 1].
     #[arg(long, env = "TORQUED_EXPERIMENT_WORKERS")]
     experiment_workers: Option<usize>,
+    /// Run the server's threads on these cores only (comma-separated, as `taskset -c`; the
+    /// default thread counts then follow them). Beside an edge agent, give both the same core:
+    /// docs/operations.md, *Real-time tuning*. [default: every core]
+    #[arg(long, env = "TORQUED_CPUS", value_delimiter = ',')]
+    cpus: Vec<usize>,
+}
+
+/// Pins the process to `cpus` (nothing when empty); called on `main` before any runtime or
+/// thread starts, so that every thread inherits the set.
+pub(crate) fn pin_process(cpus: &[usize]) -> Result<()> {
+    if cpus.is_empty() {
+        return Ok(());
+    }
+    torqued::affinity::pin_current_thread(cpus).with_context(|| {
+        let list: Vec<String> = cpus.iter().map(ToString::to_string).collect();
+        format!("--cpus {}: cannot run on these cores", list.join(","))
+    })?;
+    tracing::info!(?cpus, "running on these cores only");
+    Ok(())
 }
 
 pub(crate) async fn shutdown_signal() {
@@ -119,6 +138,8 @@ pub fn settings(args: &ServeArgs) -> Result<Settings> {
 pub fn run(args: &ServeArgs) -> Result<()> {
     let settings = settings(args)?;
     init_logging(settings.log_format, &settings.log_filter)?;
+    // Before the runtime, so that its workers and the connection threads inherit it.
+    pin_process(&args.cpus)?;
     let tls = settings.tls.as_ref().map(|t| t.load()).transpose()?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()

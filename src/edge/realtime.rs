@@ -3,7 +3,8 @@
 //! (`AbsoluteClock`).
 //!
 //! Kept apart from the cycle so the cycle reads as CAN and CiA 402 only, and so every `unsafe`
-//! libc call of the agent's timing is in one place. Each setting the host refuses is a warning,
+//! libc call of the agent's timing is in one place (the core pinning is [`crate::affinity`]'s,
+//! shared with `--cpus`). Each setting the host refuses is a warning,
 //! never an error: the agent runs on (on a laptop, in CI) and says what it could not get.
 
 use std::time::Duration;
@@ -78,21 +79,8 @@ pub fn apply(rt: &crate::edge::config::Realtime) -> Vec<String> {
         }
     }
     if let Some(cpu) = rt.cpu_core {
-        // SAFETY: a zeroed cpu_set_t is empty; CPU_SET stays inside it for cpu < CPU_SETSIZE.
-        let r = unsafe {
-            let mut set: libc::cpu_set_t = std::mem::zeroed();
-            if cpu < libc::CPU_SETSIZE as usize {
-                libc::CPU_SET(cpu, &mut set);
-                libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
-            } else {
-                -1
-            }
-        };
-        if r != 0 {
-            warnings.push(format!(
-                "pinning the cycle to core {cpu} refused ({})",
-                errno()
-            ));
+        if let Err(e) = crate::affinity::pin_current_thread(&[cpu]) {
+            warnings.push(format!("pinning the cycle to core {cpu} refused ({e})"));
         }
     }
     if rt.priority > 0 {

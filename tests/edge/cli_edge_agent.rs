@@ -244,6 +244,15 @@ fn a_bad_edge_config_names_file_line_and_key_and_a_dead_agent_is_a_clear_error()
         err.contains("agent.lockstep: only with transport = \"sim\""),
         "{err}"
     );
+    // Cores the host lacks are refused before anything starts.
+    let sim = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/edge-sim.toml");
+    let out = common::torqued(&["edge", "run", "--config", sim, "--cpus", "1023"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--cpus 1023: cannot run on these cores"),
+        "{err}"
+    );
     // Nothing listens on port 9 of loopback.
     let out = common::torqued(&["edge", "status", "--agent", "127.0.0.1:9"]);
     assert!(!out.status.success());

@@ -206,3 +206,57 @@ fn health_answers_for_a_serving_server_and_fails_clearly_without_one() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains(&url), "{err}");
 }
+
+#[test]
+fn cpus_pins_every_thread_of_the_server_and_a_core_the_host_lacks_is_refused() {
+    let core = *torqued::affinity::current_thread_cores()
+        .unwrap()
+        .last()
+        .unwrap();
+    let (mut child, url) = common::serve(
+        &["--cpus".as_ref(), core.to_string().as_ref()],
+        Stdio::null(),
+    );
+    // Serving, so the runtime's workers and the connection threads exist by now.
+    let out = common::torqued(&["health", "--url", &url]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let tasks = std::path::PathBuf::from(format!("/proc/{}/task", child.id()));
+    let mut threads = 0;
+    for task in std::fs::read_dir(&tasks).unwrap() {
+        let status = std::fs::read_to_string(task.unwrap().path().join("status")).unwrap();
+        let allowed = status
+            .lines()
+            .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+            .unwrap()
+            .trim()
+            .to_string();
+        assert_eq!(allowed, core.to_string(), "{status}");
+        threads += 1;
+    }
+    assert!(threads > 1, "only {threads} thread");
+    let _ = child.kill();
+    let _ = child.wait();
+    // The last core a CPU set can name: no machine this runs on has it.
+    let out = common::torqued(&["serve", "--listen", "127.0.0.1:0", "--cpus", "1023"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--cpus 1023: cannot run on these cores")
+            && err.contains("the host refused cores [1023]"),
+        "{err}"
+    );
+    // Beside a core it has, the one it lacks is not dropped silently.
+    let list = format!("{core},1023");
+    let out = common::torqued(&["serve", "--listen", "127.0.0.1:0", "--cpus", &list]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(&format!("--cpus {list}: cannot run on these cores"))
+            && err.contains("cores [1023] are not online or not allowed to this process"),
+        "{err}"
+    );
+}
