@@ -20,6 +20,9 @@ pub enum AffinityError {
         cores: Vec<usize>,
         source: std::io::Error,
     },
+    /// `sched_getaffinity` failed: the thread's present cores could not be read.
+    #[error("reading the cores this thread may run on")]
+    Query(#[source] std::io::Error),
     /// Some of the cores are not there: the kernel keeps the ones it has and drops the rest
     /// silently, so this is checked after the call (and the thread's set restored).
     #[error("cores {missing:?} are not online or not allowed to this process")]
@@ -32,15 +35,9 @@ const SET_SIZE: usize = libc::CPU_SETSIZE as usize;
 /// Restricts the calling thread (and the threads it spawns from now on) to `cores`: all of
 /// them or, on an error, none (the thread keeps the cores it had).
 pub fn pin_current_thread(cores: &[usize]) -> Result<(), AffinityError> {
-    let before = current_thread_cores().map_err(|source| AffinityError::Refused {
-        cores: cores.to_vec(),
-        source,
-    })?;
+    let before = current_thread_cores().map_err(AffinityError::Query)?;
     set_cores(cores)?;
-    let now = current_thread_cores().map_err(|source| AffinityError::Refused {
-        cores: cores.to_vec(),
-        source,
-    })?;
+    let now = current_thread_cores().map_err(AffinityError::Query)?;
     let mut missing: Vec<usize> = cores.iter().copied().filter(|c| !now.contains(c)).collect();
     if missing.is_empty() {
         return Ok(());

@@ -251,16 +251,12 @@ impl Frames {
     fn run(&self, conn: &mut Conn, mut held: Held) -> Ending {
         conn.set_timeout(STOP_POLL);
         loop {
-            if *self.stopping.borrow() {
-                return refused(stopping_status(), "");
-            }
-            let msg = match next_request::<pb::ControlRequest>(
+            let msg = match self.next_request::<pb::ControlRequest>(
                 conn,
                 Kind::Request,
                 "a client sends ControlRequests (kind 2) after its FrameOpen",
             ) {
-                Ok(Some(m)) => m,
-                Ok(None) => continue,
+                Ok(m) => m,
                 Err(ending) => return ending,
             };
             if held.is_closed() {
@@ -290,16 +286,12 @@ impl Frames {
     fn run_batch(&self, conn: &mut Conn, mut batch: HeldBatch) -> Ending {
         conn.set_timeout(STOP_POLL);
         loop {
-            if *self.stopping.borrow() {
-                return refused(stopping_status(), "");
-            }
-            let msg = match next_request::<pb::BatchRequest>(
+            let msg = match self.next_request::<pb::BatchRequest>(
                 conn,
                 Kind::BatchRequest,
                 "after a batch open a client sends BatchRequests (kind 5)",
             ) {
-                Ok(Some(m)) => m,
-                Ok(None) => continue,
+                Ok(m) => m,
                 Err(ending) => return ending,
             };
             if let Some(status) = batch.closed() {
@@ -322,28 +314,39 @@ impl Frames {
     }
 }
 
-/// The next request of a framed stream's loop, a frame of `kind` decoded through the pool:
-/// `Ok(None)` when the read timed out (the loop looks at the stop flag again), `Err` the ending
-/// for a frame of another kind (`expected` says what the stream takes), a body that does not
-/// decode, or a read that failed.
-fn next_request<M: HotRequest>(
-    conn: &mut Conn,
-    kind: Kind,
-    expected: &str,
-) -> Result<Option<Pooled<M>>, Ending> {
-    match conn.reader.next(MAX_BODY_BYTES) {
-        Ok((k, body)) if k == kind => Pooled::<M>::decode(body).map(Some).map_err(|e| {
-            refused(
-                Status::invalid_argument(format!("frame.body: not a {}: {e}", M::NAME)),
-                "frame.body",
-            )
-        }),
-        Ok((k, _)) => Err(refused(
-            Status::invalid_argument(format!("frame.kind: {expected}, not kind {}", k as u8)),
-            "frame.kind",
-        )),
-        Err(e) if e.is_timeout() => Ok(None),
-        Err(e) => Err(refusal(e)),
+impl Frames {
+    /// The next request of a framed stream's loop, a frame of `kind` decoded through the pool,
+    /// read again after each timeout until the server stops. `Err` is the ending: the server
+    /// stopping (UNAVAILABLE), a frame of another kind (`expected` says what the stream takes),
+    /// a body that does not decode, or a read that failed.
+    fn next_request<M: HotRequest>(
+        &self,
+        conn: &mut Conn,
+        kind: Kind,
+        expected: &str,
+    ) -> Result<Pooled<M>, Ending> {
+        loop {
+            if *self.stopping.borrow() {
+                return Err(refused(stopping_status(), ""));
+            }
+            return match conn.reader.next(MAX_BODY_BYTES) {
+                Ok((k, body)) if k == kind => Pooled::<M>::decode(body).map_err(|e| {
+                    refused(
+                        Status::invalid_argument(format!("frame.body: not a {}: {e}", M::NAME)),
+                        "frame.body",
+                    )
+                }),
+                Ok((k, _)) => Err(refused(
+                    Status::invalid_argument(format!(
+                        "frame.kind: {expected}, not kind {}",
+                        k as u8
+                    )),
+                    "frame.kind",
+                )),
+                Err(e) if e.is_timeout() => continue,
+                Err(e) => Err(refusal(e)),
+            };
+        }
     }
 }
 

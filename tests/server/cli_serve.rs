@@ -240,23 +240,22 @@ fn cpus_pins_every_thread_of_the_server_and_a_core_the_host_lacks_is_refused() {
     assert!(threads > 1, "only {threads} thread");
     let _ = child.kill();
     let _ = child.wait();
-    // The last core a CPU set can name: no machine this runs on has it.
-    let out = common::torqued(&["serve", "--listen", "127.0.0.1:0", "--cpus", "1023"]);
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("--cpus 1023: cannot run on these cores")
-            && err.contains("the host refused cores [1023]"),
-        "{err}"
-    );
-    // Beside a core it has, the one it lacks is not dropped silently.
-    let list = format!("{core},1023");
-    let out = common::torqued(&["serve", "--listen", "127.0.0.1:0", "--cpus", &list]);
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains(&format!("--cpus {list}: cannot run on these cores"))
-            && err.contains("cores [1023] are not online or not allowed to this process"),
-        "{err}"
-    );
+    // The last core a CPU set can name (no machine this runs on has it), alone and beside a
+    // core the host has: that one is not kept while the other is dropped silently.
+    for (list, reason) in [
+        ("1023".to_string(), "the host refused cores [1023]"),
+        (
+            format!("{core},1023"),
+            "cores [1023] are not online or not allowed to this process",
+        ),
+    ] {
+        let out = common::torqued(&["serve", "--listen", "127.0.0.1:0", "--cpus", &list]);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains(&format!("--cpus {list}: cannot run on these cores"))
+                && err.contains(reason),
+            "{err}"
+        );
+    }
 }
